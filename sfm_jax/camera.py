@@ -1,0 +1,139 @@
+"""Projection models, pixel normalization and the measurement matrix (Poelman & Kanade 1997).
+
+Conventions used throughout sfm_jax:
+
+* **Tracks** are an array ``(F, P, 2)`` of image coordinates ``(u, v)`` in *normalized* units: unit
+  focal length, principal point at the origin, unit aspect ratio. :func:`normalize_tracks` converts
+  pixels (eq. 15's ``l``, ``a``, ``o_x``, ``o_y``).
+* **Cameras**: ``rotations`` ``(F, 3, 3)`` whose rows are i_f, j_f, k_f, the camera axes in world
+  coordinates; ``positions`` ``(F, 3)``, the focal point t_f in world coordinates. Camera coordinates of
+  a world point s are ``X_c = R_f (s - t_f)``.
+* **Points** ``(P, 3)`` in world coordinates; the reconstructions put the world origin at their centroid.
+* **Measurement matrix** W ``(2F, P)`` in the paper's layout (eq. 5): the u rows of all frames, then the v
+  rows.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ._checks import MODELS_ALL, check_option
+
+__all__ = [
+    "project",
+    "normalize_tracks",
+    "denormalize_tracks",
+    "measurement_matrix",
+    "tracks_from_measurement_matrix",
+]
+
+
+def _project_one(points, R, t, c, model: str):
+    d = points - t  # (P, 3): s_p - t_f
+    x = d @ R[0]
+    y = d @ R[1]
+    if model == "orthographic":  # eq. (1)
+        return jnp.stack([x, y], axis=-1)
+    if model == "perspective":  # eq. (40) with l = 1
+        z = d @ R[2]
+        return jnp.stack([x / z, y / z], axis=-1)
+    ct = c - t
+    zf = jnp.dot(ct, R[2])  # depth of the centroid, eqs. (14), (49)
+    if model == "scaled_orthographic":  # eq. (50)
+        return jnp.stack([x / zf, y / zf], axis=-1)
+    # paraperspective, eq. (15) with l = 1, a = 1, o = 0 and a general centroid c
+    sc = points - c
+    xi = jnp.dot(R[0], ct) / zf
+    yj = jnp.dot(R[1], ct) / zf
+    u = ((sc @ (R[0] - xi * R[2])) + jnp.dot(ct, R[0])) / zf
+    v = ((sc @ (R[1] - yj * R[2])) + jnp.dot(ct, R[1])) / zf
+    return jnp.stack([u, v], axis=-1)
+
+
+def project(points: jax.Array, rotations: jax.Array, positions: jax.Array, model: str) -> jax.Array:
+    """Project world points into every frame under one of the four camera models.
+
+    Args:
+        points: ``(P, 3)`` world points s_p.
+        rotations: ``(F, 3, 3)``, rows i_f, j_f, k_f (camera axes in world coordinates).
+        positions: ``(F, 3)``, focal points t_f in world coordinates.
+        model: ``"orthographic"`` (eq. 1), ``"scaled_orthographic"`` (eq. 50), ``"paraperspective"``
+            (eq. 15, with the centroid c of ``points`` as the reference point) or ``"perspective"``
+            (eq. 40), all with unit focal length.
+
+    Returns:
+        Tracks ``(F, P, 2)`` in normalized image coordinates.
+
+    Raises:
+        ValueError: for an unknown ``model`` or mismatched shapes.
+    """
+    check_option("project", "model", model, MODELS_ALL)
+    points = jnp.asarray(points)
+    rotations = jnp.asarray(rotations)
+    positions = jnp.asarray(positions)
+    if points.ndim != 2 or points.shape[-1] != 3:
+        raise ValueError(f"`project(points=...)` must have shape (P, 3); got {points.shape}")
+    if rotations.ndim != 3 or rotations.shape[1:] != (3, 3):
+        raise ValueError(f"`project(rotations=...)` must have shape (F, 3, 3); got {rotations.shape}")
+    if positions.shape != (rotations.shape[0], 3):
+        raise ValueError(
+            f"`project(positions=...)` must have shape ({rotations.shape[0]}, 3) to match rotations; "
+            f"got {positions.shape}"
+        )
+    c = jnp.mean(points, axis=0)
+    return jax.vmap(lambda R, t: _project_one(points, R, t, c, model))(rotations, positions)
+
+
+def normalize_tracks(pixels, focal, principal_point=(0.0, 0.0), aspect=1.0) -> jax.Array:
+    """Convert pixel coordinates to normalized units (inverse of eq. 15's camera parameters).
+
+    ``u = (u_px - o_x) / l`` and ``v = (v_px - o_y) / (l a)``.
+
+    Args:
+        pixels: ``(..., 2)`` pixel coordinates (e.g. tracks ``(F, P, 2)``).
+        focal: focal length ``l`` in pixels (scalar).
+        principal_point: ``(o_x, o_y)`` in pixels.
+        aspect: aspect ratio ``a`` (v pixels per u pixel).
+
+    Returns:
+        Array of the same shape, in normalized image units.
+    """
+    pixels = jnp.asarray(pixels)
+    if pixels.shape[-1:] != (2,):
+        raise ValueError(f"`normalize_tracks(pixels=...)` must have shape (..., 2); got {pixels.shape}")
+    if not jnp.issubdtype(pixels.dtype, jnp.floating):
+        pixels = pixels.astype(jnp.result_type(float))
+    o = jnp.asarray(principal_point, dtype=pixels.dtype)
+    scale = jnp.stack([jnp.asarray(focal, pixels.dtype), jnp.asarray(focal * aspect, pixels.dtype)])
+    return (pixels - o) / scale
+
+
+def denormalize_tracks(tracks, focal, principal_point=(0.0, 0.0), aspect=1.0) -> jax.Array:
+    """Inverse of :func:`normalize_tracks`: normalized ``(..., 2)`` coordinates to pixels."""
+    tracks = jnp.asarray(tracks)
+    o = jnp.asarray(principal_point, dtype=tracks.dtype)
+    scale = jnp.stack([jnp.asarray(focal, tracks.dtype), jnp.asarray(focal * aspect, tracks.dtype)])
+    return tracks * scale + o
+
+
+def measurement_matrix(tracks: jax.Array) -> jax.Array:
+    """The measurement matrix W ``(2F, P)`` of eq. (5) from tracks ``(F, P, 2)``.
+
+    Rows ``0..F-1`` hold u_fp, rows ``F..2F-1`` hold v_fp. Inverse: :func:`tracks_from_measurement_matrix`.
+    """
+    tracks = jnp.asarray(tracks)
+    if tracks.ndim != 3 or tracks.shape[-1] != 2:
+        raise ValueError(f"`measurement_matrix(tracks=...)` must have shape (F, P, 2); got {tracks.shape}")
+    return jnp.concatenate([tracks[..., 0], tracks[..., 1]], axis=0)
+
+
+def tracks_from_measurement_matrix(W: jax.Array) -> jax.Array:
+    """Tracks ``(F, P, 2)`` from a measurement matrix W ``(2F, P)`` in the layout of eq. (5)."""
+    W = jnp.asarray(W)
+    if W.ndim != 2 or W.shape[0] % 2:
+        raise ValueError(
+            f"`tracks_from_measurement_matrix(W=...)` must have shape (2F, P); got {W.shape}"
+        )
+    F = W.shape[0] // 2
+    return jnp.stack([W[:F], W[F:]], axis=-1)

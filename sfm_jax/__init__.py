@@ -1,6 +1,7 @@
 """sfm_jax: differentiable structure from motion in JAX.
 
-Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine``, ``sj.project``,
+Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the function; its module is
+``sfm_jax.refine``), ``sj.project``,
 ``sj.measurement_matrix``, ``sj.normalize_tracks``; topic modules ``sj.synthetic``, ``sj.metrics``,
 ``sj.uniqueness``, ``sj.flow``, ``sj.sensitivity``, ``sj.studies``, ``sj.plotting``, ``sj.io``.
 """
@@ -24,13 +25,14 @@ except _PackageNotFoundError:  # pragma: no cover - running from a source tree
 # Topic modules and entry points that live in higher layers are imported lazily, so that
 # `import sfm_jax` stays cheap (matplotlib and the refiner load only when used).
 _LAZY_MODULES = {
-    "rotations", "factorization", "metric", "refine", "uniqueness", "flow", "synthetic", "metrics",
-    "sensitivity", "studies", "plotting", "io", "cli",
+    "rotations", "factorization", "lowrank", "metric", "uniqueness", "flow", "synthetic", "metrics",
+    "sensitivity", "studies", "plotting", "io", "cli", "data",
 }
 _LAZY_ATTRS = {
     "factorize": "factorization",
     "refine": "refine",
     "reject_outliers": "refine",
+    "RefineStats": "refine",
 }
 
 

@@ -1,7 +1,5 @@
 import os
 
-
-
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)

@@ -1,0 +1,354 @@
+"""First-order noise sensitivity of any pipeline by automatic differentiation.
+
+For image noise that is independent, isotropic and Gaussian with standard deviation sigma on every
+observed coordinate, a differentiable pipeline ``y = fn(tracks)`` has, to first order,
+
+    Cov[y] = sigma^2 J J^T,       J = d y / d tracks  (evaluated at the given tracks),
+
+restricted to the observed coordinates when a ``mask`` is given. :func:`covariance` builds J with
+``jax.jacrev`` or ``jax.jacfwd``, whichever needs fewer passes for the sizes at hand (one reverse pass per
+output or one forward pass per input coordinate), so the covariance flows through everything the
+pipeline does: the SVD of the factorization, the metric solve, the non-linear motion fit and the
+perspective refiner (whose solution is differentiated implicitly by optimistix).
+
+The gauge
+---------
+Shape and motion are only defined up to a similarity (and the mirror). Outputs must be compared in one
+gauge, else the covariance measures the arbitrary choice of world frame. sfm_jax uses the
+*first-frame-aligned, scale-fixed* gauge: world origin at the points' centroid, world axes equal to the
+first camera's axes (``R_1 = I``) and first-frame depth ``z_1 = 1``. :func:`gauge_fixed` moves any
+:class:`~sfm_jax.Reconstruction` into it. When ``fn`` returns a ``Reconstruction``, :func:`covariance`
+applies :func:`gauge_fixed` automatically and then summarises it as a :class:`ReconstructionSummary`
+(rotation vectors, positions, points, depths), so that the covariance is over minimal, gauge-fixed
+parameters (the rotation vector of frame 1 and the first depth have zero variance by construction). A
+pipeline returning anything else is used as is: apply :func:`gauge_fixed` inside ``fn`` if it returns
+quantities derived from a reconstruction.
+
+Only inexact (floating) array leaves of the output are differentiated; integer leaves (``result`` codes)
+and static fields are dropped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+from .reconstruction import Reconstruction
+from .rotations import axis_angle_from_rotation
+
+__all__ = [
+    "Covariance",
+    "ReconstructionSummary",
+    "covariance",
+    "gauge_fixed",
+    "monte_carlo",
+    "noise_gain",
+    "summarize",
+]
+
+
+class ReconstructionSummary(eqx.Module):
+    """Minimal gauge-fixed parameters of a reconstruction, the outputs :func:`covariance` uses by default."""
+
+    rotations: jax.Array
+    """``(F, 3)`` rotation vectors (axis times angle, radians) of R_f in the first-frame gauge (R_1 = I, so
+    the first row is zero)."""
+    positions: jax.Array
+    """``(F, 3)`` focal points t_f in world coordinates (first-frame axes, centroid origin, z_1 = 1)."""
+    points: jax.Array
+    """``(P, 3)`` world points s_p in the same gauge."""
+    depths: jax.Array
+    """``(F,)`` centroid depths z_f = -t_f . k_f (z_1 = 1)."""
+
+
+class Covariance(eqx.Module):
+    """First-order (or Monte Carlo) covariance of the flattened output of a pipeline.
+
+    The output pytree is flattened in ``jax.flatten_util.ravel_pytree`` order (inexact leaves only);
+    :meth:`unravel` maps any flat vector back to the pytree, so ``cov.unravel(jnp.diag(cov.matrix))`` is
+    the pytree of variances (also :meth:`variance`, :meth:`std`).
+    """
+
+    matrix: jax.Array
+    """``(n, n)`` covariance of the flattened outputs."""
+    mean: Any
+    """The outputs at the linearisation point (``fn(tracks)`` for :func:`covariance`; the sample mean for
+    :func:`monte_carlo`), as a pytree of the inexact leaves."""
+    noise: jax.Array
+    """The noise standard deviation used (normalized image units)."""
+    unravel_fn: Callable = eqx.field(static=True)
+    """Maps a flat ``(n,)`` vector to the output pytree."""
+
+    def unravel(self, flat: jax.Array) -> Any:
+        """The output pytree holding the entries of the flat vector ``flat`` ``(n,)``."""
+        return self.unravel_fn(flat)
+
+    def variance(self) -> Any:
+        """Per-output variances, as a pytree shaped like the output."""
+        return self.unravel_fn(jnp.diagonal(self.matrix))
+
+    def std(self) -> Any:
+        """Per-output standard deviations, as a pytree shaped like the output."""
+        return self.unravel_fn(jnp.sqrt(jnp.clip(jnp.diagonal(self.matrix), 0.0)))
+
+    def trace(self, select: Callable[[Any], Any] | None = None) -> jax.Array:
+        """Total variance; ``select`` picks a sub-pytree of the variances, e.g. ``lambda v: v.points``."""
+        var = self.variance()
+        if select is not None:
+            var = select(var)
+        return sum(jnp.sum(leaf) for leaf in jax.tree_util.tree_leaves(var))
+
+
+def gauge_fixed(reconstruction: Reconstruction) -> Reconstruction:
+    """Move a reconstruction into the first-frame-aligned, scale-fixed gauge.
+
+    World origin at the points' centroid, world axes equal to the first camera's axes (``R_1 = I``), and
+    scale such that the first frame's centroid depth ``z_1 = -t_1 . k_1`` is 1 (Poelman & Kanade 1997,
+    section 5.2; the gauge :func:`sfm_jax.factorize` and :func:`sfm_jax.refine` already return, up to
+    rounding). ``M`` and ``Q`` are transformed consistently (W* = M S is unchanged: M -> M R_1^T / a,
+    Q -> Q / a^2 for a shape scaled by a); ``T``, the singular values and ``result`` are unchanged.
+    The mirror solution, if present, is moved into its own gauge the same way.
+
+    Args:
+        reconstruction: an (unbatched) :class:`~sfm_jax.Reconstruction`; use ``jax.vmap`` for batches.
+
+    Returns:
+        The same reconstruction in the gauge.
+    """
+    rec = reconstruction
+    c = jnp.mean(rec.points, axis=0)
+    R1 = rec.rotations[0]
+    points = (rec.points - c[None, :]) @ R1.T
+    positions = (rec.positions - c[None, :]) @ R1.T
+    rotations = rec.rotations @ R1.T[None, :, :]
+    z1 = -positions[0, 2]  # k_1 = e_3 in the new frame
+    # Orthographic reconstructions have no depth: keep their scale (|m_1| = 1 already fixes it).
+    safe = jnp.abs(z1) > 0
+    a = jnp.where(safe, 1.0 / jnp.where(safe, z1, 1.0), 1.0)
+    if rec.model == "orthographic":
+        a = jnp.ones_like(a)
+    mirror = rec.mirror
+    if mirror is not None:
+        mirror = gauge_fixed(mirror)
+    return dataclasses.replace(
+        rec,
+        rotations=rotations,
+        positions=a * positions,
+        points=a * points,
+        depths=a * rec.depths,
+        M=(rec.M @ R1.T) / a,
+        Q=rec.Q / (a * a),
+        mirror=mirror,
+    )
+
+
+def summarize(reconstruction: Reconstruction) -> ReconstructionSummary:
+    """Gauge-fix a reconstruction (:func:`gauge_fixed`) and reduce it to minimal parameters.
+
+    Returns:
+        A :class:`ReconstructionSummary` (rotation vectors, positions, points, depths).
+    """
+    rec = gauge_fixed(reconstruction)
+    return ReconstructionSummary(
+        rotations=jax.vmap(axis_angle_from_rotation)(rec.rotations),
+        positions=rec.positions,
+        points=rec.points,
+        depths=rec.depths,
+    )
+
+
+def _prepare(fn: Callable[[jax.Array], Any]) -> Callable[[jax.Array], Any]:
+    """``fn`` with Reconstruction outputs summarised and non-inexact leaves dropped."""
+
+    def wrapped(tracks):
+        out = fn(tracks)
+        if isinstance(out, Reconstruction):
+            out = summarize(out)
+        return eqx.filter(out, eqx.is_inexact_array)
+
+    return wrapped
+
+
+def _check_tracks(name: str, tracks) -> jax.Array:
+    tracks = jnp.asarray(tracks)
+    if tracks.ndim != 3 or tracks.shape[-1] != 2:
+        raise ValueError(f"`{name}(tracks=...)` must have shape (F, P, 2); got {tracks.shape}")
+    if not jnp.issubdtype(tracks.dtype, jnp.floating):
+        tracks = tracks.astype(jnp.result_type(float))
+    return tracks
+
+
+def _weights(name: str, tracks: jax.Array, noise, mask) -> jax.Array:
+    """Per-coordinate noise standard deviation ``(F, P, 2)``: ``noise`` where observed, 0 elsewhere."""
+    F, P, _ = tracks.shape
+    noise = jnp.asarray(noise, dtype=tracks.dtype)
+    if noise.ndim == 0:
+        std = jnp.full((F, P, 2), noise, dtype=tracks.dtype)
+    elif noise.shape == (F, P):
+        std = jnp.broadcast_to(noise[:, :, None], (F, P, 2))
+    elif noise.shape == (F, P, 2):
+        std = noise
+    else:
+        raise ValueError(
+            f"`{name}(noise=...)` must be a scalar or have shape {(F, P)} or {(F, P, 2)}; got {noise.shape}"
+        )
+    if mask is not None:
+        mask = jnp.asarray(mask)
+        if mask.shape == (F, P):
+            mask = mask[:, :, None]
+        elif mask.shape != (F, P, 2):
+            raise ValueError(f"`{name}(mask=...)` must have shape {(F, P)} or {(F, P, 2)}; got {mask.shape}")
+        std = jnp.where(mask.astype(bool), std, jnp.zeros_like(std))
+    return std
+
+
+def _jacobian(g: Callable[[jax.Array], jax.Array], x: jax.Array, n_out: int, mode: str) -> jax.Array:
+    """Dense Jacobian ``(n_out, x.size)`` of a flat-output function, forward or reverse mode."""
+    flat = x.reshape(-1)
+
+    def h(v):
+        return g(v.reshape(x.shape))
+
+    if mode == "auto":
+        mode = "rev" if n_out <= flat.size else "fwd"
+    if mode == "rev":
+        try:
+            return jax.jit(jax.jacrev(h))(flat)
+        except Exception as err:  # e.g. a lax.while_loop without an implicit adjoint: use forward mode
+            if "while_loop" not in str(err) and "Reverse-mode" not in str(err):
+                raise
+            mode = "fwd"
+    return jax.jit(jax.jacfwd(h))(flat)
+
+
+def covariance(
+    fn: Callable[[jax.Array], Any],
+    tracks: jax.Array,
+    noise,
+    *,
+    mask: jax.Array | None = None,
+    mode: str = "auto",
+) -> Covariance:
+    """First-order covariance of ``fn(tracks)`` under independent isotropic Gaussian image noise.
+
+    ``Cov = J diag(sigma^2) J^T`` with ``J`` the Jacobian of the flattened output with respect to the
+    tracks, evaluated at ``tracks`` (normally the noiseless tracks, or the observed ones as the best
+    available estimate).
+
+    Args:
+        fn: the pipeline ``tracks (F, P, 2) -> pytree``, differentiable (e.g.
+            ``lambda t: sj.factorize(t, "paraperspective", throw=False)``, or factorize followed by
+            ``sj.refine``). A returned :class:`~sfm_jax.Reconstruction` is gauge-fixed and summarised
+            automatically (:func:`summarize`); other outputs are used as they are, so apply
+            :func:`gauge_fixed` inside ``fn`` when deriving quantities from a reconstruction.
+        tracks: ``(F, P, 2)`` normalized image coordinates at which to linearise.
+        noise: standard deviation of the noise on each coordinate, in normalized units (``noise_px /
+            focal_px``): a scalar, or per observation ``(F, P)`` or per coordinate ``(F, P, 2)``.
+        mask: optional ``(F, P)`` or ``(F, P, 2)`` boolean, True where a coordinate is observed (and
+            noisy); unobserved coordinates contribute no noise.
+        mode: ``"auto"`` (reverse mode when the output is smaller than the input, else forward mode),
+            ``"rev"`` or ``"fwd"``. Reverse mode falls back to forward mode for pipelines that use a
+            loop without an implicit adjoint.
+
+    Returns:
+        A :class:`Covariance`: ``.matrix`` ``(n, n)`` over the flattened inexact outputs, ``.mean`` the
+        outputs at ``tracks``, ``.variance()`` / ``.std()`` as pytrees shaped like the output.
+
+    Raises:
+        ValueError: for tracks not shaped ``(F, P, 2)``, a badly shaped ``noise`` or ``mask``, an
+            unknown ``mode`` or an output with no floating leaves.
+    """
+    if mode not in ("auto", "fwd", "rev"):
+        raise ValueError(f"`covariance(mode=...)` must be one of ('auto', 'fwd', 'rev'); got {mode!r}")
+    tracks = _check_tracks("covariance", tracks)
+    std = _weights("covariance", tracks, noise, mask)
+    g = _prepare(fn)
+    out = jax.jit(g)(tracks)
+    flat_out, unravel = ravel_pytree(out)
+    if flat_out.size == 0:
+        raise ValueError("`covariance(fn=...)` must return at least one floating-point array; got none")
+
+    def flat_fn(t):
+        return ravel_pytree(g(t))[0]
+
+    J = _jacobian(flat_fn, tracks, flat_out.size, mode)  # (n, F*P*2)
+    Js = J * std.reshape(-1)[None, :]
+    return Covariance(matrix=Js @ Js.T, mean=out, noise=jnp.asarray(noise), unravel_fn=unravel)
+
+
+def noise_gain(
+    fn: Callable[[jax.Array], Any], tracks: jax.Array, *, mask: jax.Array | None = None, mode: str = "auto"
+) -> Any:
+    """Per output, the amplification of image noise: ``sqrt(diag Cov)`` per unit noise standard deviation.
+
+    A gain ``g`` means an output's first-order standard deviation is ``g * sigma`` for image noise of
+    standard deviation ``sigma`` (normalized units; multiply by ``noise_px / focal_px``).
+
+    Args:
+        fn: the pipeline, as for :func:`covariance`.
+        tracks: ``(F, P, 2)`` tracks at which to linearise.
+        mask: optional observation mask, as for :func:`covariance`.
+        mode: Jacobian mode, as for :func:`covariance`.
+
+    Returns:
+        A pytree shaped like the (summarised) output of ``fn``.
+    """
+    return covariance(fn, tracks, 1.0, mask=mask, mode=mode).std()
+
+
+def monte_carlo(
+    fn: Callable[[jax.Array], Any],
+    tracks: jax.Array,
+    noise,
+    key: jax.Array,
+    num_samples: int = 1000,
+    *,
+    mask: jax.Array | None = None,
+    batch_size: int | None = 256,
+) -> Covariance:
+    """Monte Carlo estimate of the same covariance, for checking :func:`covariance`.
+
+    Draws ``num_samples`` noisy copies ``tracks + noise * N(0, 1)`` (only where ``mask`` is True), runs
+    ``fn`` on them with ``jax.vmap`` in batches of ``batch_size`` (``jax.lax.map``), applies the same
+    gauge fixing and summary as :func:`covariance`, and returns the sample covariance (``.mean`` is the
+    sample mean). The relative standard error of a sample variance is about ``sqrt(2 / num_samples)``.
+
+    Args:
+        fn: the pipeline (use ``throw=False`` inside it).
+        tracks: ``(F, P, 2)`` noiseless tracks.
+        noise: noise standard deviation, as for :func:`covariance`.
+        key: a PRNG key.
+        num_samples: number of noisy samples (>= 2).
+        mask: optional observation mask, as for :func:`covariance`.
+        batch_size: samples evaluated together under ``vmap`` (None: all at once).
+
+    Returns:
+        A :class:`Covariance` holding the sample covariance.
+    """
+    if not isinstance(num_samples, int) or num_samples < 2:
+        raise ValueError(f"`monte_carlo(num_samples=...)` must be an int >= 2; got {num_samples!r}")
+    tracks = _check_tracks("monte_carlo", tracks)
+    std = _weights("monte_carlo", tracks, noise, mask)
+    g = _prepare(fn)
+    shapes = jax.eval_shape(g, tracks)
+    _, unravel = ravel_pytree(jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes))
+
+    @jax.jit
+    def sample(keys):
+        def one(k):
+            eps = jax.random.normal(k, tracks.shape, dtype=tracks.dtype)
+            return ravel_pytree(g(tracks + std * eps))[0]
+
+        return jax.lax.map(one, keys, batch_size=batch_size)
+
+    Y = sample(jax.random.split(key, num_samples))
+    mean = jnp.mean(Y, axis=0)
+    D = Y - mean[None, :]
+    C = D.T @ D / (num_samples - 1)
+    return Covariance(matrix=C, mean=unravel(mean), noise=jnp.asarray(noise), unravel_fn=unravel)

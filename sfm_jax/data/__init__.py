@@ -1,0 +1,80 @@
+"""Data sets shipped with sfm_jax.
+
+* :func:`example_path` / :func:`load_example`: a small synthetic perspective sequence (24 frames, 40 points,
+  about 30% missing in visibility bands, 0.5 px noise, two drifting tracks), written by
+  ``python -m sfm_jax.data.make_example`` (see :mod:`sfm_jax.data.make_example`), with its intrinsics
+  sidecar ``example_tracks.json`` and the true scene (:func:`example_truth`).
+* :func:`hotel_path` / :func:`load_hotel`: the CMU VASC "hotel" KLT tracks (51 frames, 491 points, real
+  data; see ``README.md`` in this directory for the source and credit). The camera is not calibrated:
+  :func:`load_hotel` uses the principal point at the image centre and an **assumed** focal length
+  :data:`HOTEL_FOCAL_ASSUMED` pixels (a telephoto-like, distant view); pass your own ``focal=``.
+"""
+
+from __future__ import annotations
+
+from importlib.resources import files
+from pathlib import Path
+
+__all__ = [
+    "example_path",
+    "load_example",
+    "example_truth",
+    "hotel_path",
+    "load_hotel",
+    "HOTEL_FOCAL_ASSUMED",
+    "HOTEL_IMAGE_SIZE",
+    "HOTEL_PRINCIPAL_POINT",
+]
+
+HOTEL_IMAGE_SIZE = (512, 480)
+"""Width and height of the hotel images in pixels."""
+HOTEL_PRINCIPAL_POINT = (256.0, 240.0)
+"""Assumed principal point of the hotel sequence: the image centre."""
+HOTEL_FOCAL_ASSUMED = 1500.0
+"""Assumed focal length of the hotel sequence in pixels (not known; see the data README)."""
+
+
+def _data_file(name: str) -> Path:
+    return Path(str(files(__name__).joinpath(name)))
+
+
+def example_path() -> Path:
+    """Path of the synthetic example tracks ``example_tracks.csv`` (its sidecar gives the intrinsics)."""
+    return _data_file("example_tracks.csv")
+
+
+def load_example():
+    """The synthetic example as :class:`sfm_jax.io.Tracks` (pixels, with the true intrinsics)."""
+    from ..io import load_tracks
+
+    return load_tracks(example_path())
+
+
+def example_truth() -> dict:
+    """The true scene of the example, as numpy arrays.
+
+    Keys: ``rotations`` (F, 3, 3), ``positions`` (F, 3), ``points`` (P, 3), and ``outliers``, the indices of
+    the two drifting tracks.
+    """
+    import numpy as np
+
+    with np.load(_data_file("example_truth.npz")) as npz:
+        return {k: npz[k] for k in npz.files}
+
+
+def hotel_path() -> Path:
+    """Path of the CMU hotel tracks ``hotel_tracks.csv`` (``frame,point,u,v`` in pixels, no sidecar)."""
+    return _data_file("hotel_tracks.csv")
+
+
+def load_hotel(focal: float = HOTEL_FOCAL_ASSUMED, principal_point=HOTEL_PRINCIPAL_POINT):
+    """The CMU hotel tracks as :class:`sfm_jax.io.Tracks` with an assumed focal length.
+
+    Args:
+        focal: focal length in pixels (default :data:`HOTEL_FOCAL_ASSUMED`, an assumption: the sequence is
+            not calibrated).
+        principal_point: ``(cx, cy)`` in pixels (default: the image centre).
+    """
+    from ..io import load_tracks
+
+    return load_tracks(hotel_path(), focal=focal, principal_point=principal_point)

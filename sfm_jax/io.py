@@ -1,0 +1,997 @@
+"""Files: feature tracks in, reconstructions and point clouds out (issue 7).
+
+Tracks
+    :func:`load_tracks` / :func:`save_tracks` read and write three layouts, chosen by the file's suffix
+    (or ``format=``):
+
+    * ``"csv"`` (``.csv``): one observation per line, a header ``frame,point,u,v`` with an optional fifth
+      column ``weight`` (a confidence, >= 0); ``frame`` and ``point`` are integer labels (any integers,
+      sorted to give the frame and point order); ``u``, ``v`` in pixels (u to the right, v down). Blank
+      lines and lines starting with ``#`` are skipped. A missing observation is simply absent.
+    * ``"npz"`` (``.npz``): ``pixels`` ``(F, P, 2)`` with NaN where missing, optional ``weights``
+      ``(F, P)``, ``frame_ids``, ``point_ids`` and the intrinsics ``focal``, ``principal_point``,
+      ``aspect``.
+    * ``"matrix"`` (``.txt``, ``.dat``, ``.w``, ``.mat.txt``): the plain-text measurement-matrix layout of
+      the factorization literature, W ``(2F, P)`` (Poelman & Kanade 1997 eq. 5): the u rows of all frames,
+      then the v rows; numbers separated by whitespace or commas; a missing entry is ``nan`` (or the value
+      given as ``missing=``, e.g. ``-1``); ``#`` starts a comment line.
+
+    Coordinates are pixels. The intrinsics (focal length ``l`` in pixels, principal point ``(o_x, o_y)``,
+    aspect ratio ``a``; eq. 15) come from the arguments, else from a JSON sidecar next to the file
+    (``tracks.json`` or ``tracks.csv.json``: ``{"focal": 1500.0, "principal_point": [256, 240],
+    "aspect": 1.0}``), else from the NPZ itself. :meth:`Tracks.normalized` converts to the normalized
+    tracks every solver takes (:func:`sfm_jax.camera.normalize_tracks`).
+
+    Malformed files (ragged rows, bad numbers, a point seen in only one frame, a duplicated
+    ``(frame, point)`` pair, u without v) raise ``ValueError`` naming the file, the line and the problem;
+    a failed load returns nothing (everything is parsed and checked before the result is built).
+
+Reconstructions
+    :func:`save_reconstruction` / :func:`load_reconstruction` store a
+    :class:`sfm_jax.reconstruction.Reconstruction` (with its mirror and refinement statistics) as NPZ or
+    JSON; the round trip is exact (float64 values, ``result`` codes by name). :func:`save_ply` writes the
+    points and the camera centres as an ASCII PLY point cloud (points grey, camera centres red, joined in
+    frame order by edges); :func:`load_ply` reads it back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import io as _io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ._results import RESULTS
+from .reconstruction import Reconstruction
+
+__all__ = [
+    "Tracks",
+    "load_tracks",
+    "save_tracks",
+    "tracks_from_normalized",
+    "load_intrinsics",
+    "save_intrinsics",
+    "sidecar_path",
+    "save_reconstruction",
+    "load_reconstruction",
+    "save_ply",
+    "load_ply",
+    "TRACK_FORMATS",
+]
+
+TRACK_FORMATS = ("csv", "npz", "matrix")
+_MATRIX_SUFFIXES = (".txt", ".dat", ".w", ".mat")
+_SIDECAR_KEYS = {"focal", "principal_point", "aspect", "note", "source"}
+
+
+# --------------------------------------------------------------------------------------------------
+# Tracks
+# --------------------------------------------------------------------------------------------------
+
+
+class Tracks(eqx.Module):
+    """Feature tracks in pixels with their visibility, confidences and camera intrinsics.
+
+    Returned by :func:`load_tracks`; written by :func:`save_tracks`. Arrays are host (numpy) float64
+    arrays, so loading never depends on whether JAX's x64 mode is on.
+    """
+
+    pixels: np.ndarray
+    """``(F, P, 2)`` image coordinates ``(u, v)`` in pixels (u to the right, v down); NaN where missing."""
+    mask: np.ndarray
+    """``(F, P)`` bool, True where the point is observed in the frame."""
+    weights: np.ndarray | None
+    """``(F, P)`` confidence weights (>= 0, zero where missing), or None when the file had none."""
+    frame_ids: np.ndarray
+    """``(F,)`` the integer frame labels of the file, in order (``arange(F)`` for matrix layouts)."""
+    point_ids: np.ndarray
+    """``(P,)`` the integer point (track) labels of the file, in order."""
+    focal: float | None = eqx.field(static=True, default=None)
+    """Focal length ``l`` in pixels (eq. 15), or None when unknown (then :meth:`normalized` refuses)."""
+    principal_point: tuple[float, float] = eqx.field(static=True, default=(0.0, 0.0))
+    """``(o_x, o_y)`` in pixels."""
+    aspect: float = eqx.field(static=True, default=1.0)
+    """Aspect ratio ``a`` (v pixels per u pixel)."""
+    source: str = eqx.field(static=True, default="")
+    """The file the tracks were read from ("" when built in memory)."""
+
+    @property
+    def num_frames(self) -> int:
+        """F, the number of frames."""
+        return int(self.pixels.shape[0])
+
+    @property
+    def num_points(self) -> int:
+        """P, the number of points (tracks)."""
+        return int(self.pixels.shape[1])
+
+    @property
+    def missing_fraction(self) -> float:
+        """Fraction of the F x P entries that are not observed."""
+        return float(1.0 - np.mean(self.mask))
+
+    def with_intrinsics(self, focal=None, principal_point=None, aspect=None) -> Tracks:
+        """A copy with the given intrinsics replaced (None keeps the current value)."""
+        focal = self.focal if focal is None else _check_focal(focal, "focal")
+        pp = self.principal_point if principal_point is None else _check_pp(principal_point)
+        aspect = self.aspect if aspect is None else _check_positive(aspect, "aspect")
+        return dataclasses.replace(self, focal=focal, principal_point=pp, aspect=aspect)
+
+    def normalized(self, fill: float = math.nan):
+        """Normalized tracks ``(F, P, 2)`` (unit focal length, principal point at 0, unit aspect).
+
+        Args:
+            fill: value put where the point is not observed (NaN by default; solvers take the mask).
+
+        Returns:
+            A JAX array in the default float dtype (float64 with x64 enabled).
+
+        Raises:
+            ValueError: when the focal length is not known.
+        """
+        if self.focal is None:
+            where = f" of {self.source}" if self.source else ""
+            raise ValueError(
+                f"the focal length{where} is not known: pass focal=... (CLI: --focal) or write a sidecar "
+                '{"focal": ..., "principal_point": [cx, cy]} next to the file'
+            )
+        # the formula of sfm_jax.camera.normalize_tracks, with explicit broadcasting (rank promotion safe)
+        o = np.asarray(self.principal_point, dtype=np.float64)[None, None, :]
+        scale = np.asarray([self.focal, self.focal * self.aspect], dtype=np.float64)[None, None, :]
+        out = np.where(self.mask[..., None], (np.nan_to_num(self.pixels) - o) / scale, fill)
+        return jnp.asarray(out)
+
+    def to_pixels(self, tracks):
+        """Convert normalized ``(..., 2)`` coordinates back to pixels with these intrinsics."""
+        if self.focal is None:
+            raise ValueError("the focal length is not known: pass focal=... to load_tracks")
+        tracks = jnp.asarray(tracks)
+        shape = (1,) * (tracks.ndim - 1) + (2,)
+        o = jnp.asarray(self.principal_point, dtype=tracks.dtype).reshape(shape)
+        scale = jnp.asarray([self.focal, self.focal * self.aspect], dtype=tracks.dtype).reshape(shape)
+        return tracks * scale + o
+
+    def select(self, frames=None, points=None) -> Tracks:
+        """A subset: ``frames`` and ``points`` are index arrays or boolean masks (None keeps all)."""
+        fi = np.arange(self.num_frames) if frames is None else np.arange(self.num_frames)[np.asarray(frames)]
+        pi = np.arange(self.num_points) if points is None else np.arange(self.num_points)[np.asarray(points)]
+        w = None if self.weights is None else self.weights[np.ix_(fi, pi)]
+        return dataclasses.replace(
+            self,
+            pixels=self.pixels[np.ix_(fi, pi)],
+            mask=self.mask[np.ix_(fi, pi)],
+            weights=w,
+            frame_ids=self.frame_ids[fi],
+            point_ids=self.point_ids[pi],
+        )
+
+
+def tracks_from_normalized(
+    tracks, focal, principal_point=(0.0, 0.0), aspect=1.0, *, mask=None, weights=None
+) -> Tracks:
+    """Build :class:`Tracks` in pixels from normalized tracks ``(F, P, 2)`` and intrinsics.
+
+    Args:
+        tracks: ``(F, P, 2)`` normalized coordinates (NaN allowed where ``mask`` is False).
+        focal: focal length in pixels.
+        principal_point: ``(o_x, o_y)`` in pixels.
+        aspect: aspect ratio.
+        mask: ``(F, P)`` bool visibility (default: where ``tracks`` is finite).
+        weights: optional ``(F, P)`` confidences.
+    """
+    t = np.asarray(tracks, dtype=np.float64)
+    if t.ndim != 3 or t.shape[-1] != 2:
+        raise ValueError(f"`tracks_from_normalized(tracks=...)` must have shape (F, P, 2); got {t.shape}")
+    focal = _check_focal(focal, "focal")
+    pp = _check_pp(principal_point)
+    aspect = _check_positive(aspect, "aspect")
+    m = np.all(np.isfinite(t), axis=-1) if mask is None else np.asarray(mask, dtype=bool)
+    if m.shape != t.shape[:2]:
+        raise ValueError(f"`tracks_from_normalized(mask=...)` must have shape {t.shape[:2]}; got {m.shape}")
+    px = np.asarray(t) * np.array([focal, focal * aspect]) + np.array(pp)
+    px = np.where(m[..., None], px, np.nan)
+    w = None
+    if weights is not None:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != m.shape:
+            raise ValueError(
+                f"`tracks_from_normalized(weights=...)` must have shape {m.shape}; got {w.shape}"
+            )
+        w = np.where(m, w, 0.0)
+    return Tracks(
+        pixels=px,
+        mask=m,
+        weights=w,
+        frame_ids=np.arange(t.shape[0]),
+        point_ids=np.arange(t.shape[1]),
+        focal=focal,
+        principal_point=pp,
+        aspect=aspect,
+    )
+
+
+def _check_focal(value, name) -> float:
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be a positive number of pixels; got {value!r}") from None
+    if not (math.isfinite(f) and f > 0):
+        raise ValueError(f"`{name}` must be a positive number of pixels; got {value!r}")
+    return f
+
+
+def _check_positive(value, name) -> float:
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be a positive number; got {value!r}") from None
+    if not (math.isfinite(f) and f > 0):
+        raise ValueError(f"`{name}` must be a positive number; got {value!r}")
+    return f
+
+
+def _check_pp(value) -> tuple[float, float]:
+    try:
+        cx, cy = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"`principal_point` must be two numbers (cx, cy) in pixels; got {value!r}") from None
+    if not (math.isfinite(cx) and math.isfinite(cy)):
+        raise ValueError(f"`principal_point` must be finite; got {value!r}")
+    return (cx, cy)
+
+
+def _detect_format(path: Path, format: str | None, fn: str) -> str:
+    if format is not None:
+        if format not in TRACK_FORMATS:
+            raise ValueError(f"`{fn}(format=...)` must be one of {TRACK_FORMATS}; got {format!r}")
+        return format
+    suffix = path.suffix.lower()
+    if suffix == ".csv":
+        return "csv"
+    if suffix == ".npz":
+        return "npz"
+    if suffix in _MATRIX_SUFFIXES:
+        return "matrix"
+    raise ValueError(
+        f"{path}: cannot tell the layout from the suffix {suffix!r}: use .csv (frame,point,u,v), .npz, or "
+        f"{'/'.join(_MATRIX_SUFFIXES)} (measurement matrix), or pass format= one of {TRACK_FORMATS}"
+    )
+
+
+def sidecar_path(path) -> Path:
+    """The JSON sidecar used for ``path``: ``<path>.json`` if it exists, else ``<stem>.json``.
+
+    :func:`save_tracks` writes ``<stem>.json`` (e.g. ``tracks.csv`` -> ``tracks.json``).
+    """
+    path = Path(path)
+    full = path.with_name(path.name + ".json")
+    if full.exists():
+        return full
+    return path.with_suffix(".json")
+
+
+def load_intrinsics(path) -> dict:
+    """Read a JSON intrinsics sidecar: ``{"focal": l, "principal_point": [cx, cy], "aspect": a}``.
+
+    Every key is optional; ``"note"`` and ``"source"`` are allowed as free text. Returns a dict with the
+    keys present, validated (``focal`` and ``aspect`` positive, ``principal_point`` two finite numbers).
+
+    Raises:
+        ValueError: naming the file for invalid JSON, an unknown key or a bad value.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: line {err.lineno}: not valid JSON ({err.msg})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: must hold a JSON object {{'focal': ..., ...}}; got {type(data).__name__}")
+    unknown = set(data) - _SIDECAR_KEYS
+    if unknown:
+        raise ValueError(f"{path}: unknown keys {sorted(unknown)}; allowed {sorted(_SIDECAR_KEYS)}")
+    out = {}
+    try:
+        if data.get("focal") is not None:
+            out["focal"] = _check_focal(data["focal"], "focal")
+        if data.get("principal_point") is not None:
+            out["principal_point"] = _check_pp(data["principal_point"])
+        if data.get("aspect") is not None:
+            out["aspect"] = _check_positive(data["aspect"], "aspect")
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+    return out
+
+
+def save_intrinsics(path, focal=None, principal_point=None, aspect=None, note=None) -> Path:
+    """Write a JSON intrinsics sidecar (the keys that are not None); returns the path."""
+    data = {}
+    if focal is not None:
+        data["focal"] = _check_focal(focal, "focal")
+    if principal_point is not None:
+        data["principal_point"] = list(_check_pp(principal_point))
+    if aspect is not None:
+        data["aspect"] = _check_positive(aspect, "aspect")
+    if note is not None:
+        data["note"] = str(note)
+    path = Path(path)
+    _atomic_write_text(path, json.dumps(data, indent=2) + "\n")
+    return path
+
+
+def load_tracks(
+    path,
+    *,
+    focal=None,
+    principal_point=None,
+    aspect=None,
+    format: str | None = None,
+    missing: float | None = None,
+    sidecar: bool = True,
+) -> Tracks:
+    """Load feature tracks in pixels from a CSV, NPZ or plain-text measurement-matrix file.
+
+    Args:
+        path: the file. Its suffix picks the layout (see the module docstring) unless ``format`` is given.
+        focal: focal length in pixels; overrides the sidecar and the NPZ.
+        principal_point: ``(cx, cy)`` in pixels; overrides the sidecar and the NPZ (default ``(0, 0)``).
+        aspect: aspect ratio (default 1).
+        format: ``"csv"``, ``"npz"`` or ``"matrix"``.
+        missing: for the matrix layout, the sentinel value of a missing entry (NaN entries are always
+            missing).
+        sidecar: read the JSON sidecar next to the file when there is one.
+
+    Returns:
+        :class:`Tracks`. Each point is observed in at least two frames.
+
+    Raises:
+        FileNotFoundError: when the file does not exist.
+        ValueError: for a malformed file, naming the file, line and problem.
+    """
+    path = Path(path)
+    fmt = _detect_format(path, format, "load_tracks")
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    intr = {"focal": None, "principal_point": (0.0, 0.0), "aspect": 1.0}
+    first_line = None
+    if fmt == "csv":
+        pixels, mask, weights, fids, pids, first_line = _read_csv(path)
+    elif fmt == "npz":
+        pixels, mask, weights, fids, pids, stored = _read_npz(path)
+        intr.update(stored)
+    else:
+        pixels, mask, weights, fids, pids = _read_matrix(path, missing)
+    _check_observations(path, mask, pids, first_line)
+    if sidecar:
+        side = sidecar_path(path)
+        if side.is_file() and side != path:
+            intr.update(load_intrinsics(side))
+    if focal is not None:
+        intr["focal"] = _check_focal(focal, "focal")
+    if principal_point is not None:
+        intr["principal_point"] = _check_pp(principal_point)
+    if aspect is not None:
+        intr["aspect"] = _check_positive(aspect, "aspect")
+    return Tracks(
+        pixels=pixels,
+        mask=mask,
+        weights=weights,
+        frame_ids=fids,
+        point_ids=pids,
+        focal=intr["focal"],
+        principal_point=tuple(intr["principal_point"]),
+        aspect=intr["aspect"],
+        source=str(path),
+    )
+
+
+def _parse_int(path, lineno, text, name):
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"{path}: line {lineno}: {name} must be an integer; got {text.strip()!r}") from None
+
+
+def _parse_float(path, lineno, text, name):
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{path}: line {lineno}: {name} must be a number; got {text.strip()!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{path}: line {lineno}: {name} must be finite; got {text.strip()!r}")
+    return value
+
+
+def _read_csv(path: Path):
+    header = None
+    frames, points, us, vs, ws, lines = [], [], [], [], [], []
+    with open(path, newline="") as fh:
+        for lineno, raw in enumerate(fh, start=1):
+            line = raw.strip()
+            if not line or line.startswith("#"):
+                continue
+            cells = [c.strip() for c in line.split(",")]
+            if header is None:
+                header = [c.lower() for c in cells]
+                if header not in (["frame", "point", "u", "v"], ["frame", "point", "u", "v", "weight"]):
+                    raise ValueError(
+                        f"{path}: line {lineno}: header must be 'frame,point,u,v' or "
+                        f"'frame,point,u,v,weight'; got {line!r}"
+                    )
+                continue
+            if len(cells) != len(header):
+                raise ValueError(
+                    f"{path}: line {lineno}: expected {len(header)} comma-separated values "
+                    f"({','.join(header)}); got {len(cells)}"
+                )
+            frames.append(_parse_int(path, lineno, cells[0], "frame"))
+            points.append(_parse_int(path, lineno, cells[1], "point"))
+            us.append(_parse_float(path, lineno, cells[2], "u"))
+            vs.append(_parse_float(path, lineno, cells[3], "v"))
+            if len(header) == 5:
+                w = _parse_float(path, lineno, cells[4], "weight")
+                if w < 0:
+                    raise ValueError(f"{path}: line {lineno}: weight must be >= 0; got {cells[4]!r}")
+                ws.append(w)
+            lines.append(lineno)
+    if header is None:
+        raise ValueError(f"{path}: empty file: expected a header 'frame,point,u,v' and observations")
+    if not frames:
+        raise ValueError(f"{path}: no observations after the header")
+    frames = np.asarray(frames, dtype=np.int64)
+    points = np.asarray(points, dtype=np.int64)
+    fids, fi = np.unique(frames, return_inverse=True)
+    pids, pi = np.unique(points, return_inverse=True)
+    F, P = len(fids), len(pids)
+    flat = fi * P + pi
+    order = np.argsort(flat, kind="stable")
+    dup = np.nonzero(flat[order][1:] == flat[order][:-1])[0]
+    if dup.size:
+        a, b = order[dup[0]], order[dup[0] + 1]
+        raise ValueError(
+            f"{path}: line {lines[b]}: duplicated observation of (frame {frames[b]}, point {points[b]}), "
+            f"first given on line {lines[a]}"
+        )
+    pixels = np.full((F, P, 2), np.nan)
+    pixels[fi, pi, 0] = us
+    pixels[fi, pi, 1] = vs
+    mask = np.zeros((F, P), dtype=bool)
+    mask[fi, pi] = True
+    weights = None
+    if ws:
+        weights = np.zeros((F, P))
+        weights[fi, pi] = ws
+    first_line = {}  # first line of each point, for messages
+    for k in range(len(lines)):
+        first_line.setdefault(int(pi[k]), lines[k])
+    return pixels, mask, weights, fids, pids, first_line
+
+
+def _check_observations(path, mask, pids, first_line=None):
+    counts = mask.sum(axis=0)
+    once = np.nonzero(counts < 2)[0]
+    if once.size:
+        first = once[0]
+        where = ""
+        if first_line is not None and int(first) in first_line:
+            where = f"line {first_line[int(first)]}: "
+        raise ValueError(
+            f"{path}: {where}point {pids[first]} is seen in only {int(counts[first])} frame(s); every point "
+            f"must be observed in at least 2 frames ({once.size} point(s) are not; drop them)"
+        )
+    if mask.shape[0] < 2:
+        raise ValueError(f"{path}: at least 2 frames are needed; got {mask.shape[0]}")
+
+
+def _read_npz(path: Path):
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            data = {k: npz[k] for k in npz.files}
+    except Exception as err:  # zipfile / pickle / format errors
+        raise ValueError(f"{path}: not a readable NPZ file ({err})") from None
+    if "pixels" not in data:
+        raise ValueError(f"{path}: NPZ must contain 'pixels' (F, P, 2); got keys {sorted(data)}")
+    pixels = np.asarray(data["pixels"], dtype=np.float64)
+    if pixels.ndim != 3 or pixels.shape[-1] != 2:
+        raise ValueError(f"{path}: 'pixels' must have shape (F, P, 2); got {pixels.shape}")
+    F, P = pixels.shape[:2]
+    finite = np.isfinite(pixels)
+    if "mask" in data:
+        mask = np.asarray(data["mask"], dtype=bool)
+        if mask.shape != (F, P):
+            raise ValueError(f"{path}: 'mask' must have shape {(F, P)}; got {mask.shape}")
+        bad = mask & ~np.all(finite, axis=-1)
+        if bad.any():
+            f, p = np.argwhere(bad)[0]
+            raise ValueError(f"{path}: 'pixels' is not finite at observed entry (frame {f}, point {p})")
+    else:
+        half = finite[..., 0] != finite[..., 1]
+        if half.any():
+            f, p = np.argwhere(half)[0]
+            raise ValueError(f"{path}: 'pixels' has u without v (or v without u) at (frame {f}, point {p})")
+        mask = finite[..., 0]
+    pixels = np.where(mask[..., None], pixels, np.nan)
+    weights = None
+    if "weights" in data:
+        weights = np.asarray(data["weights"], dtype=np.float64)
+        if weights.shape != (F, P):
+            raise ValueError(f"{path}: 'weights' must have shape {(F, P)}; got {weights.shape}")
+        wbad = mask & ~(np.isfinite(weights) & (weights >= 0))
+        if wbad.any():
+            f, p = np.argwhere(wbad)[0]
+            raise ValueError(f"{path}: 'weights' must be finite and >= 0; bad at (frame {f}, point {p})")
+        weights = np.where(mask, weights, 0.0)
+    fids = np.asarray(data.get("frame_ids", np.arange(F)), dtype=np.int64)
+    pids = np.asarray(data.get("point_ids", np.arange(P)), dtype=np.int64)
+    if fids.shape != (F,) or pids.shape != (P,):
+        raise ValueError(f"{path}: 'frame_ids' / 'point_ids' must have shapes ({F},) / ({P},)")
+    stored = {}
+    try:
+        if "focal" in data and np.isfinite(data["focal"]):
+            stored["focal"] = _check_focal(data["focal"], "focal")
+        if "principal_point" in data:
+            stored["principal_point"] = _check_pp(np.asarray(data["principal_point"]).tolist())
+        if "aspect" in data:
+            stored["aspect"] = _check_positive(data["aspect"], "aspect")
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+    return pixels, mask, weights, fids, pids, stored
+
+
+def _read_matrix(path: Path, missing):
+    rows, linenos = [], []
+    with open(path) as fh:
+        for lineno, raw in enumerate(fh, start=1):
+            line = raw.strip()
+            if not line or line.startswith("#"):
+                continue
+            cells = line.replace(",", " ").split()
+            values = []
+            for c in cells:
+                try:
+                    values.append(float(c))
+                except ValueError:
+                    raise ValueError(f"{path}: line {lineno}: bad number {c!r}") from None
+            if rows and len(values) != len(rows[0]):
+                raise ValueError(
+                    f"{path}: line {lineno}: ragged row: {len(values)} values where the first row "
+                    f"(line {linenos[0]}) has {len(rows[0])}"
+                )
+            rows.append(values)
+            linenos.append(lineno)
+    if not rows:
+        raise ValueError(f"{path}: empty file: expected a measurement matrix W (2F rows, P columns)")
+    W = np.asarray(rows, dtype=np.float64)
+    if W.shape[0] % 2:
+        raise ValueError(
+            f"{path}: a measurement matrix must have an even number of rows (2F: u rows then v rows); "
+            f"got {W.shape[0]}"
+        )
+    miss = np.isnan(W)
+    if missing is not None:
+        miss |= W == float(missing)
+    inf = np.isinf(W) & ~miss
+    if inf.any():
+        r, c = np.argwhere(inf)[0]
+        raise ValueError(f"{path}: line {linenos[r]}: column {c + 1}: infinite value")
+    F = W.shape[0] // 2
+    mu, mv = miss[:F], miss[F:]
+    half = mu != mv
+    if half.any():
+        f, p = np.argwhere(half)[0]
+        r = f if mu[f, p] else f + F
+        raise ValueError(
+            f"{path}: line {linenos[r]}: column {p + 1}: missing entry whose partner (u row {f + 1} / "
+            f"v row {f + F + 1}) is present; u and v must be missing together"
+        )
+    mask = ~mu
+    pixels = np.stack([W[:F], W[F:]], axis=-1)
+    pixels = np.where(mask[..., None], pixels, np.nan)
+    return pixels, mask, None, np.arange(F), np.arange(W.shape[1])
+
+
+def save_tracks(
+    path, tracks: Tracks, *, format: str | None = None, missing: float | None = None, sidecar: bool = True
+) -> Path:
+    """Write :class:`Tracks` as CSV, NPZ or a measurement matrix (see :func:`load_tracks`).
+
+    Args:
+        path: destination; the suffix picks the layout unless ``format`` is given.
+        tracks: the tracks (pixels).
+        format: ``"csv"``, ``"npz"`` or ``"matrix"``.
+        missing: for the matrix layout, the value written for a missing entry (default ``nan``).
+        sidecar: also write the intrinsics (when the focal length is known) to ``<stem>.json``; NPZ files
+            carry them inside as well.
+
+    Returns:
+        The path written. Values are written with full float64 precision (``repr``), so
+        ``load_tracks(save_tracks(p, t))`` gives back ``t`` exactly.
+    """
+    path = Path(path)
+    fmt = _detect_format(path, format, "save_tracks")
+    if not isinstance(tracks, Tracks):
+        raise ValueError(
+            f"`save_tracks(tracks=...)` must be a sfm_jax.io.Tracks; got {type(tracks).__name__}"
+        )
+    if fmt == "csv":
+        buf = _io.StringIO()
+        has_w = tracks.weights is not None
+        buf.write("frame,point,u,v" + (",weight" if has_w else "") + "\n")
+        for f, p in np.argwhere(tracks.mask):
+            u, v = tracks.pixels[f, p]
+            line = f"{tracks.frame_ids[f]},{tracks.point_ids[p]},{float(u)!r},{float(v)!r}"
+            if has_w:
+                line += f",{float(tracks.weights[f, p])!r}"
+            buf.write(line + "\n")
+        _atomic_write_text(path, buf.getvalue())
+    elif fmt == "npz":
+        arrays = {
+            "pixels": tracks.pixels,
+            "mask": tracks.mask,
+            "frame_ids": tracks.frame_ids,
+            "point_ids": tracks.point_ids,
+            "principal_point": np.asarray(tracks.principal_point, dtype=np.float64),
+            "aspect": np.asarray(tracks.aspect, dtype=np.float64),
+            "focal": np.asarray(np.nan if tracks.focal is None else tracks.focal, dtype=np.float64),
+        }
+        if tracks.weights is not None:
+            arrays["weights"] = tracks.weights
+        _atomic_write_npz(path, arrays)
+    else:
+        if tracks.weights is not None:
+            raise ValueError("the matrix layout cannot store weights: save as .csv or .npz instead")
+        W = np.concatenate([tracks.pixels[..., 0], tracks.pixels[..., 1]], axis=0)
+        m = np.concatenate([tracks.mask, tracks.mask], axis=0)
+        fill = "nan" if missing is None else repr(float(missing))
+        lines = [
+            " ".join(repr(float(x)) if ok else fill for x, ok in zip(row, mrow, strict=True))
+            for row, mrow in zip(W, m, strict=True)
+        ]
+        _atomic_write_text(path, "\n".join(lines) + "\n")
+    if sidecar and tracks.focal is not None:
+        save_intrinsics(path.with_suffix(".json"), tracks.focal, tracks.principal_point, tracks.aspect)
+    return path
+
+
+# --------------------------------------------------------------------------------------------------
+# Reconstructions
+# --------------------------------------------------------------------------------------------------
+
+_ARRAY_FIELDS = ("rotations", "positions", "points", "depths", "M", "T", "singular_values", "Q")
+_FORMAT_TAG = "sfm_jax.Reconstruction"
+_FORMAT_VERSION = 1
+
+
+def _result_names(result) -> np.ndarray:
+    names = list(RESULTS._name_to_item)
+    idx = np.asarray(result._value)
+    return (
+        np.vectorize(lambda i: names[int(i)], otypes=[object])(idx)
+        if idx.ndim
+        else np.asarray(names[int(idx)], dtype=object)
+    )
+
+
+def _result_from(index) -> RESULTS:
+    idx = np.asarray(index, dtype=np.int32)
+    n = len(RESULTS._name_to_item)
+    if np.any((idx < 0) | (idx >= n)):
+        raise ValueError(f"result index out of range 0..{n - 1}: {idx}")
+    return eqx.tree_at(lambda r: r._value, RESULTS.successful, jnp.asarray(idx))
+
+
+def _result_from_names(names) -> RESULTS:
+    table = {name: i for i, name in enumerate(RESULTS._name_to_item)}
+    arr = np.asarray(names, dtype=object)
+    try:
+        idx = np.vectorize(lambda s: table[str(s)], otypes=[np.int32])(arr) if arr.ndim else table[str(arr)]
+    except KeyError as err:
+        raise ValueError(f"unknown result code {err.args[0]!r}; known {sorted(table)}") from None
+    return _result_from(idx)
+
+
+def _is_result(x) -> bool:
+    return isinstance(x, type(RESULTS.successful))
+
+
+def _flatten_module(obj, prefix: str, out: dict, meta: dict):
+    """Store an eqx.Module's fields generically: arrays, scalars, strings, result codes, nested modules."""
+    meta[prefix] = {"class": f"{type(obj).__module__}.{type(obj).__qualname__}", "fields": {}}
+    for field in dataclasses.fields(obj):
+        value = getattr(obj, field.name)
+        key = f"{prefix}.{field.name}"
+        if value is None:
+            meta[prefix]["fields"][field.name] = "none"
+        elif _is_result(value):
+            out[key] = np.asarray(value._value)
+            meta[prefix]["fields"][field.name] = "result"
+        elif isinstance(value, str):
+            meta[prefix]["fields"][field.name] = {"str": value}
+        elif isinstance(value, bool | int | float):
+            meta[prefix]["fields"][field.name] = {"scalar": value}
+        elif isinstance(value, eqx.Module):
+            meta[prefix]["fields"][field.name] = "module"
+            _flatten_module(value, key, out, meta)
+        else:
+            try:
+                out[key] = np.asarray(value)
+            except Exception:  # an object we cannot store
+                meta[prefix]["fields"][field.name] = "none"
+                continue
+            meta[prefix]["fields"][field.name] = "array"
+
+
+def _unflatten_module(prefix: str, arrays: dict, meta: dict):
+    info = meta[prefix]
+    values = {}
+    for name, kind in info["fields"].items():
+        key = f"{prefix}.{name}"
+        if kind == "none":
+            values[name] = None
+        elif kind == "result":
+            values[name] = _result_from(arrays[key])
+        elif kind == "module":
+            values[name] = _unflatten_module(key, arrays, meta)
+        elif kind == "array":
+            values[name] = jnp.asarray(arrays[key])
+        elif isinstance(kind, dict) and "str" in kind:
+            values[name] = kind["str"]
+        elif isinstance(kind, dict) and "scalar" in kind:
+            values[name] = kind["scalar"]
+        else:
+            raise ValueError(f"unknown stored field kind {kind!r} for {key}")
+    cls = _import_class(info["class"])
+    if cls is None:
+        return _StoredStats(info["class"], values)
+    obj = object.__new__(cls)
+    for name, value in values.items():
+        object.__setattr__(obj, name, value)
+    for field in dataclasses.fields(cls):  # fields added since the file was written
+        if field.name not in values:
+            default = field.default if field.default is not dataclasses.MISSING else None
+            object.__setattr__(obj, field.name, default)
+    return obj
+
+
+class _StoredStats:
+    """Stand-in for statistics whose class cannot be imported; fields become attributes."""
+
+    def __init__(self, cls: str, values: dict):
+        self.stored_class = cls
+        self.__dict__.update(values)
+
+    def __repr__(self):
+        return f"StoredStats({self.stored_class})"
+
+
+def _import_class(qualname: str):
+    module, _, name = qualname.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError):
+        return None
+    return cls if isinstance(cls, type) and dataclasses.is_dataclass(cls) else None
+
+
+def _recon_to_arrays(recon: Reconstruction, prefix: str, out: dict, meta: dict):
+    for name in _ARRAY_FIELDS:
+        out[f"{prefix}{name}"] = np.asarray(getattr(recon, name))
+    out[f"{prefix}result"] = np.asarray(recon.result._value)
+    meta[f"{prefix}model"] = recon.model
+    meta[f"{prefix}result_names"] = np.asarray(_result_names(recon.result)).tolist()
+    if recon.stats is not None:
+        if isinstance(recon.stats, eqx.Module):
+            _flatten_module(recon.stats, f"{prefix}stats", out, meta)
+        else:
+            out[f"{prefix}stats"] = np.asarray(recon.stats)
+    if recon.mirror is not None:
+        meta[f"{prefix}has_mirror"] = True
+        _recon_to_arrays(recon.mirror, f"{prefix}mirror.", out, meta)
+
+
+def _recon_from_arrays(prefix: str, arrays: dict, meta: dict) -> Reconstruction:
+    try:
+        fields = {name: jnp.asarray(arrays[f"{prefix}{name}"]) for name in _ARRAY_FIELDS}
+    except KeyError as err:
+        raise ValueError(f"missing array {err.args[0]!r}") from None
+    names = meta.get(f"{prefix}result_names")
+    result = _result_from_names(names) if names is not None else _result_from(arrays[f"{prefix}result"])
+    stats = None
+    if f"{prefix}stats" in meta:
+        stats = _unflatten_module(f"{prefix}stats", arrays, meta)
+    elif f"{prefix}stats" in arrays:
+        stats = jnp.asarray(arrays[f"{prefix}stats"])
+    mirror = None
+    if meta.get(f"{prefix}has_mirror"):
+        mirror = _recon_from_arrays(f"{prefix}mirror.", arrays, meta)
+    return Reconstruction(**fields, result=result, model=meta[f"{prefix}model"], mirror=mirror, stats=stats)
+
+
+def _json_default(x):
+    return x.tolist() if isinstance(x, np.ndarray) else str(x)
+
+
+def save_reconstruction(path, recon: Reconstruction, *, format: str | None = None) -> Path:
+    """Save a :class:`~sfm_jax.reconstruction.Reconstruction` (with mirror and stats) as NPZ or JSON.
+
+    Args:
+        path: destination; ``.npz`` or ``.json`` (or give ``format="npz"`` / ``"json"``).
+        recon: the reconstruction (unbatched or batched: arrays are stored as they are).
+        format: ``"npz"`` or ``"json"``.
+
+    Every array field is stored at full precision (JSON floats are written with ``repr``, NaN as
+    ``NaN``); ``result`` codes by name; ``model`` as text; ``stats`` field by field with its class name,
+    rebuilt on load when that class can be imported.
+
+    Returns:
+        The path written.
+    """
+    path = Path(path)
+    fmt = format or path.suffix.lower().lstrip(".")
+    if fmt not in ("npz", "json"):
+        raise ValueError(
+            f"`save_reconstruction(path=...)` must end in .npz or .json (or pass format=); got {path}"
+        )
+    if not isinstance(recon, Reconstruction):
+        raise ValueError(
+            f"`save_reconstruction(recon=...)` must be a sfm_jax.Reconstruction; got {type(recon).__name__}"
+        )
+    arrays, meta = {}, {"format": _FORMAT_TAG, "version": _FORMAT_VERSION}
+    _recon_to_arrays(recon, "", arrays, meta)
+    if fmt == "npz":
+        arrays["__meta__"] = np.asarray(json.dumps(meta))
+        _atomic_write_npz(path, arrays)
+    else:
+        doc = {
+            "meta": meta,
+            "arrays": {k: {"dtype": str(v.dtype), "data": v.tolist()} for k, v in arrays.items()},
+        }
+        _atomic_write_text(path, json.dumps(doc, default=_json_default) + "\n")
+    return path
+
+
+def load_reconstruction(path, *, format: str | None = None) -> Reconstruction:
+    """Load a reconstruction written by :func:`save_reconstruction` (NPZ or JSON).
+
+    Raises:
+        ValueError: naming the file when it is not a saved reconstruction or is incomplete.
+    """
+    path = Path(path)
+    fmt = format or path.suffix.lower().lstrip(".")
+    if fmt not in ("npz", "json"):
+        raise ValueError(
+            f"`load_reconstruction(path=...)` must end in .npz or .json (or pass format=); got {path}"
+        )
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        if fmt == "npz":
+            with np.load(path, allow_pickle=False) as npz:
+                arrays = {k: npz[k] for k in npz.files}
+            meta = json.loads(str(arrays.pop("__meta__")))
+        else:
+            doc = json.loads(path.read_text())
+            meta = doc["meta"]
+            arrays = {k: np.asarray(v["data"], dtype=v["dtype"]) for k, v in doc["arrays"].items()}
+    except (KeyError, ValueError, OSError, TypeError) as err:
+        raise ValueError(f"{path}: not a saved sfm_jax reconstruction ({err})") from None
+    if meta.get("format") != _FORMAT_TAG:
+        raise ValueError(f"{path}: not a saved sfm_jax reconstruction (format tag {meta.get('format')!r})")
+    try:
+        return _recon_from_arrays("", arrays, meta)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+
+
+# --------------------------------------------------------------------------------------------------
+# Point clouds
+# --------------------------------------------------------------------------------------------------
+
+POINT_COLOR = (200, 200, 200)
+CAMERA_COLOR = (230, 40, 40)
+
+
+def save_ply(path, recon: Reconstruction, *, cameras: bool = True, path_edges: bool = True) -> Path:
+    """Write the points and camera centres as an ASCII PLY point cloud.
+
+    Vertices: the P points (grey) then, with ``cameras=True``, the F camera centres t_f (red), with
+    ``x y z red green blue`` properties; with ``path_edges=True`` an ``edge`` element joins consecutive
+    camera centres (the camera path; shown by MeshLab, CloudCompare, Open3D). Coordinates in the
+    reconstruction's world frame (first camera's axes, origin at the points' centroid; y down).
+    """
+    pts = np.asarray(recon.points, dtype=np.float64)
+    cams = np.asarray(recon.positions, dtype=np.float64) if cameras else np.zeros((0, 3))
+    if pts.ndim != 2 or cams.ndim != 2:
+        raise ValueError("`save_ply(recon=...)` must be an unbatched reconstruction")
+    n_edges = max(len(cams) - 1, 0) if (cameras and path_edges) else 0
+    lines = [
+        "ply",
+        "format ascii 1.0",
+        "comment sfm_jax reconstruction: points (grey) then camera centres (red)",
+        f"comment model {recon.model}; {len(pts)} points, {len(cams)} cameras",
+        f"element vertex {len(pts) + len(cams)}",
+        "property double x",
+        "property double y",
+        "property double z",
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+    ]
+    if n_edges:
+        lines += ["element edge " + str(n_edges), "property int vertex1", "property int vertex2"]
+    lines.append("end_header")
+    for xyz, rgb in ((pts, POINT_COLOR), (cams, CAMERA_COLOR)):
+        for x, y, z in xyz:
+            lines.append(f"{float(x)!r} {float(y)!r} {float(z)!r} {rgb[0]} {rgb[1]} {rgb[2]}")
+    base = len(pts)
+    for k in range(n_edges):
+        lines.append(f"{base + k} {base + k + 1}")
+    path = Path(path)
+    _atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def load_ply(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read an ASCII PLY written by :func:`save_ply`: vertices ``(N, 3)`` and colours ``(N, 3)`` uint8."""
+    path = Path(path)
+    text = path.read_text().splitlines()
+    if not text or text[0].strip() != "ply":
+        raise ValueError(f"{path}: line 1: not a PLY file")
+    n, end = None, None
+    for i, line in enumerate(text):
+        parts = line.split()
+        if parts[:2] == ["element", "vertex"]:
+            n = int(parts[2])
+        if parts[:1] == ["format"] and parts[1] != "ascii":
+            raise ValueError(f"{path}: line {i + 1}: only ASCII PLY is supported")
+        if line.strip() == "end_header":
+            end = i
+            break
+    if n is None or end is None:
+        raise ValueError(f"{path}: no vertex element or no end_header")
+    rows = []
+    for i in range(end + 1, end + 1 + n):
+        parts = text[i].split()
+        if len(parts) != 6:
+            raise ValueError(f"{path}: line {i + 1}: expected 6 values (x y z r g b); got {len(parts)}")
+        rows.append(parts)
+    arr = np.asarray(rows, dtype=object)
+    return arr[:, :3].astype(np.float64), arr[:, 3:].astype(np.uint8)
+
+
+# --------------------------------------------------------------------------------------------------
+# Atomic writes: a failed save leaves no half-written file
+# --------------------------------------------------------------------------------------------------
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _atomic_write_npz(path: Path, arrays: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

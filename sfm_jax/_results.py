@@ -44,6 +44,14 @@ class RESULTS(eqx.Enumeration):
         "The flow is uninformative: S = 0 and fK = U0/f (Kanatani 1987, footnote 10); the plane's "
         "orientation is not determined."
     )
+    no_second_solution = (
+        "c/(f+r) = 0 within tolerance (Kanatani 1987, Lemma 1): the perspective flow solution is unique; "
+        "the second entry repeats the first (the spurious twin has an infinite gradient)."
+    )
+    not_rigid = (
+        "The planar patches share no common rotation or are not adjacent (Kanatani 1987, section 6): "
+        "they are not images of one rigidly moving object."
+    )
 
 
 def raise_if_failed(value, result: RESULTS, throw: bool):

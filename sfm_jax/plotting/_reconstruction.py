@@ -1,0 +1,177 @@
+"""Views of reconstructions: points with the camera path, rotation angles per frame (like the paper's Fig. 9).
+
+World frame of a :class:`~sfm_jax.reconstruction.Reconstruction`: the first frame's camera axes (x to the
+right, y down, z along the optical axis, away from the camera), origin at the points' centroid. The *top
+view* looks down on the x-z plane (x to the right, depth z up the page, camera path below the object);
+the *side view* shows depth z to the right against height -y (up).
+
+The figures are built with :class:`matplotlib.figure.Figure` (no pyplot state), returned, and written to
+``path`` when one is given; Jupyter displays a returned figure.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+__all__ = ["plot_views", "plot_top_views", "plot_rotation_angles", "rotation_angles_deg"]
+
+
+def _figure(nrows, ncols, size):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, layout="constrained")
+    axes = fig.subplots(nrows, ncols, squeeze=False)
+    return fig, axes
+
+
+def _save(fig, path, dpi=120):
+    if path is not None:
+        fig.savefig(path, dpi=dpi)
+    return fig
+
+
+def _as_mapping(recons):
+    if isinstance(recons, Mapping):
+        return dict(recons)
+    if isinstance(recons, list | tuple):
+        return {getattr(r, "model", f"#{k}"): r for k, r in enumerate(recons)}
+    return {getattr(recons, "model", "reconstruction"): recons}
+
+
+def _draw(ax, points, positions, rotations, a, b, sign_b, keep, arrow):
+    pts = np.asarray(points)
+    cams = np.asarray(positions)
+    if keep is not None:
+        ax.scatter(pts[~keep, a], sign_b * pts[~keep, b], s=10, c="tab:orange", marker="x", label="rejected")
+        pts = pts[keep]
+    ax.scatter(pts[:, a], sign_b * pts[:, b], s=6, c="0.3", label="points")
+    ax.plot(cams[:, a], sign_b * cams[:, b], "-", c="tab:red", lw=1.2, label="camera path")
+    ax.plot(cams[:1, a], sign_b * cams[:1, b], "o", c="tab:red", ms=5, label="first frame")
+    if arrow and rotations is not None:  # viewing directions k_f, every few frames
+        R = np.asarray(rotations)
+        step = max(len(cams) // 8, 1)
+        scale = 0.15 * max(np.ptp(pts[:, a]), np.ptp(pts[:, b]), 1e-12)
+        ax.quiver(
+            cams[::step, a],
+            sign_b * cams[::step, b],
+            R[::step, 2, a] * scale,
+            sign_b * R[::step, 2, b] * scale,
+            angles="xy",
+            scale_units="xy",
+            scale=1.0,
+            color="tab:red",
+            width=0.004,
+        )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, lw=0.3)
+
+
+def plot_views(recon, path=None, *, title=None, keep=None, arrows=True):
+    """Top and side views of a reconstruction's points with the camera path.
+
+    Args:
+        recon: a :class:`~sfm_jax.reconstruction.Reconstruction` (unbatched).
+        path: where to write the figure (PNG, PDF, ...); None to only return it.
+        title: figure title (default: the model name).
+        keep: optional ``(P,)`` bool, the points kept by outlier rejection; the others are drawn as
+            orange crosses.
+        arrows: draw the viewing direction k_f of every few cameras.
+
+    Returns:
+        The :class:`matplotlib.figure.Figure`.
+    """
+    fig, axes = _figure(1, 2, (10, 4.6))
+    keep = None if keep is None else np.asarray(keep, dtype=bool)
+    top, side = axes[0]
+    _draw(top, recon.points, recon.positions, recon.rotations, 0, 2, 1.0, keep, arrows)
+    top.set_xlabel("x (right)")
+    top.set_ylabel("z (depth)")
+    top.set_title("top view")
+    _draw(side, recon.points, recon.positions, recon.rotations, 2, 1, -1.0, keep, arrows)
+    side.set_xlabel("z (depth)")
+    side.set_ylabel("-y (up)")
+    side.set_title("side view")
+    top.legend(loc="best", fontsize=7)
+    fig.suptitle(title if title is not None else f"{recon.model} reconstruction")
+    return _save(fig, path)
+
+
+def plot_top_views(recons, path=None, *, title=None, arrows=True):
+    """Top views of several reconstructions side by side (e.g. orthographic, paraperspective, refined).
+
+    Args:
+        recons: a mapping ``label -> Reconstruction`` (or a sequence, labelled by model).
+        path: where to write the figure; None to only return it.
+        title: figure title.
+        arrows: draw viewing directions.
+
+    Returns:
+        The :class:`matplotlib.figure.Figure`.
+    """
+    recons = _as_mapping(recons)
+    n = len(recons)
+    fig, axes = _figure(1, n, (4.2 * n, 4.4))
+    for ax, (label, r) in zip(axes[0], recons.items(), strict=True):
+        _draw(ax, r.points, r.positions, r.rotations, 0, 2, 1.0, None, arrows)
+        ax.set_title(label)
+        ax.set_xlabel("x (right)")
+        ax.set_ylabel("z (depth)")
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def rotation_angles_deg(recon) -> np.ndarray:
+    """The angles (alpha, beta, gamma) of eq. (44) per frame, in degrees, unwrapped: ``(F, 3)``.
+
+    Args:
+        recon: a Reconstruction, or rotations ``(F, 3, 3)`` (rows i_f, j_f, k_f).
+
+    Uses :func:`sfm_jax.rotations.euler_from_rotation` on each camera rotation.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from ..rotations import euler_from_rotation
+
+    rotations = jnp.asarray(getattr(recon, "rotations", recon))
+    angles = np.asarray(jax.vmap(euler_from_rotation)(rotations))
+    return np.rad2deg(np.unwrap(angles, axis=0))
+
+
+def plot_rotation_angles(recons, path=None, *, title=None, truth=None):
+    """The three rotation angles of each frame (eq. 44), like Poelman & Kanade 1997 Fig. 9.
+
+    Args:
+        recons: a Reconstruction, or a mapping ``label -> Reconstruction`` to overlay several.
+        path: where to write the figure; None to only return it.
+        title: figure title.
+        truth: optional true rotations ``(F, 3, 3)`` (rows i_f, j_f, k_f) drawn dashed.
+
+    Returns:
+        The :class:`matplotlib.figure.Figure`.
+    """
+    recons = _as_mapping(recons)
+    fig, axes = _figure(3, 1, (7, 6.4))
+    names = (
+        "alpha (about world z) [deg]",
+        "beta (about world y) [deg]",
+        "gamma (about world x) [deg]",
+    )
+    for label, r in recons.items():
+        ang = rotation_angles_deg(r)
+        for k in range(3):
+            axes[k, 0].plot(np.arange(len(ang)), ang[:, k], lw=1.3, label=label)
+    if truth is not None:
+        ang = rotation_angles_deg(truth)
+        for k in range(3):
+            axes[k, 0].plot(np.arange(len(ang)), ang[:, k], "k--", lw=1.0, label="truth")
+    for k in range(3):
+        axes[k, 0].set_ylabel(names[k], fontsize=8)
+        axes[k, 0].grid(True, lw=0.3)
+    axes[2, 0].set_xlabel("frame")
+    axes[0, 0].legend(fontsize=7, loc="best")
+    fig.suptitle(title if title is not None else "camera rotation per frame (eq. 44 angles)")
+    return _save(fig, path)

@@ -74,7 +74,7 @@ def test_example_content():
     for p in range(t.num_points):
         idx = np.nonzero(t.mask[:, p])[0]
         assert idx[-1] - idx[0] + 1 == idx.size
-    # the tracks are the perspective projections of the true scene plus 0.5 px noise (outliers drift)
+    # the tracks are the perspective projections of the true scene plus 0.5 px noise (the outliers jump)
     Xc = np.einsum("fij,fpj->fpi", truth["rotations"], truth["points"][None] - truth["positions"][:, None])
     pred = Xc[..., :2] / Xc[..., 2:3]  # perspective projection, unit focal length
     res = (np.asarray(pred) - np.asarray(t.normalized())) * t.focal

@@ -1,7 +1,7 @@
 """Data sets shipped with sfm_jax.
 
 * :func:`example_path` / :func:`load_example`: a small synthetic perspective sequence (24 frames, 40 points,
-  about 30% missing in visibility bands, 0.5 px noise, two drifting tracks), written by
+  about 30% missing in visibility bands, 0.5 px noise, two faulty tracks that jump by 12 px), written by
   ``python -m sfm_jax.data.make_example`` (see :mod:`sfm_jax.data.make_example`), with its intrinsics
   sidecar ``example_tracks.json`` and the true scene (:func:`example_truth`).
 * :func:`hotel_path` / :func:`load_hotel`: the CMU VASC "hotel" KLT tracks (51 frames, 491 points, real
@@ -54,7 +54,7 @@ def example_truth() -> dict:
     """The true scene of the example, as numpy arrays.
 
     Keys: ``rotations`` (F, 3, 3), ``positions`` (F, 3), ``points`` (P, 3), and ``outliers``, the indices of
-    the two drifting tracks.
+    the two faulty tracks.
     """
     import numpy as np
 

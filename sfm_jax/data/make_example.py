@@ -5,15 +5,15 @@ The scene: 40 points on the faces of a unit-size box-and-roof "house", seen by a
 over 24 frames in which the camera turns 24 deg about the vertical axis and 10 deg about the horizontal
 one, rolls 6 deg and drifts sideways. Like real tracks, points enter and leave the view: each point is
 visible in one contiguous band of frames (about 30% of the entries are missing). Pixel noise 0.5 px
-(Gaussian), and two of the tracks drift away from their feature (a tracker failure growing to about
-12 px), for the outlier rejection of Poelman & Kanade 1997 section 7.1 to find.
+(Gaussian), and two of the tracks jump by 12 px half-way through (the tracker slips to a neighbouring
+feature), for the outlier rejection of Poelman & Kanade 1997 section 7.1 to find.
 
 Outputs (in ``sfm_jax/data/`` unless another directory is given):
 
 * ``example_tracks.csv``: ``frame,point,u,v`` in pixels, 4 decimals;
 * ``example_tracks.json``: the intrinsics sidecar ``{"focal": 600, "principal_point": [240, 180], ...}``;
 * ``example_truth.npz``: the true ``rotations`` ``(F, 3, 3)`` (rows i_f, j_f, k_f), ``positions``
-  ``(F, 3)``, ``points`` ``(P, 3)`` (centroid at the origin) and the indices of the drifting ``outliers``.
+  ``(F, 3)``, ``points`` ``(P, 3)`` (centroid at the origin) and the indices of the two faulty tracks, ``outliers``.
 
 Only numpy is used, with a fixed seed: the CSV and JSON are reproducible byte for byte, the NPZ value
 for value.
@@ -93,9 +93,9 @@ def make_example(out_dir=None) -> dict:
     uv = Xc[..., :2] / Xc[..., 2:3]
     pixels = FOCAL * uv + np.asarray(PRINCIPAL_POINT)
     pixels = pixels + NOISE_PX * rng.standard_normal(pixels.shape)
-    drift = np.linspace(0.0, 1.0, F)[:, None] * np.array([9.0, -8.0])
-    for p in OUTLIERS:
-        pixels[:, p] += drift
+    jump = np.where(np.arange(F) >= F // 2, 1.0, 0.0)[:, None] * np.array([9.0, -8.0])
+    for p in OUTLIERS:  # the tracker jumps to a neighbouring feature half-way through
+        pixels[:, p] += jump
     # visibility bands: each point is seen in one contiguous run of at least 8 frames
     mask = np.zeros((F, P), dtype=bool)
     for p in range(P):

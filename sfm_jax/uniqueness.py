@@ -31,10 +31,12 @@ quantity with a threshold:
 * ``noise`` given (standard deviation of the image coordinates, normalized units): for W, singular values
   above ``NOISE_FACTOR * noise * (sqrt(2F) + sqrt(P - 1))`` count (the largest singular value of a
   registered Gaussian noise matrix is about ``noise * (sqrt(2F) + sqrt(P - 1))``). For the derived matrices
-  (D, C, Psi, d, the A^f orthonormality, the rows of Psi being identical, the discriminant of eq. 4.39) the
-  noise is propagated by a few fixed random probes: the threshold is ``PROBE_FACTOR`` times the largest
-  change of that matrix (spectral norm) when W is perturbed by registered noise of the given level. By
-  Weyl's inequality a singular value that is zero in the noiseless data stays below that change.
+  (D, C, Psi, d) the noise is propagated by a few fixed random probes: W is perturbed by registered noise
+  of the given level, and the k-th singular value counts only if it exceeds ``PROBE_FACTOR`` times the
+  root-mean-square spectral norm of the change of the matrix projected on its singular subspaces from k on
+  (first-order perturbation of a zero singular value: what noise alone would put there). The zero tests
+  (A^f orthonormal, identical views, the discriminant of eq. 4.39) use ``PROBE_FACTOR`` times the RMS norm
+  of the probe change of the tested quantity.
 * ``noise=None`` and ``rtol=None`` (the default): the noise level is *estimated* from the residual singular
   values of W beyond the third, ``sqrt(sum_{k>3} s_k^2 / ((2F - 3)(P - 4)))`` (orthographic data have rank
   <= 3), then used as above. When there are too few residual degrees of freedom (2F <= 3 or P <= 4) the data
@@ -474,20 +476,25 @@ class UniquenessReport(eqx.Module):
 # --------------------------------------------------------------------------------------------------------
 
 
-def _probe(fn, W, sigma, dtype):
-    """Largest spectral-norm change of ``fn(W)`` under registered Gaussian perturbations of std ``sigma``."""
-    if sigma is None or sigma <= 0:
-        return 0.0
+def _probe_diffs(fn, W, sigma):
+    """Changes ``fn(W + sigma E_k) - fn(W)`` for fixed registered Gaussian probes E_k (first-order noise)."""
     rng = np.random.default_rng(0)  # fixed probes: the analysis is deterministic
     E = rng.standard_normal((_NUM_PROBES,) + tuple(W.shape)).astype(W.dtype)
     E = E - E.mean(axis=-1, keepdims=True)
-    base = fn(W)
-    diff = np.stack([fn(W + sigma * e) - base for e in E])
+    base = np.asarray(fn(W))
+    return base, np.stack([np.asarray(fn(W + sigma * e)) - base for e in E])
+
+
+def _probe(fn, W, sigma):
+    """RMS norm (spectral for matrices) of the probe changes of ``fn(W)``."""
+    if sigma is None or sigma <= 0:
+        return 0.0
+    _, diff = _probe_diffs(fn, W, sigma)
     if diff.ndim <= 2:
         norms = np.abs(diff.reshape(diff.shape[0], -1)).max(axis=1)
     else:
         norms = np.linalg.norm(diff.reshape(diff.shape[0], diff.shape[1], -1), ord=2, axis=(1, 2))
-    return float(np.max(norms))
+    return float(np.sqrt(np.mean(norms**2)))
 
 
 class _Tol:
@@ -500,25 +507,42 @@ class _Tol:
         self.dtype = dtype
 
     def rank(self, s, fn=None, W=None, shape=None):
-        """(rank, threshold) of singular values s; noise propagated through fn(W) or analytic for W."""
+        """(rank, threshold) of the singular values ``s`` of W (analytic noise) or of ``fn(W)`` (probes).
+
+        With probes, the k-th singular value is compared with the noise it would have if it were zero: the
+        RMS spectral norm of the probe changes projected on the singular subspaces from k on,
+        ``U[:, k:]^T dX V[:, k:]`` (first-order perturbation of zero singular values). The rank is the
+        number of leading singular values above their thresholds; the threshold returned is the one of the
+        first singular value counted as zero (or of the last one when none is).
+        """
         s = np.asarray(s)
         smax = float(s.max()) if s.size else 0.0
-        tau = self.floor * smax
-        if self.sigma is not None:
-            if fn is None:
-                m, n = shape
-                tau = max(tau, NOISE_FACTOR * self.sigma * (math.sqrt(m) + math.sqrt(n)))
-            else:
-                tau = max(tau, PROBE_FACTOR * _probe(fn, W, self.sigma, self.dtype))
+        base_tau = self.floor * smax
         if self.rtol is not None:
-            tau = max(tau, self.rtol * smax)
-        return int(np.sum(s > tau)), tau
+            base_tau = max(base_tau, self.rtol * smax)
+        if self.sigma is None or self.sigma <= 0:
+            return int(np.sum(s > base_tau)), base_tau
+        if fn is None:
+            m, n = shape
+            tau = max(base_tau, NOISE_FACTOR * self.sigma * (math.sqrt(m) + math.sqrt(n)))
+            return int(np.sum(s > tau)), tau
+        X, diff = _probe_diffs(fn, W, self.sigma)
+        U, s, Vt = np.linalg.svd(X)
+        taus = []
+        for k in range(s.size):
+            proj = np.einsum("im,kij,nj->kmn", U[:, k:], diff, Vt[k:])
+            nk = np.linalg.norm(proj, ord=2, axis=(1, 2))
+            taus.append(max(base_tau, PROBE_FACTOR * float(np.sqrt(np.mean(nk**2)))))
+        rank = 0
+        while rank < s.size and s[rank] > taus[rank]:
+            rank += 1
+        return rank, taus[min(rank, s.size - 1)]
 
     def zero(self, value, scale, fn=None, W=None):
         """(is_zero, threshold) for a nonnegative statistic whose natural scale is ``scale``."""
         tau = self.floor * scale
         if self.sigma is not None and fn is not None:
-            tau = max(tau, PROBE_FACTOR * _probe(fn, W, self.sigma, self.dtype))
+            tau = max(tau, PROBE_FACTOR * _probe(fn, W, self.sigma))
         if self.rtol is not None:
             tau = max(tau, self.rtol * scale)
         return bool(abs(value) <= tau), tau
@@ -1024,7 +1048,7 @@ def _planar(ctx, A, ref, extra):
             rho2 = row[3] / h if abs(h) > 1e-12 else (1.0 if abs(row[3]) < 1e-12 else -1.0)
             if rho2 > 0 and math.isfinite(rho2):
                 l = math.sqrt(rho2) * np.array([s, co])
-                ok = all(1 + l[i] ** 2 - A[f][:, i] @ A[f][:, i] >= -1e-9 for f in range(F) for i in (0, 1))
+                ok = all(1 + l[i] ** 2 - A[f][:, i] @ A[f][:, i] >= 0.0 for f in range(F) for i in (0, 1))
                 if ok:
                     planes.append(l)
             if len(planes) >= 4:

@@ -208,23 +208,23 @@ def _weights(name: str, tracks: jax.Array, noise, mask) -> jax.Array:
     return std
 
 
-def _jacobian(g: Callable[[jax.Array], jax.Array], x: jax.Array, n_out: int, mode: str) -> jax.Array:
-    """Dense Jacobian ``(n_out, x.size)`` of a flat-output function, forward or reverse mode."""
+def _jacobian(g: Callable[[jax.Array], jax.Array], x: jax.Array, n_out: int, mode: str):
+    """Dense Jacobian ``(n_out, x.size)`` of a flat-output function and its value, in one compiled program."""
     flat = x.reshape(-1)
 
     def h(v):
-        return g(v.reshape(x.shape))
+        y = g(v.reshape(x.shape))
+        return y, y
 
     if mode == "auto":
         mode = "rev" if n_out <= flat.size else "fwd"
     if mode == "rev":
         try:
-            return jax.jit(jax.jacrev(h))(flat)
+            return jax.jit(jax.jacrev(h, has_aux=True))(flat)
         except Exception as err:  # e.g. a lax.while_loop without an implicit adjoint: use forward mode
             if "while_loop" not in str(err) and "Reverse-mode" not in str(err):
                 raise
-            mode = "fwd"
-    return jax.jit(jax.jacfwd(h))(flat)
+    return jax.jit(jax.jacfwd(h, has_aux=True))(flat)
 
 
 def covariance(
@@ -269,17 +269,17 @@ def covariance(
     tracks = _check_tracks("covariance", tracks)
     std = _weights("covariance", tracks, noise, mask)
     g = _prepare(fn)
-    out = jax.jit(g)(tracks)
-    flat_out, unravel = ravel_pytree(out)
-    if flat_out.size == 0:
+    shapes = jax.eval_shape(g, tracks)
+    zeros, unravel = ravel_pytree(jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes))
+    if zeros.size == 0:
         raise ValueError("`covariance(fn=...)` must return at least one floating-point array; got none")
 
     def flat_fn(t):
         return ravel_pytree(g(t))[0]
 
-    J = _jacobian(flat_fn, tracks, flat_out.size, mode)  # (n, F*P*2)
+    J, flat_out = _jacobian(flat_fn, tracks, zeros.size, mode)  # (n, F*P*2), (n,)
     Js = J * std.reshape(-1)[None, :]
-    return Covariance(matrix=Js @ Js.T, mean=out, noise=jnp.asarray(noise), unravel_fn=unravel)
+    return Covariance(matrix=Js @ Js.T, mean=unravel(flat_out), noise=jnp.asarray(noise), unravel_fn=unravel)
 
 
 def noise_gain(

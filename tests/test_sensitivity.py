@@ -159,3 +159,49 @@ def test_bad_input():
         sens.covariance(lambda t: jnp.zeros(3, int), jnp.zeros((1, 4, 2)), 1.0)
     with pytest.raises(ValueError, match="num_samples"):
         sens.monte_carlo(fn, jnp.zeros((1, 4, 2)), 1.0, jax.random.key(0), 1)
+
+
+def _scene(depth, num_frames, num_points, model="paraperspective"):
+    from sfm_jax import synthetic
+
+    sc = synthetic.poelman_kanade_scene(
+        jax.random.key(0), depth, 0.0, num_frames=num_frames, num_points=num_points, object="cloud"
+    )
+    tracks = sj.project(sc.points, sc.rotations, sc.positions, model)
+    return tracks, 1.0 / sc.focal_px  # 1 px of noise in normalized units
+
+
+def _check_against_monte_carlo(tracks, noise, num_samples, rtol, model="paraperspective"):
+    def fn(t):
+        return sj.factorize(t, model, throw=False)
+
+    lin = sens.covariance(fn, tracks, noise)
+    mc = sens.monte_carlo(fn, tracks, noise, jax.random.key(1), num_samples)
+    assert np.all(np.isfinite(lin.matrix))
+    names = ("rotations", "positions", "points") + (("depths",) if model != "orthographic" else ())
+    for name in names:
+        a = float(lin.trace(lambda v, n=name: getattr(v, n)))
+        b = float(mc.trace(lambda v, n=name: getattr(v, n)))
+        assert abs(b / a - 1) < rtol, (name, a, b)
+    # The gauge: frame 1's rotation and depth are fixed, so their variance is zero.
+    np.testing.assert_allclose(lin.variance().rotations[0], 0.0, atol=1e-20)
+    np.testing.assert_allclose(lin.variance().depths[0], 0.0, atol=1e-20)
+    # First-order mean: the noiseless reconstruction; the Monte Carlo mean is within its standard error.
+    se = np.sqrt(np.asarray(lin.variance().points) / num_samples)
+    assert np.all(np.abs(np.asarray(mc.mean.points - lin.mean.points)) < 5 * se + 1e-12)
+    return lin
+
+
+def test_factorization_covariance_agrees_with_monte_carlo_small():
+    # Through the SVD and the metric solve of the orthographic method (cheap to compile).
+    tracks, noise = _scene(5.0, 10, 12, "scaled_orthographic")
+    lin = _check_against_monte_carlo(tracks, noise, 500, 0.12, model="orthographic")
+    gain = sens.noise_gain(lambda t: sj.factorize(t, "orthographic", throw=False), tracks)
+    np.testing.assert_allclose(gain.points * noise, lin.std().points, rtol=1e-10)
+
+
+@pytest.mark.slow
+def test_factorization_covariance_agrees_with_monte_carlo_60x60():
+    # The contract: within 10% at 1 px on a 60 x 60 paraperspective scene (measured: within 1.5%).
+    tracks, noise = _scene(5.0, 60, 60)
+    _check_against_monte_carlo(tracks, noise, 1000, 0.10)

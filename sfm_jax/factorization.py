@@ -1,0 +1,384 @@
+"""Orthographic, scaled-orthographic and paraperspective factorization (Poelman & Kanade 1997).
+
+:func:`factorize` recovers shape and motion from tracks ``(F, P, 2)`` in normalized image coordinates
+with every step of the paper:
+
+1. registration, eq. (25): T holds the row means of W (x_f, y_f), W* = W - T 1^T (eq. 26);
+2. the rank-3 SVD of W* (eq. 27), ``M̂ = U_3 Σ_3^{1/2}``, ``Ŝ = Σ_3^{1/2} V_3^T``, all singular values
+   recorded;
+3. the model's metric constraints, linear in the six entries of Q = A A^T (eqs. 10-11; 56-58; 29, 31, 32),
+   solved by least squares; a Q that is not positive definite is replaced by the nearest positive
+   semi-definite one and reported (:mod:`sfm_jax.metric`);
+4. A from Q's eigendecomposition, M = M̂ A, S = A^{-1} Ŝ (eq. 9);
+5. motion recovery (eq. 4; eq. 59; eqs. 35-39, the closest orthonormal pair and a Gauss-Newton fit of
+   i_f, j_f, z_f to eq. 33);
+6. the world aligned with the first camera (i_1 = x, j_1 = y), depths (eqs. 29, 55) and translations
+   (eqs. 19-20), then the scale fixed by z_1 = 1.
+
+**The mirror pair.** A is determined only up to ``A -> A U`` with U orthogonal: rotations are the gauge,
+reflections give the mirror-conjugate solution (Hu & Ahuja 1994, eq. 2.11, A -> A J, J = diag(1, 1,
+-1)), which explains affine data exactly as well under all three models. It is computed by redoing
+motion recovery with A J (for paraperspective it is not simply the reflected rotations). Both are
+scored by how well they explain the tracks under full perspective projection (with their recovered
+positions); the better one is returned and the other is in ``.mirror``. At close range the perspective
+effects break the tie; far away (or for orthographic data) the pair is a genuine ambiguity and the order
+is arbitrary.
+
+**Gradients.** ``jax.grad`` through :func:`factorize` is finite also when singular values of W* repeat
+(symmetric scenes) and when W* has exact rank 3 (noiseless data): the rank-3 truncated SVD has a custom
+JVP with safe denominators, and the eigendecomposition of Q another (see :mod:`sfm_jax.metric`).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import metric
+from ._checks import MODELS_AFFINE, check_option, check_tracks, is_concrete
+from ._results import RESULTS, raise_if_failed
+from .camera import measurement_matrix, project
+from .lowrank import low_rank as low_rank
+from .reconstruction import Reconstruction
+
+__all__ = ["factorize", "register", "affine_factors", "low_rank", "RANK_RTOL", "UNIQUE_RTOL"]
+
+RANK_RTOL = 1e-6
+"""W* counts as rank deficient (``RESULTS.rank_deficient``) when ``sigma_3 <= RANK_RTOL * sigma_1``.
+
+Affine data of a planar or collinear scene, or of a sequence without rotation, have sigma_3 = 0 up to
+rounding (about 1e-16 sigma_1). Real 3-D scenes with 2 px noise on 512 px images have sigma_3 / sigma_1
+of order 1e-2 and more, and the noise itself lifts sigma_3 of a noisy planar scene to about 1e-3 sigma_1:
+such data are not called rank deficient (they are still flagged, as ``not_positive_definite`` or by an
+unreliable reconstruction); pass a larger ``rank_rtol`` to treat the noise floor as rank deficiency."""
+
+UNIQUE_RTOL = 1e-6
+"""Hu & Ahuja's D matrix (of the orthonormal basis U_3 of W*'s column space) counts as rank deficient
+(``RESULTS.not_unique``) when its smallest singular value is at most ``UNIQUE_RTOL`` times its largest."""
+
+
+def register(W: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Eqs. (25)-(26): the translation vector T (row means of W) and the registered W* = W - T 1^T.
+
+    Args:
+        W: ``(2F, P)`` measurement matrix.
+
+    Returns:
+        ``(T (2F,), W* (2F, P))``.
+    """
+    T = jnp.mean(W, axis=1)
+    return T, W - T[:, None]
+
+
+# ----------------------------------------------------------------------------------------------------
+# The rank-3 truncated SVD with a gauge-safe JVP.
+# ----------------------------------------------------------------------------------------------------
+
+
+def _safe_inv(x, tol):
+    small = jnp.abs(x) <= tol
+    return jnp.where(small, 0.0, 1.0 / jnp.where(small, 1.0, x))
+
+
+@jax.custom_jvp
+def _rank3(Ws: jax.Array):
+    U, s, Vt = jnp.linalg.svd(Ws, full_matrices=False)
+    r3 = jnp.sqrt(jnp.maximum(s[:3], 0.0))
+    return U[:, :3] * r3[None, :], r3[:, None] * Vt[:3], s
+
+
+@_rank3.defjvp
+def _rank3_jvp(primals, tangents):
+    # Everything downstream depends on (M̂, Ŝ) only through the rank-3 approximation W_3 = M̂ Ŝ
+    # (M̂ -> M̂ B, Ŝ -> B^{-1} Ŝ is undone by the metric step), so any tangent with
+    # dM̂ Ŝ + M̂ dŜ = dW_3 is valid. The one below never divides by a difference of two kept singular
+    # values: the kept-kept block of U^T dW V is split evenly between the two factors. Only the
+    # coupling to the discarded singular values divides by s_i^2 - s_j^2 (i <= 3 < j), set to zero where
+    # the truncation itself is ambiguous (sigma_3 = sigma_4), and by s_i (zero for sigma_i = 0).
+    (Ws,) = primals
+    (dW,) = tangents
+    U, s, Vt = jnp.linalg.svd(Ws, full_matrices=False)
+    V = Vt.T
+    dtype = Ws.dtype
+    k = 3
+    eps = jnp.finfo(dtype).eps
+    tol = 100.0 * eps * jnp.maximum(s[0], jnp.finfo(dtype).tiny)
+    sk = s[:k]
+    r3 = jnp.sqrt(jnp.maximum(sk, 0.0))
+    inv_r3 = _safe_inv(r3, jnp.sqrt(tol))
+    inv_sk = _safe_inv(sk, tol)
+    Uk, Vk = U[:, :k], V[:, :k]
+    dP = U.T @ dW @ V  # (r, r)
+    # Kept-kept block: dM̂ = U_k (dP_kk S^{-1/2} / 2), dŜ = (S^{-1/2} dP_kk / 2) V_k^T.
+    dPkk = dP[:k, :k]
+    dM = Uk @ (0.5 * dPkk * inv_r3[None, :])
+    dS = (0.5 * inv_r3[:, None] * dPkk) @ Vk.T
+    # Kept-discarded coupling (rows j > k of U and V): standard SVD terms.
+    sj = s[k:]
+    si = sk
+    den = si[None, :] ** 2 - sj[:, None] ** 2  # (r - k, k)
+    inv_den = _safe_inv(den, tol * jnp.maximum(s[0], jnp.finfo(dtype).tiny))
+    dP_ji = dP[k:, :k]  # (r-k, k): dP_ji, j discarded, i kept
+    dP_ij = dP[:k, k:].T  # (r-k, k): dP_ij
+    CU = (si[None, :] * dP_ji + sj[:, None] * dP_ij) * inv_den
+    CV = (sj[:, None] * dP_ji + si[None, :] * dP_ij) * inv_den
+    dUk = U[:, k:] @ CU
+    dVk = V[:, k:] @ CV
+    # Components outside the span of the thin SVD.
+    dUk = dUk + (dW @ Vk - U @ dP[:, :k]) * inv_sk[None, :]
+    dVk = dVk + (dW.T @ Uk - V @ dP[:k, :].T) * inv_sk[None, :]
+    dM = dM + dUk * r3[None, :]
+    dS = dS + r3[:, None] * dVk.T
+    ds = jnp.diagonal(dP)
+    Mh = Uk * r3[None, :]
+    Sh = r3[:, None] * Vk.T
+    return (Mh, Sh, s), (dM, dS, ds)
+
+
+def affine_factors(Wstar: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Eq. (27): the rank-3 factors of the registered measurement matrix W* ``(2F, P)``.
+
+    Returns:
+        ``(M̂ (2F, 3), Ŝ (3, P), singular values (min(2F, P),))`` with ``M̂ = U_3 Σ_3^{1/2}`` and
+        ``Ŝ = Σ_3^{1/2} V_3^T``. Differentiable (custom JVP, finite when singular values repeat).
+    """
+    return _rank3(Wstar)
+
+
+# ----------------------------------------------------------------------------------------------------
+# From affine factors to a metric reconstruction.
+# ----------------------------------------------------------------------------------------------------
+
+
+def _recover(Mhat, Shat, T, A, model: str):
+    """Motion recovery with a given A, the first-frame gauge, depths, translations; z_1 = 1."""
+    F = Mhat.shape[0] // 2
+    M = Mhat @ A
+    S = jnp.linalg.solve(A, Shat)  # S = A^{-1} Ŝ
+    R, z = metric.recover_motion(M, T, model)
+    # Align the world with the first camera: R_f <- R_f R_1^T, s <- R_1 s, m <- m R_1^T.
+    R1 = R[0]
+    R = jnp.einsum("fij,kj->fik", R, R1)
+    S = R1 @ S
+    M = M @ R1.T
+    if model != "orthographic":
+        # Fix the scale by z_1 = 1 (the metric constraint |m_1| = 1 fixed it only up to sqrt(1 + x_1^2)
+        # for paraperspective, and in the least-squares sense).
+        z1 = z[0]
+        ok = jnp.abs(z1) > jnp.finfo(z.dtype).tiny
+        c = jnp.where(ok, 1.0 / jnp.where(ok, z1, 1.0), 1.0)
+        z = z * c
+        S = S * c
+        M = M / c
+        A = A / c
+    x, y = T[:F], T[F:]
+    # Eqs. (19)-(20) / (52)-(53) / (3): t_f . i_f = -x_f z_f, t_f . j_f = -y_f z_f, t_f . k_f = -z_f.
+    cam = jnp.stack([x * z, y * z, z], axis=-1)
+    positions = -jnp.einsum("fij,fi->fj", R, cam)
+    return R, positions, S.T, z, M, A @ A.T
+
+
+def _perspective_rms(points, rotations, positions, tracks, obs):
+    """RMS reprojection error under full perspective (eq. 40) over the observed entries; inf if NaN."""
+    pred = project(points, rotations, positions, "perspective")
+    r2 = jnp.sum((pred - tracks) ** 2, axis=-1)
+    good = obs & jnp.isfinite(r2)
+    n = jnp.maximum(jnp.sum(obs), 1)
+    mse = jnp.sum(jnp.where(good, r2, 0.0)) / n
+    bad = jnp.any(obs & ~jnp.isfinite(r2))
+    return jnp.where(bad, jnp.inf, jnp.sqrt(mse))
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]
+    return functools.reduce(jnp.logical_and, leaves, jnp.asarray(True))
+
+
+def _from_affine_factors(
+    Mhat, Shat, T, singular_values, tracks, obs, model: str, result0, rank_rtol, unique_rtol, psd_rtol
+) -> Reconstruction:
+    """The metric step and motion recovery from affine factors ``W ≈ M̂ Ŝ + T 1^T`` (any source)."""
+    dtype = Mhat.dtype
+    # Centroid at the origin (already so for the SVD of W*; the low-rank path may differ slightly).
+    sbar = jnp.mean(Shat, axis=1)
+    T = T + Mhat @ sbar
+    Shat = Shat - sbar[:, None]
+
+    sol = metric.solve(Mhat, T, model, psd_rtol=psd_rtol)
+
+    # Uniqueness (Hu & Ahuja Theorem 3.1): rank of D built on an orthonormal basis of W*'s column space.
+    Ub, _ = jnp.linalg.qr(jax.lax.stop_gradient(Mhat))
+    dsv = jnp.linalg.svd(metric.D_matrix(Ub), compute_uv=False)
+    not_unique = dsv[-1] <= unique_rtol * jnp.maximum(dsv[0], jnp.finfo(dtype).tiny)
+    sv = jax.lax.stop_gradient(singular_values)
+    rank_def = sv[2] <= rank_rtol * sv[0]
+
+    result = result0
+    result = RESULTS.where(result == RESULTS.successful, sol.result, result)
+    result = RESULTS.where(not_unique, RESULTS.not_unique, result)
+    result = RESULTS.where(rank_def, RESULTS.rank_deficient, result)
+
+    J = jnp.diag(jnp.array([1.0, 1.0, -1.0], dtype))
+    sols = []
+    for A in (sol.A, sol.A @ J):
+        R, t, pts, z, M, Q = _recover(Mhat, Shat, T, A, model)
+        rms = _perspective_rms(pts, R, t, tracks, obs)
+        sols.append((R, t, pts, z, M, Q, rms))
+    (a, b) = sols
+    first_better = ~(b[-1] < a[-1])  # NaN-safe: prefer the first unless the mirror is strictly better
+
+    def pick(x, y):
+        return jnp.where(first_better, x, y)
+
+    best = jax.tree_util.tree_map(pick, a, b)
+    other = jax.tree_util.tree_map(pick, b, a)
+
+    def build(s, res, mirror):
+        R, t, pts, z, M, Q, _ = s
+        return Reconstruction(
+            rotations=R,
+            positions=t,
+            points=pts,
+            depths=z,
+            M=M,
+            T=T,
+            singular_values=singular_values,
+            Q=Q,
+            result=res,
+            model=model,
+            mirror=mirror,
+        )
+
+    finite_best = _all_finite(best[:-1])
+    finite_other = _all_finite(other[:-1])
+    res_best = RESULTS.where(finite_best, result, RESULTS.nonfinite)
+    res_other = RESULTS.where(finite_other, result, RESULTS.nonfinite)
+    return build(best, res_best, build(other, res_other, None))
+
+
+@functools.partial(jax.jit, static_argnames=("model", "rank_rtol", "unique_rtol", "psd_rtol"))
+def _factorize_full(tracks, model, rank_rtol, unique_rtol, psd_rtol):
+    W = measurement_matrix(tracks)
+    T, Wstar = register(W)
+    Mhat, Shat, s = _rank3(Wstar)
+    finite = jnp.all(jnp.isfinite(tracks))
+    result0 = RESULTS.where(finite, RESULTS.successful, RESULTS.nonfinite)
+    obs = jnp.ones(tracks.shape[:2], bool)
+    return _from_affine_factors(
+        Mhat, Shat, T, s, tracks, obs, model, result0, rank_rtol, unique_rtol, psd_rtol
+    )
+
+
+def _factorize_missing(tracks, mask, weights, model, rank_rtol, unique_rtol, psd_rtol, lowrank_kwargs):
+    from .lowrank import affine_low_rank
+
+    F, P = tracks.shape[:2]
+    mask2 = jnp.concatenate([mask, mask], axis=0)
+    weights2 = None if weights is None else jnp.concatenate([weights, weights], axis=0)
+    W = measurement_matrix(jnp.where(mask[..., None], tracks, 0.0))
+    fit = affine_low_rank(W, mask2, weights2, **lowrank_kwargs)
+    dtype = tracks.dtype
+    r = min(2 * F, P)
+    s = jnp.concatenate([fit.singular_values.astype(dtype), jnp.zeros((r - 3,), dtype)])
+    res0 = jax.tree_util.tree_map(lambda v: v[fit.best] if jnp.ndim(v) else v, fit.result)
+    tracks_f = jnp.where(mask[..., None], tracks, 0.0)
+    return _from_affine_factors(
+        fit.Mhat, fit.Shat, fit.T, s, tracks_f, mask, model, res0, rank_rtol, unique_rtol, psd_rtol
+    )
+
+
+def factorize(
+    tracks: jax.Array,
+    model: str = "paraperspective",
+    *,
+    mask: jax.Array | None = None,
+    weights: jax.Array | None = None,
+    throw: bool = True,
+    rank_rtol: float = RANK_RTOL,
+    unique_rtol: float = UNIQUE_RTOL,
+    psd_rtol: float = metric.PSD_RTOL,
+    **lowrank_kwargs,
+) -> Reconstruction:
+    """Recover shape and motion by affine factorization (Poelman & Kanade 1997, sections 3-4, appendix B).
+
+    Args:
+        tracks: ``(F, P, 2)`` image coordinates in normalized units (unit focal length, principal point
+            0; see :func:`sfm_jax.normalize_tracks`), F >= 3 frames, P >= 4 points.
+        model: ``"orthographic"`` (Tomasi-Kanade), ``"scaled_orthographic"`` (appendix B) or
+            ``"paraperspective"`` (section 4).
+        mask: optional ``(F, P)`` boolean, true where a point is observed. With a mask (or weights) the
+            SVD of W* is replaced by the weighted low-rank fit of :func:`sfm_jax.lowrank.affine_low_rank`
+            (section 7.2); entries of ``tracks`` where the mask is false are ignored (may be NaN).
+        weights: optional ``(F, P)`` confidence weights (inverse variances) of the observations.
+        throw: raise (at run time, through ``eqx.error_if``) when ``result`` is not successful. Use
+            ``throw=False`` under ``jax.vmap`` and in Monte Carlo studies and inspect ``result``.
+        rank_rtol: relative threshold on sigma_3 / sigma_1 for ``RESULTS.rank_deficient``
+            (:data:`RANK_RTOL`).
+        unique_rtol: relative threshold on the smallest singular value of Hu & Ahuja's D for
+            ``RESULTS.not_unique`` (:data:`UNIQUE_RTOL`).
+        psd_rtol: relative eigenvalue floor of Q (:data:`sfm_jax.metric.PSD_RTOL`).
+        **lowrank_kwargs: passed to ``affine_low_rank`` on the missing-data path (``key``,
+            ``num_starts``, ``max_steps``, ``rtol``).
+
+    Returns:
+        A :class:`~sfm_jax.Reconstruction` in the first-frame gauge (``rotations[0] = I``, centroid at
+        the origin, z_1 = 1; for orthographic the scale is the data's and the depths are ones), with
+        ``singular_values`` of W*, the metric matrix ``Q`` (``Q = A A^T``, ``M = M̂ A``) and ``mirror``,
+        the mirror-conjugate solution (see the module docstring). ``result`` is ``successful``,
+        ``rank_deficient`` (sigma_3 of W* negligible: planar or collinear points, or no rotation),
+        ``not_unique`` (rank D < 6, e.g. only two distinct views), ``not_positive_definite`` (Q was
+        corrected), ``nonfinite``, or a code of the low-rank fit. Degenerate data give a finite
+        reconstruction with such a code, never NaN marked successful.
+
+    Raises:
+        ValueError: for tracks not of shape (F, P, 2) with F >= 3 and P >= 4, non-finite tracks (when
+            concrete and no mask is given), all points identical, an unknown ``model``, or a mask /
+            weights of the wrong shape.
+    """
+    check_option("factorize", "model", model, MODELS_AFFINE)
+    if mask is None and weights is None:
+        if lowrank_kwargs:
+            raise ValueError(
+                "`factorize(**lowrank_kwargs)` apply only with mask= or weights=; "
+                f"got {sorted(lowrank_kwargs)}"
+            )
+        tracks = check_tracks("factorize", tracks)
+        rec = _factorize_full(tracks, model, float(rank_rtol), float(unique_rtol), float(psd_rtol))
+        return raise_if_failed(rec, rec.result, throw)
+
+    arr = tracks if isinstance(tracks, jax.Array) else jnp.asarray(tracks)
+    if arr.ndim != 3 or arr.shape[-1] != 2 or arr.shape[0] < 3 or arr.shape[1] < 4:
+        raise ValueError(
+            "`factorize(tracks=...)` must have shape (F, P, 2) with F >= 3 and P >= 4; "
+            f"got {tuple(arr.shape)}"
+        )
+    if not jnp.issubdtype(arr.dtype, jnp.floating):
+        arr = arr.astype(jnp.result_type(float))
+    F, P = arr.shape[:2]
+    if mask is None:
+        mask = jnp.all(jnp.isfinite(arr), axis=-1)
+    mask = jnp.asarray(mask)
+    if mask.shape != (F, P):
+        raise ValueError(f"`factorize(mask=...)` must have shape ({F}, {P}); got {tuple(mask.shape)}")
+    mask = mask.astype(bool)
+    if weights is not None:
+        weights = jnp.asarray(weights)
+        if weights.shape != (F, P):
+            raise ValueError(
+                f"`factorize(weights=...)` must have shape ({F}, {P}); got {tuple(weights.shape)}"
+            )
+        weights = weights.astype(arr.dtype)
+    if is_concrete(arr) and is_concrete(mask):
+        vals, m = np.asarray(arr), np.asarray(mask)
+        bad = int(np.sum(~np.isfinite(vals[m])))
+        if bad:
+            raise ValueError(
+                f"`factorize(tracks=...)` must be finite where observed; got {bad} non-finite values"
+            )
+    rec = _factorize_missing(
+        arr, mask, weights, model, float(rank_rtol), float(unique_rtol), float(psd_rtol), lowrank_kwargs
+    )
+    return raise_if_failed(rec, rec.result, throw)

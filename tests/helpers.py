@@ -1,0 +1,100 @@
+"""Shared test helpers: compare reconstructions with ground truth up to the gauge and the mirror.
+
+The gauge of an affine / perspective reconstruction is a similarity of the world (rotation, translation
+and scale); on top of it the mirror pair (Hu & Ahuja 1994) is an exact ambiguity for affine data.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+import sfm_jax as sj
+
+
+def similarity_align(src, dst):
+    """Umeyama: ``(c, R, t)`` minimising ``sum |dst_p - (c R src_p + t)|^2`` (R a rotation).
+
+    ``src``, ``dst``: ``(P, 3)``. Returns ``(c, R (3, 3), t (3,))``.
+    """
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    U, s, Vt = np.linalg.svd(b.T @ a)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.diag([1.0, 1.0, d])
+    R = U @ D @ Vt
+    var = np.sum(a * a)
+    c = np.sum(s * np.diag(D)) / var if var > 0 else 1.0
+    t = md - c * R @ ms
+    return c, R, t
+
+
+def gauge_errors(rec, rotations, positions, points, *, check_positions=True):
+    """Max abs errors of a reconstruction against the truth after the best similarity of the world.
+
+    The similarity is fitted on the points (Umeyama) and then applied to the cameras. Returns a dict
+    with ``points`` (relative to the object's size), ``rotations`` and ``positions`` (relative to the
+    largest camera distance), all after alignment.
+    """
+    pts_r = np.asarray(rec.points, float)
+    pts_t = np.asarray(points, float)
+    c, R, t = similarity_align(pts_r, pts_t)
+    size = np.max(np.linalg.norm(pts_t - pts_t.mean(0), axis=1))
+    e_pts = np.max(np.abs(c * pts_r @ R.T + t - pts_t)) / size
+    # Camera: X_c = R_f (s - t_f); with s_true = c R s_rec + t: R_f_true = R_f_rec R^T,
+    # t_f_true = c R t_f_rec + t.
+    Rr = np.asarray(rec.rotations, float)
+    e_rot = np.max(np.abs(Rr @ R.T - np.asarray(rotations, float)))
+    out = {"points": e_pts, "rotations": e_rot, "scale": c}
+    # X-Y offsets in the camera frame, (t_f - centroid) . i_f and . j_f: determined under every model.
+    Rt = np.asarray(rotations, float)
+    tt = np.asarray(positions, float)
+    off_t = np.einsum("fij,fj->fi", Rt, tt - pts_t.mean(0))[:, :2]
+    off_r = c * np.einsum("fij,fj->fi", Rr, np.asarray(rec.positions, float))[:, :2]
+    scale_off = max(np.max(np.abs(off_t)), size)
+    out["offsets_xy"] = np.max(np.abs(off_r - off_t)) / scale_off
+    if check_positions:
+        tr = np.asarray(rec.positions, float)
+        tt = np.asarray(positions, float)
+        dist = np.max(np.linalg.norm(tt - pts_t.mean(0), axis=1))
+        out["positions"] = np.max(np.abs(c * tr @ R.T + t - tt)) / dist
+    return out
+
+
+def best_of_mirror(rec, rotations, positions, points, *, check_positions=True):
+    """:func:`gauge_errors` of ``rec`` and of ``rec.mirror``: the better (by max error) and its name."""
+    cands = [("rec", rec)]
+    if getattr(rec, "mirror", None) is not None:
+        cands.append(("mirror", rec.mirror))
+    scored = []
+    for name, r in cands:
+        e = gauge_errors(r, rotations, positions, points, check_positions=check_positions)
+        scored.append((max(v for k, v in e.items() if k != "scale"), name, e))
+    scored.sort(key=lambda x: x[0])
+    return scored[0][2], scored[0][1]
+
+
+def assert_recovered(rec, scene, tol=1e-8, *, check_positions=True):
+    """Assert that ``rec`` (or its mirror) equals the scene's truth up to a similarity within ``tol``."""
+    assert_finite(rec)
+    e, _ = best_of_mirror(
+        rec, scene.rotations, scene.positions, scene.points, check_positions=check_positions
+    )
+    bad = {k: v for k, v in e.items() if k != "scale" and not v <= tol}
+    assert not bad, f"not recovered within {tol}: {e}"
+    return e
+
+
+def assert_finite(tree):
+    """Assert every array leaf of a pytree is finite."""
+    import jax
+
+    for leaf in jax.tree_util.tree_leaves(tree):
+        if hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.inexact):
+            assert np.all(np.isfinite(np.asarray(leaf))), "non-finite values"
+
+
+def is_success(result) -> bool:
+    """True when a (scalar) RESULTS value is successful."""
+    return bool(result == sj.RESULTS.successful)

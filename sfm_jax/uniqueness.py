@@ -35,7 +35,7 @@ quantity with a threshold:
   of the given level, and the k-th singular value counts only if it exceeds ``PROBE_FACTOR`` times the
   root-mean-square spectral norm of the change of the matrix projected on its singular subspaces from k on
   (first-order perturbation of a zero singular value: what noise alone would put there). The zero tests
-  (A^f orthonormal, identical views, the discriminant of eq. 4.39) use ``PROBE_FACTOR`` times the RMS norm
+  (A^f orthonormal, identical views, the double root of eq. 4.39) use ``PROBE_FACTOR`` times the RMS norm
   of the probe change of the tested quantity.
 * ``noise=None`` and ``rtol=None`` (the default): the noise level is *estimated* from the residual singular
   values of W beyond the third, ``sqrt(sum_{k>3} s_k^2 / ((2F - 3)(P - 4)))`` (orthographic data have rank
@@ -335,10 +335,14 @@ class UniquenessReport(eqx.Module):
     threshold_C: float | None = eqx.field(static=True)
     """Threshold rank_C was read with."""
     discriminant: float | None = eqx.field(static=True)
-    """``b^2 - 4ac`` of eq. (4.39) when rank C = 2 (zero within :attr:`threshold_discriminant` means two plane
-    solutions instead of four), else None."""
-    threshold_discriminant: float | None = eqx.field(static=True)
-    """Threshold for the discriminant test."""
+    """``b^2 - 4ac`` of eqs. (4.37)-(4.39) when rank C = 2 (for the two equations spanning the system, with
+    the sign of the pair chosen so that ``a + c >= 0``), else None."""
+    root_separation: float | None = eqx.field(static=True)
+    """Angle (radians, in [0, pi/2]) between the two directions phi solving eq. (4.37) when rank C = 2: zero
+    for a double root (eq. 4.39 holds) or complex roots. Eq. (4.39) is taken to hold, and two plane solutions
+    instead of four are returned, when it is below :attr:`threshold_root_separation`."""
+    threshold_root_separation: float | None = eqx.field(static=True)
+    """Threshold for the root-separation test (noise propagated through the roots by the probes)."""
     orthonormality: float | None = eqx.field(static=True)
     """``max_f |A^f A^fT - I|`` (spectral norm of the stacked deviations; eq. 4.47's test) when rank W = 2."""
     threshold_orthonormality: float | None = eqx.field(static=True)
@@ -443,8 +447,8 @@ class UniquenessReport(eqx.Module):
             )
         if self.discriminant is not None:
             lines.append(
-                f"  eq. 4.39: b^2 - 4ac = {self.discriminant:.3g} (threshold "
-                f"{fmt(self.threshold_discriminant)})"
+                f"  eq. 4.39: b^2 - 4ac = {self.discriminant:.3g}; roots of eq. 4.37 "
+                f"{self.root_separation:.3g} rad apart (threshold {fmt(self.threshold_root_separation)})"
             )
         if self.rank_Psi is not None:
             lines.append(
@@ -690,7 +694,8 @@ def analyze(tracks, *, noise=None, rtol=None) -> UniquenessReport:
         singular_values_C=None,
         threshold_C=None,
         discriminant=None,
-        threshold_discriminant=None,
+        root_separation=None,
+        threshold_root_separation=None,
         orthonormality=None,
         threshold_orthonormality=None,
         motion=None,
@@ -965,13 +970,22 @@ def _phi_search(Cm, delta):
     return phi, float(parts(np.array([phi]))[2][0])
 
 
-def _zero_directions(a, b, c, double):
-    """Unit (sin phi, cos phi) with a s^2 + b s c + c c^2 = 0 (eq. 4.37 without dividing by cos^2)."""
+def _quadratic_form(a, b, c):
+    """Q = [[a, b/2], [b/2, c]] of eq. (4.37) in (sin phi, cos phi), with the sign making trace Q >= 0."""
     Q = np.array([[a, b / 2.0], [b / 2.0, c]])
-    mu, V = np.linalg.eigh(Q)
-    if double:
-        return [V[:, int(np.argmin(np.abs(mu)))]]
-    if mu[0] > 0 or mu[1] < 0:
+    return Q if a + c >= 0 else -Q
+
+
+def _root_separation(a, b, c):
+    """Angle between the two zero directions of eq. (4.37) in [0, pi/2]; 0 for double or complex roots."""
+    mu = np.linalg.eigvalsh(_quadratic_form(a, b, c))  # mu[1] >= |mu[0]|
+    return 2.0 * math.atan2(math.sqrt(max(-mu[0], 0.0)), math.sqrt(max(mu[1], 0.0)))
+
+
+def _zero_directions(a, b, c):
+    """The two unit (sin phi, cos phi) with a s^2 + b s c + c c^2 = 0 (eq. 4.37, not divided by cos^2)."""
+    mu, V = np.linalg.eigh(_quadratic_form(a, b, c))
+    if mu[0] > 0:
         return []
     x1 = math.sqrt(mu[1]) * V[:, 0] + math.sqrt(-mu[0]) * V[:, 1]
     x2 = math.sqrt(mu[1]) * V[:, 0] - math.sqrt(-mu[0]) * V[:, 1]
@@ -979,7 +993,7 @@ def _zero_directions(a, b, c, double):
 
 
 def _disc_from_C(Cm, delta):
-    """b^2 - 4ac of eqs. (4.37)-(4.38) for the two equations spanning the rank-2 system (jittable)."""
+    """(a, b, c) of eqs. (4.37)-(4.38) for the two equations spanning the rank-2 system (jittable)."""
     xp = _xp(Cm)
     U, _, _ = xp.linalg.svd(Cm, full_matrices=False)
     E = U[:, :2].T @ xp.concatenate([Cm, delta[:, None]], axis=1)  # two combined equations of form (4.31)
@@ -1011,17 +1025,22 @@ def _planar(ctx, A, ref, extra):
         nsol = 2
     elif rank_C == 2:
 
-        def fn_disc(Wx):
+        def fn_sep(Wx):
             Ax = _A_matrices(Wx, ref)[others]
-            Cx, dx = C_matrix(Ax)
-            a, b, c = _disc_from_C(Cx, dx)
-            return b * b - 4.0 * a * c
+            return np.array(_root_separation(*_disc_from_C(*C_matrix(Ax))))
 
         a, b, c = (float(x) for x in _disc_from_C(Cj, dj))
-        disc = b * b - 4.0 * a * c
-        double, tau_d = ctx.tol.zero(disc, b * b + 4.0 * abs(a * c), fn=fn_disc, W=ctx.Wj)
-        extra.update(discriminant=disc, threshold_discriminant=tau_d)
-        dirs = _zero_directions(a, b, c, double)
+        if a + c < 0:
+            a, b, c = -a, -b, -c
+        sep = _root_separation(a, b, c)
+        double, tau_s = ctx.tol.zero(sep, 1.0, fn=fn_sep, W=ctx.Wj)
+        extra.update(discriminant=b * b - 4.0 * a * c, root_separation=sep, threshold_root_separation=tau_s)
+        if double:
+            # Eq. (4.39) holds within the noise: one direction, located by the optimal phi search (4.40-4.45).
+            phi, rho2 = _phi_search(Cm, delta)
+            dirs = [np.array([math.sin(phi), math.cos(phi)])]
+        else:
+            dirs = _zero_directions(a, b, c)
         for x in dirs:
             s, co = x
             h = Cm[:, 0] * s * s + Cm[:, 1] * s * co + Cm[:, 2] * co * co  # eq. (4.40)
@@ -1029,12 +1048,14 @@ def _planar(ctx, A, ref, extra):
             if rho2 > 0:
                 planes.append(math.sqrt(rho2) * np.array([s, co]))
         if not planes:
-            notes.append("eq. (4.37) has no real root within the noise; using the optimal phi search")
+            notes.append("eq. (4.37) has no real root with rho^2 > 0; using the optimal phi search")
             phi, rho2 = _phi_search(Cm, delta)
             planes.append(math.sqrt(max(rho2, 0.0)) * np.array([math.sin(phi), math.cos(phi)]))
         nsol = 2 * len(planes)
         if nsol == 2 and not double:
             notes.append("one root of eq. (4.37) gives rho^2 < 0 (no real plane): two real plane solutions")
+        if double:
+            notes.append("eq. (4.39) holds within the noise (double root of eq. 4.37): two plane solutions")
     else:
         # rank C <= 1: a conic of planes (eq. 4.31 once); sample it.
         if rank_C == 1:

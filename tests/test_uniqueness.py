@@ -163,7 +163,7 @@ def test_planar_three_views_four_solutions(mode):
     _, sigma, r = observe(X, Rs, mode)
     assert r.case == "planar" and r.rank_W == 2 and r.rank_C == 2
     assert r.num_solutions == 4  # C of rank 2, eq. (4.39) does not hold
-    assert abs(r.discriminant) > r.threshold_discriminant
+    assert r.root_separation > r.threshold_root_separation and r.discriminant > 0
     assert r.num_rotation_solutions == 2
     check_reproduces(r, sigma)
     planes = np.asarray(r.solutions.plane)

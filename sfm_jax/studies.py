@@ -370,7 +370,8 @@ def run(
         desc: the bar's label.
         devices: devices to shard over (default: all, ``jax.devices()``, every host's under
             ``jax.distributed``).
-        timings: optional dict filled with ``compile_s``, ``run_s``, ``chunk_size``, ``num_chunks``,
+        timings: optional dict filled with ``compile_s`` (wall), ``compile_cpu_s`` (this process's CPU
+            time while compiling, a load-independent measure), ``run_s``, ``chunk_size``, ``num_chunks``,
             ``num_devices``.
 
     Returns:
@@ -437,6 +438,7 @@ def run(
     cache_key = (pipeline, typed, str(impl), tuple((s.shape, str(s.dtype)) for s in in_specs), tuple(devices))
     bar = tqdm(total=n, desc=desc, unit="trial", disable=not progress or jax.process_index() != 0)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     compiled = _COMPILED.get(cache_key)
     if compiled is None:
         bar.set_postfix_str("compiling (one program)")
@@ -445,6 +447,7 @@ def run(
             _COMPILED.clear()
         _COMPILED[cache_key] = compiled
     compile_s = time.perf_counter() - t0
+    compile_cpu_s = time.process_time() - c0
     bar.set_postfix_str("")
 
     def put(x, start):
@@ -468,7 +471,12 @@ def run(
     result = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0)[:n], *outs)
     if timings is not None:
         timings.update(
-            compile_s=compile_s, run_s=run_s, chunk_size=chunk_size, num_chunks=num_chunks, num_devices=ndev
+            compile_s=compile_s,
+            compile_cpu_s=compile_cpu_s,
+            run_s=run_s,
+            chunk_size=chunk_size,
+            num_chunks=num_chunks,
+            num_devices=ndev,
         )
     return result
 
@@ -547,6 +555,7 @@ def trial_pipeline(
             f"got {objects}"
         )
     needs_refine = any(m.endswith("+refine") for m in methods)
+    refine = None
     if needs_refine:
         from .refine import refine
     options = dict(refine_options)

@@ -120,3 +120,69 @@ def test_sharded_over_two_cpu_devices(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "OK" in proc.stdout
+
+
+def test_fig6_small():
+    table = studies.fig6(
+        trials=2,
+        depths=(5.0, 60.0),
+        noise_levels=(0.0, 2.0),
+        objects=("cube", "sphere"),
+        num_frames=20,
+        num_points=20,
+        progress=False,
+    )
+    assert len(table) == 2 * 2 * 2 * 2
+    assert set(table["method"]) == {"paraperspective"}
+    assert set(table["result"]) == {"successful"}
+    assert table.columns[:5] == ["object", "depth", "noise_px", "trial", "method"]
+    for e in studies.ERRORS:
+        assert np.all(np.isfinite(table[e])) and np.all(table[e] >= 0)
+    s = studies.summarize(table, ("noise_px", "depth"))
+    far = {row["noise_px"]: row for row in s.where(depth=60.0).rows()}
+    # Far away the error is driven by the noise (section 6.4): noiseless data gives much smaller errors.
+    assert far[0.0]["rotation"] < 0.3 * far[2.0]["rotation"]
+    assert far[0.0]["shape"] < far[2.0]["shape"]
+    # The same seed reproduces the same table (the compiled program is reused).
+    again = studies.fig6(
+        trials=2,
+        depths=(5.0, 60.0),
+        noise_levels=(0.0, 2.0),
+        objects=("cube", "sphere"),
+        num_frames=20,
+        num_points=20,
+        progress=False,
+    )
+    np.testing.assert_array_equal(again["shape"], table["shape"])
+    assert again.meta["compile_s"] < table.meta["compile_s"] or table.meta["compile_s"] == 0
+
+
+def test_study_bad_options():
+    with pytest.raises(ValueError, match="trials"):
+        studies.fig6(trials=0, progress=False)
+    with pytest.raises(ValueError, match="depths"):
+        studies.fig6(depths=(), progress=False)
+    with pytest.raises(ValueError, match="objects"):
+        studies.fig5(objects=("teapot",), progress=False)
+    with pytest.raises(ValueError, match="methods"):
+        studies.trial_pipeline(("bundle",))
+
+
+@pytest.mark.slow
+def test_fig5_findings_and_demo(tmp_path):
+    # Section 6.3, 2 px noise: paraperspective far better than orthographic; refinement improves the shape.
+    table = studies.fig5(trials=2, depths=(3.0, 60.0), objects=("cube",), progress=False)
+    assert set(table["method"]) == set(studies.METHODS)
+    s = {(r["method"], r["depth"]): r for r in studies.summarize(table).rows()}
+    for d in (3.0, 60.0):
+        assert s[("paraperspective", d)]["rotation"] < 0.5 * s[("orthographic", d)]["rotation"]
+        assert s[("paraperspective", d)]["shape"] < s[("orthographic", d)]["shape"]
+    assert s[("paraperspective", 3.0)]["rotation"] < 0.5 * s[("scaled_orthographic", 3.0)]["rotation"]
+    assert s[("paraperspective+refine", 3.0)]["shape"] < 0.5 * s[("paraperspective", 3.0)]["shape"]
+    assert np.isnan(s[("orthographic", 3.0)]["z_offset"])
+    text = studies.demo(tmp_path / "out", trials=1, progress=False)
+    assert "paraperspective+refine" in text and "| method" in text
+    for name in ("fig5.csv", "fig5_summary.csv", "fig5.png"):
+        assert (tmp_path / "out" / name).stat().st_size > 0
+    back = studies.Table.from_csv(tmp_path / "out" / "fig5.csv")
+    assert len(back) == 3 * 6 * 1 * len(studies.METHODS)

@@ -31,6 +31,7 @@ and static fields are dropped.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -208,23 +209,39 @@ def _weights(name: str, tracks: jax.Array, noise, mask) -> jax.Array:
     return std
 
 
-def _jacobian(g: Callable[[jax.Array], jax.Array], x: jax.Array, n_out: int, mode: str):
-    """Dense Jacobian ``(n_out, x.size)`` of a flat-output function and its value, in one compiled program."""
-    flat = x.reshape(-1)
+@functools.lru_cache(maxsize=16)
+def _jacobian_program(fn: Callable[[jax.Array], Any], mode: str):
+    """The jitted ``tracks -> (J, flat outputs)`` for ``fn``, cached per ``fn`` object.
 
-    def h(v):
-        y = g(v.reshape(x.shape))
-        return y, y
+    Calling :func:`covariance` again with the same ``fn`` and shapes reuses the compiled program.
+    """
+    g = _prepare(fn)
 
+    def program(tracks):
+        flat = tracks.reshape(-1)
+
+        def h(v):
+            y = ravel_pytree(g(v.reshape(tracks.shape)))[0]
+            return y, y
+
+        if mode == "rev":
+            return jax.jacrev(h, has_aux=True)(flat)
+        return jax.jacfwd(h, has_aux=True)(flat)
+
+    return jax.jit(program)
+
+
+def _jacobian(fn: Callable[[jax.Array], Any], tracks: jax.Array, n_out: int, mode: str):
+    """Dense Jacobian ``(n_out, tracks.size)`` of the flattened output and its value, one compiled program."""
     if mode == "auto":
-        mode = "rev" if n_out <= flat.size else "fwd"
+        mode = "rev" if n_out <= tracks.size else "fwd"
     if mode == "rev":
         try:
-            return jax.jit(jax.jacrev(h, has_aux=True))(flat)
+            return _jacobian_program(fn, "rev")(tracks)
         except Exception as err:  # e.g. a lax.while_loop without an implicit adjoint: use forward mode
             if "while_loop" not in str(err) and "Reverse-mode" not in str(err):
                 raise
-    return jax.jit(jax.jacfwd(h, has_aux=True))(flat)
+    return _jacobian_program(fn, "fwd")(tracks)
 
 
 def covariance(
@@ -254,7 +271,8 @@ def covariance(
             noisy); unobserved coordinates contribute no noise.
         mode: ``"auto"`` (reverse mode when the output is smaller than the input, else forward mode),
             ``"rev"`` or ``"fwd"``. Reverse mode falls back to forward mode for pipelines that use a
-            loop without an implicit adjoint.
+            loop without an implicit adjoint. The compiled Jacobian is cached per ``fn`` object: define
+            ``fn`` once and call again (or ``jax.vmap`` over a batch of tracks) to avoid recompiling.
 
     Returns:
         A :class:`Covariance`: ``.matrix`` ``(n, n)`` over the flattened inexact outputs, ``.mean`` the
@@ -274,10 +292,7 @@ def covariance(
     if zeros.size == 0:
         raise ValueError("`covariance(fn=...)` must return at least one floating-point array; got none")
 
-    def flat_fn(t):
-        return ravel_pytree(g(t))[0]
-
-    J, flat_out = _jacobian(flat_fn, tracks, zeros.size, mode)  # (n, F*P*2), (n,)
+    J, flat_out = _jacobian(fn, tracks, zeros.size, mode)  # (n, F*P*2), (n,)
     Js = J * std.reshape(-1)[None, :]
     return Covariance(matrix=Js @ Js.T, mean=unravel(flat_out), noise=jnp.asarray(noise), unravel_fn=unravel)
 

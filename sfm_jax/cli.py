@@ -208,6 +208,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="refiner loss on the reprojection residuals (default: squared)",
     )
     p.add_argument(
+        "--loss-scale",
+        type=_positive_float,
+        metavar="PX",
+        help="scale of the robust loss in pixels (default: 2.5 robust sigmas of the initial residuals)",
+    )
+    p.add_argument(
         "--reject-factor",
         type=_positive_float,
         default=2.0,
@@ -355,73 +361,86 @@ class _Progress:
         self.total, self.k, self.quiet = total, 0, quiet
         self.times: dict[str, float] = {}
 
-    def __call__(self, name: str):
-        return _Stage(self, name)
+    def __call__(self, name: str, announce: bool = True):
+        return _Stage(self, name, announce)
 
 
 class _Stage:
-    def __init__(self, progress, name):
-        self.progress, self.name = progress, name
+    """One stage: '[k/n] name ...' when it starts (if ``announce``), its time when it ends."""
+
+    def __init__(self, progress, name, announce):
+        self.progress, self.name, self.announce = progress, name, announce
 
     def __enter__(self):
         p = self.progress
         p.k += 1
-        if not p.quiet:
+        self.k = p.k
+        if not p.quiet and self.announce:
             print(f"[{p.k}/{p.total}] {self.name} ...", file=sys.stderr, flush=True)
         self.t0 = time.perf_counter()
         return self
 
     def __exit__(self, *exc):
+        p = self.progress
         dt = time.perf_counter() - self.t0
-        self.progress.times[self.name] = self.progress.times.get(self.name, 0.0) + dt
-        if not self.progress.quiet and exc[0] is None:
-            print(f"      {self.name}: {dt:.2f} s", file=sys.stderr, flush=True)
+        p.times[self.name] = p.times.get(self.name, 0.0) + dt
+        if not p.quiet and exc[0] is None:
+            head = "      " if self.announce else f"[{self.k}/{p.total}] "
+            print(f"{head}{self.name}: {dt:.2f} s", file=sys.stderr, flush=True)
         return False
 
 
-def _block(recon):
+def _rms_px(tracks, recon) -> float:
+    """RMS reprojection error per image coordinate, in pixels, over the observed entries of ``tracks``.
+
+    The reconstruction is reprojected with its own model (:func:`sfm_jax.camera.project`).
+    """
     import jax
-
-    return jax.block_until_ready(recon)
-
-
-def _rms_px(tracks, tn, mask, recon):
-    """RMS reprojection error per coordinate in pixels over the observed entries."""
     import numpy as np
 
     from .camera import project
 
-    pred = np.asarray(project(recon.points, recon.rotations, recon.positions, recon.model))
-    res = (pred - np.asarray(tn)) * np.array([tracks.focal, tracks.focal * tracks.aspect])[None, None, :]
-    res = np.where(np.asarray(mask)[..., None], res, 0.0)
-    n = np.asarray(mask).sum()
-    return float(np.sqrt(np.sum(res**2) / (2 * n)))
+    with jax.numpy_rank_promotion("allow"):
+        pred = np.asarray(project(recon.points, recon.rotations, recon.positions, recon.model))
+    scale = np.array([tracks.focal, tracks.focal * tracks.aspect])[None, None, :]
+    res = (pred - np.asarray(tracks.normalized(fill=0.0))) * scale
+    res = np.where(tracks.mask[..., None], res, 0.0)
+    return float(np.sqrt(np.sum(res**2) / (2 * tracks.mask.sum())))
 
 
-def _result_text(result):
+def _result_name(result) -> str:
     from ._results import RESULTS
 
-    names = list(RESULTS._name_to_item)
-    return names[int(result._value)]
+    return list(RESULTS._name_to_item)[int(result._value)]
 
 
-def _keep_from(out, num_frames, num_points):
-    """Interpret what reject_outliers returned as a (P,) bool array of kept points."""
+def _solve(tracks, args, progress, suffix=""):
+    """Factorize (and refine) ``tracks``; returns [(stage, Reconstruction), ...]."""
+    import jax
+    import jax.numpy as jnp
     import numpy as np
 
-    value = out
-    for attr in ("keep", "kept", "inliers", "mask"):
-        if hasattr(out, attr):
-            value = getattr(out, attr)
-            break
-    if isinstance(value, tuple):
-        value = value[-1]
-    arr = np.asarray(value, dtype=bool)
-    if arr.shape == (num_points,):
-        return arr
-    if arr.shape == (num_frames, num_points):
-        return arr.any(axis=0)
-    raise _CLIError(f"reject_outliers returned an unexpected value of shape {arr.shape}")
+    from . import factorization
+
+    tn = tracks.normalized(fill=0.0)
+    mask = None if bool(tracks.mask.all()) else jnp.asarray(tracks.mask)
+    kw = {} if mask is None else {"mask": mask}
+    if tracks.weights is not None:
+        kw["weights"] = jnp.asarray(np.where(tracks.mask, tracks.weights, 0.0))
+    with progress(f"factorize ({args.model}){suffix}"):
+        recon = jax.block_until_ready(factorization.factorize(tn, args.model, throw=False, **kw))
+    stages = [("factorize", recon)]
+    if args.refine:
+        from . import refine as refine_mod
+
+        scale = None if args.loss_scale is None else args.loss_scale / tracks.focal
+        with progress(f"refine ({args.method}, {args.loss} loss){suffix}"):
+            refined = refine_mod.refine(
+                tn, recon, mask=mask, method=args.method, loss=args.loss, loss_scale=scale, throw=False
+            )
+            refined = jax.block_until_ready(refined)
+        stages.append(("refine", refined))
+    return stages
 
 
 def _cmd_reconstruct(args) -> int:
@@ -430,18 +449,21 @@ def _cmd_reconstruct(args) -> int:
 
     from . import io as sio
 
-    n_stages = 3 + (0 if args.no_uniqueness else 1) + (1 if args.refine else 0) + (0 if args.no_reject else 1)
+    n_stages = (
+        2
+        + (0 if args.no_uniqueness else 1)
+        + (2 if args.refine else 1) * (1 if args.no_reject else 2)
+        + (0 if args.no_reject else 1)
+    )
     progress = _Progress(n_stages, args.quiet)
     lines = []
     out = Path(args.out) if args.out else Path("out") / Path(args.tracks).stem
 
-    with progress("load"):
+    with progress("load", announce=False):  # a load error is the only line on stderr
         tracks = _load(args)
-        tn = tracks.normalized(fill=0.0)
-        mask_np = tracks.mask
     lines.append(
         f"tracks      {args.tracks}: {tracks.num_frames} frames x {tracks.num_points} points, "
-        f"{int(mask_np.sum())} observations, {100 * tracks.missing_fraction:.1f}% missing"
+        f"{int(tracks.mask.sum())} observations, {100 * tracks.missing_fraction:.1f}% missing"
     )
     pp = tracks.principal_point
     lines.append(
@@ -467,67 +489,41 @@ def _cmd_reconstruct(args) -> int:
                     file=sys.stderr,
                 )
 
-    def solve(mask_np, stage_suffix=""):
-        from . import factorization
+    def describe(stages, used, label=""):
+        for name, r in stages:
+            lines.append(
+                f"{name:<11} {r.model}{label}: RMS reprojection error {_rms_px(used, r):.3f} px per "
+                f"coordinate (result: {_result_name(r.result)})"
+            )
 
-        mask = None if bool(mask_np.all()) else jnp.asarray(mask_np)
-        kw = {"mask": mask} if mask is not None else {}
-        if tracks.weights is not None:
-            kw["weights"] = jnp.asarray(np.where(mask_np, tracks.weights, 0.0))
-        with progress(f"factorize ({args.model}){stage_suffix}"):
-            recon = _block(factorization.factorize(tn, args.model, throw=False, **kw))
-        stages = [("factorize", recon)]
-        if args.refine:
-            from . import refine as refine_mod
-
-            with progress(f"refine ({args.method}, {args.loss}){stage_suffix}"):
-                refined = refine_mod.refine(
-                    tn, recon, mask=mask, method=args.method, loss=args.loss, throw=False
-                )
-                refined = _block(refined)
-            stages.append(("refine", refined))
-        return stages
-
-    stages = solve(mask_np)
-    final = stages[-1][1]
-    rms_first = {name: _rms_px(tracks, tn, mask_np, r) for name, r in stages}
-    keep = np.ones(tracks.num_points, dtype=bool)
-    resolved = None
+    stages = _solve(tracks, args, progress)
+    describe(stages, tracks)
+    final, used, keep = stages[-1][1], tracks, np.ones(tracks.num_points, dtype=bool)
     if not args.no_reject:
         from . import refine as refine_mod
 
-        with progress(f"reject outliers (factor {args.reject_factor:g}) and re-solve"):
-            out_rej = refine_mod.reject_outliers(tn, final, factor=args.reject_factor, **_mask_kw(mask_np))
-            keep = _keep_from(out_rej, tracks.num_frames, tracks.num_points)
-        if not keep.all():
-            kept_mask = mask_np & keep[None, :]
-            resolved = solve(kept_mask, " after rejection")
-            final = resolved[-1][1]
-    final_mask = mask_np & keep[None, :]
-
-    for name, r in stages:
-        status = _result_text(r.result)
-        lines.append(
-            f"{name:<11} {r.model}: RMS reprojection error {rms_first[name]:.3f} px per coordinate"
-            f" (result: {status or 'successful'})"
-        )
-    if not args.no_reject:
+        with progress(f"reject outliers (factor {args.reject_factor:g})"):
+            mask = None if bool(tracks.mask.all()) else jnp.asarray(tracks.mask)
+            rejection = refine_mod.reject_outliers(
+                tracks.normalized(fill=0.0), final, factor=args.reject_factor, mask=mask
+            )
+            keep = np.asarray(rejection.keep, dtype=bool)
         dropped = np.nonzero(~keep)[0]
         ids = ", ".join(str(int(tracks.point_ids[i])) for i in dropped[:12])
         more = "" if dropped.size <= 12 else f", ... ({dropped.size} in all)"
         lines.append(
             f"rejection   {dropped.size} of {tracks.num_points} features over {args.reject_factor:g}x the "
-            f"average error" + (f": points {ids}{more}" if dropped.size else "")
+            f"average error (section 7.1)" + (f": points {ids}{more}" if dropped.size else "")
         )
-        if resolved is not None:
-            for name, r in resolved:
-                rms = _rms_px(tracks, tn, final_mask, r)
-                lines.append(
-                    f"{name:<11} {r.model} on the kept features: RMS {rms:.3f} px per coordinate"
-                    f" (result: {_result_text(r.result) or 'successful'})"
-                )
+        if dropped.size:
+            used = tracks.select(points=keep)
+            if int(used.mask.sum(axis=0).min()) < 2 or used.num_points < 4:
+                raise _CLIError("outlier rejection left too few features to re-solve; try --no-reject")
+            stages = _solve(used, args, progress, " on the kept features")
+            describe(stages, used, " on the kept features")
+            final = stages[-1][1]
     if not np.all(np.isfinite(np.asarray(final.points))):
-        raise _CLIError(f"the reconstruction is not finite (result: {_result_text(final.result)})")
+        raise _CLIError(f"the reconstruction is not finite (result: {_result_name(final.result)})")
 
     with progress("save"):
         out.mkdir(parents=True, exist_ok=True)
@@ -536,13 +532,18 @@ def _cmd_reconstruct(args) -> int:
             sio.save_reconstruction(out / "reconstruction.json", final),
             sio.save_ply(out / "points.ply", final),
         ]
-        np.savetxt(out / "kept_points.txt", tracks.point_ids[keep], fmt="%d", header="kept point ids")
+        np.savetxt(
+            out / "kept_points.txt",
+            used.point_ids,
+            fmt="%d",
+            header="point ids of the reconstruction's points, in order (rejected features left out)",
+        )
         written.append(out / "kept_points.txt")
         if not args.no_plots:
             from .plotting import _reconstruction as plots
 
             title = f"{Path(args.tracks).name}: {final.model}"
-            plots.plot_views(final, out / "views.png", title=title, keep=keep)
+            plots.plot_views(final, out / "views.png", title=title)
             plots.plot_rotation_angles({final.model: final}, out / "rotations.png", title=title)
             written += [out / "views.png", out / "rotations.png"]
     times = ", ".join(f"{k} {v:.2f} s" for k, v in progress.times.items())
@@ -552,9 +553,3 @@ def _cmd_reconstruct(args) -> int:
     (out / "report.txt").write_text(text + "\n")
     print(text)
     return 0
-
-
-def _mask_kw(mask_np):
-    import jax.numpy as jnp
-
-    return {} if bool(mask_np.all()) else {"mask": jnp.asarray(mask_np)}

@@ -13,7 +13,7 @@ def test_hotel_loads():
     h = sj.data.load_hotel()
     assert (h.num_frames, h.num_points) == (51, 491)
     assert h.mask.all() and h.missing_fraction == 0.0 and h.weights is None
-    assert h.focal == sj.data.HOTEL_FOCAL_ASSUMED and h.principal_point == (256.0, 240.0)
+    assert h.focal == sj.data.HOTEL_FOCAL_ASSUMED == 10000.0 and h.principal_point == (256.0, 240.0)
     np.testing.assert_array_equal(h.pixels[0, 0], [133.0, 280.0])  # first row of the file
     w, hgt = sj.data.HOTEL_IMAGE_SIZE
     assert np.all((h.pixels[..., 0] >= 0) & (h.pixels[..., 0] <= w))

@@ -30,8 +30,14 @@ HOTEL_IMAGE_SIZE = (512, 480)
 """Width and height of the hotel images in pixels."""
 HOTEL_PRINCIPAL_POINT = (256.0, 240.0)
 """Assumed principal point of the hotel sequence: the image centre."""
-HOTEL_FOCAL_ASSUMED = 1500.0
-"""Assumed focal length of the hotel sequence in pixels (not known; see the data README)."""
+HOTEL_FOCAL_ASSUMED = 10000.0
+"""Assumed focal length of the hotel sequence in pixels (not known; see the data README).
+
+Chosen from the data: after section 7.1's rejection of the badly tracked features, the RMS error of the
+perspective refinement falls as the assumed focal length grows and is flat from about 10,000 px on
+(0.468 px at 1500 px, 0.444 at 3000, 0.436 at 5000, 0.433 at 10,000, 0.432 at 20,000 and beyond, against
+0.433 px for paraperspective): no perspective distortion is measurable, so a long focal length (a field of
+view of about 3 degrees) is assumed. Shorter ones fit worse than paraperspective."""
 
 
 def _data_file(name: str) -> Path:

@@ -13,7 +13,8 @@ Outputs (in ``sfm_jax/data/`` unless another directory is given):
 * ``example_tracks.csv``: ``frame,point,u,v`` in pixels, 4 decimals;
 * ``example_tracks.json``: the intrinsics sidecar ``{"focal": 600, "principal_point": [240, 180], ...}``;
 * ``example_truth.npz``: the true ``rotations`` ``(F, 3, 3)`` (rows i_f, j_f, k_f), ``positions``
-  ``(F, 3)``, ``points`` ``(P, 3)`` (centroid at the origin) and the indices of the two faulty tracks, ``outliers``.
+  ``(F, 3)``, ``points`` ``(P, 3)`` (centroid at the origin) and ``outliers``, the indices of the two
+  faulty tracks.
 
 Only numpy is used, with a fixed seed: the CSV and JSON are reproducible byte for byte, the NPZ value
 for value.

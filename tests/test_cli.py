@@ -1,0 +1,154 @@
+"""Tests for the sfm-jax command line (sfm_jax.cli): help, errors, and each subcommand end to end."""
+
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import sfm_jax as sj
+from sfm_jax import cli
+
+SUBCOMMANDS = ("demo", "study", "analyze", "reconstruct")
+
+
+def _options(parser):
+    return [s for a in parser._actions for s in a.option_strings if s.startswith("--")]
+
+
+def _subparsers(parser):
+    for action in parser._actions:
+        if hasattr(action, "choices") and isinstance(action.choices, dict):
+            return action.choices
+    raise AssertionError("no subcommands")
+
+
+# ---------------------------------------------------------------------------- help and errors
+
+
+def test_help_lists_commands(capsys):
+    assert cli.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for name in SUBCOMMANDS:
+        assert name in out
+
+
+@pytest.mark.parametrize("name", SUBCOMMANDS)
+def test_help_documents_every_option(capsys, name):
+    assert cli.main([name, "--help"]) == 0
+    out = capsys.readouterr().out
+    sub = _subparsers(cli.build_parser())[name]
+    for action in sub._actions:
+        for opt in action.option_strings:
+            assert opt in out
+        if action.option_strings and action.help is None:
+            raise AssertionError(f"{name} {action.option_strings} has no help text")
+    for opt in _options(sub):
+        assert re.search(re.escape(opt) + r"\b", out), opt
+
+
+def test_version(capsys):
+    assert cli.main(["--version"]) == 0
+    assert "sfm-jax" in capsys.readouterr().out
+
+
+def _one_line_error(capsys, argv, match):
+    rc = cli.main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert re.search(match, lines[0]), lines[0]
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        ([], "required: COMMAND"),
+        (["frobnicate"], "invalid choice: 'frobnicate'"),
+        (["demo", "--trials", "0"], "--trials: must be a positive integer; got '0'"),
+        (["study", "fig7"], "invalid choice: 'fig7'"),
+        (["reconstruct"], "required: TRACKS"),
+        (["reconstruct", "x.csv", "--focal", "-3"], "--focal: must be a positive number"),
+        (["reconstruct", "x.csv", "--model", "weak"], "invalid choice: 'weak'"),
+        (["analyze", "x.csv", "--cx", "nan"], "--cx: must be finite"),
+    ],
+)
+def test_usage_errors(capsys, argv, match):
+    _one_line_error(capsys, argv, match)
+
+
+def test_missing_file(capsys, tmp_path):
+    line = _one_line_error(capsys, ["reconstruct", str(tmp_path / "none.csv")], "no such file")
+    assert line.startswith("sfm-jax reconstruct: error:")
+
+
+def test_no_focal(capsys, tmp_path):
+    path = tmp_path / "t.csv"
+    t = sj.data.load_example()
+    sj.io.save_tracks(path, t, sidecar=False)
+    _one_line_error(capsys, ["analyze", str(path)], "focal length is not known: pass --focal")
+    _one_line_error(capsys, ["analyze", str(path), "--focal", "600", "--cx", "3"], "give both --cx and --cy")
+
+
+def test_malformed_file(capsys, tmp_path):
+    path = tmp_path / "bad.csv"
+    path.write_text("frame,point,u,v\n0,0,1,2\n1,0,1,x\n")
+    _one_line_error(
+        capsys, ["reconstruct", str(path), "--focal", "500"], r"bad.csv: line 3: v must be a number"
+    )
+
+
+def test_python_m_entry_point():
+    proc = subprocess.run(
+        [sys.executable, "-m", "sfm_jax", "--help"], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0 and "reconstruct" in proc.stdout
+    proc = subprocess.run(
+        [sys.executable, "-m", "sfm_jax", "nope"], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1
+
+
+# ---------------------------------------------------------------------------- subcommands end to end
+
+
+def test_analyze_example(capsys):
+    assert cli.main(["analyze", str(sj.data.example_path())]) == 0
+    out = capsys.readouterr().out
+    assert "24 frames x 40 points" in out and "general" in out
+
+
+def test_reconstruct_example_end_to_end(capsys, tmp_path):
+    """The shipped synthetic example through the whole pipeline: factorize, refine, reject, save, plot."""
+    out = tmp_path / "ex"
+    rc = cli.main(["reconstruct", str(sj.data.example_path()), "--refine", "--out", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    report = captured.out
+    assert "24 frames x 40 points" in report and "30.7% missing" in report
+    assert "case 'general'" in report
+    for name in ("reconstruction.npz", "reconstruction.json", "points.ply", "views.png", "rotations.png"):
+        assert (out / name).stat().st_size > 0
+    assert (out / "report.txt").read_text().strip() == report.strip()
+    assert "[1/" in captured.err  # progress lines
+    # section 7.1 rejection finds exactly the two faulty tracks of the example
+    truth = sj.data.example_truth()
+    kept = np.loadtxt(out / "kept_points.txt", dtype=int)
+    assert sorted(set(range(40)) - set(kept.tolist())) == sorted(truth["outliers"].tolist())
+    # the saved refined reconstruction explains the kept tracks at the noise level (0.5 px)
+    recon = sj.io.load_reconstruction(out / "reconstruction.npz")
+    assert recon.model == "perspective" and bool(recon.result == sj.RESULTS.successful)
+    rms = [float(x) for x in re.findall(r"RMS ([0-9.]+) px", report)]
+    assert rms and 0.3 < rms[-1] < 0.7
+    json_recon = sj.io.load_reconstruction(out / "reconstruction.json")
+    np.testing.assert_array_equal(np.asarray(json_recon.points), np.asarray(recon.points))
+    verts, _ = sj.io.load_ply(out / "points.ply")
+    assert verts.shape == (recon.points.shape[0] + 24, 3)
+    # the recovered rotations match the truth (in the first-frame gauge) to well under a degree
+    R_true = truth["rotations"] @ truth["rotations"][0].T
+    E = np.asarray(recon.rotations) @ np.swapaxes(R_true, 1, 2)
+    angle = np.degrees(np.arccos(np.clip((np.trace(E, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert angle.max() < 1.0, angle

@@ -1,0 +1,354 @@
+"""Tests of sfm_jax.refine: perspective refinement (Poelman & Kanade 1997 section 5).
+
+Most tests share one small shape (F, P) = (10, 16) so that the solver compiles once per option set.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import similarity_align
+
+import sfm_jax as sj
+from sfm_jax import metrics, synthetic
+from sfm_jax._results import RESULTS
+from sfm_jax.reconstruction import Reconstruction
+from sfm_jax.refine import canonical_gauge
+from sfm_jax.rotations import rotation_from_axis_angle
+
+F, P = 10, 16
+
+
+def _allow():
+    # sj.project broadcasts (P, 3) - (3,) (camera.py); the synthetic scenes call it.
+    return jax.numpy_rank_promotion("allow")
+
+
+def _scene(seed=0, noise=0.0, depth=4.0, nF=F, nP=P):
+    with _allow():
+        return synthetic.random_scene(
+            jax.random.PRNGKey(seed), "perspective", nF, nP, depth=depth, noise=noise
+        )
+
+
+def _pk_scene(depth, seed=3):
+    with _allow():
+        return synthetic.poelman_kanade_scene(jax.random.PRNGKey(seed), depth, noise_px=2.0)
+
+
+def _perturbed(scene, sigma=0.03, seed=1):
+    """A user's own Reconstruction: the truth with its cameras and points perturbed."""
+    rng = np.random.default_rng(seed)
+    nF, nP = scene.rotations.shape[0], scene.points.shape[0]
+    dR = jax.vmap(rotation_from_axis_angle)(jnp.asarray(rng.normal(0, sigma, (nF, 3))))
+    R = jnp.einsum("fij,fjk->fik", dR, scene.rotations)
+    t = scene.positions + sigma * jnp.asarray(rng.normal(size=(nF, 3)))
+    S = scene.points + sigma * jnp.asarray(rng.normal(size=(nP, 3)))
+    return Reconstruction(
+        rotations=R,
+        positions=t,
+        points=S,
+        depths=jnp.ones(nF),
+        M=jnp.zeros((2 * nF, 3)),
+        T=jnp.zeros(2 * nF),
+        singular_values=jnp.zeros(min(2 * nF, nP)),
+        Q=jnp.eye(3),
+        result=RESULTS.successful,
+        model="paraperspective",
+    )
+
+
+def _errors(rec, scene):
+    with _allow():
+        return metrics.errors(rec, scene)
+
+
+def _truth_in_gauge(scene):
+    T = -jnp.einsum("fij,fj->fi", scene.rotations, scene.positions)
+    return canonical_gauge(scene.rotations, T, scene.points)
+
+
+def _assert_exact(rec, scene, tol):
+    R, T, S = _truth_in_gauge(scene)
+    positions = -jnp.einsum("fji,fj->fi", R, T)
+    assert np.all(np.isfinite(np.asarray(rec.points)))
+    np.testing.assert_allclose(rec.points, S, atol=tol)
+    np.testing.assert_allclose(rec.rotations, R, atol=tol)
+    np.testing.assert_allclose(rec.positions, positions, atol=tol)
+
+
+# ------------------------------------------------------------------------------------------------ exact
+
+
+@pytest.mark.parametrize("linear_solver", ["cholesky", "pcg"])
+def test_noiseless_perturbed_start_returns_exact_scene(linear_solver):
+    scene = _scene()
+    rec = sj.refine(scene.tracks, _perturbed(scene), linear_solver=linear_solver)
+    assert rec.result == RESULTS.successful
+    assert rec.model == "perspective"
+    assert isinstance(rec.stats, sj.RefineStats)
+    _assert_exact(rec, scene, 1e-8)
+    assert float(rec.stats.rms) < 1e-10
+    assert float(rec.stats.final_cost) < 1e-18 < float(rec.stats.initial_cost)
+    assert int(rec.stats.num_accepted) >= 1
+    assert int(rec.stats.num_steps) >= int(rec.stats.num_accepted) + int(rec.stats.num_rejected)
+
+
+def test_gauge_of_the_result():
+    scene = _scene(noise=1e-3)
+    rec = sj.refine(scene.tracks, _perturbed(scene))
+    np.testing.assert_allclose(rec.rotations[0], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(jnp.mean(rec.points, axis=0), 0.0, atol=1e-12)
+    np.testing.assert_allclose(rec.depths[0], 1.0, atol=1e-12)
+    # depths are the centroid's: z_f = -t_f . k_f
+    np.testing.assert_allclose(rec.depths, -jnp.einsum("fj,fj->f", rec.positions, rec.rotations[:, 2]))
+    # the reconstruction explains the tracks through sj.project with its own model
+    with _allow():
+        proj = sj.project(rec.points, rec.rotations, rec.positions, rec.model)
+    rms = jnp.sqrt(jnp.mean((proj - scene.tracks) ** 2))
+    np.testing.assert_allclose(rms, rec.stats.rms, rtol=1e-10)
+    # M, T: the paraperspective linearisation (eqs. 20, 21) projects the centroid exactly
+    x = rec.T[:F]
+    np.testing.assert_allclose(x, -jnp.einsum("fj,fj->f", rec.positions, rec.rotations[:, 0]) / rec.depths)
+
+
+def test_euler_angles_of_the_refined_rotations_round_trip():
+    from sfm_jax.rotations import euler_from_rotation, rotation_from_euler
+
+    scene = _scene(noise=1e-3)
+    rec = sj.refine(scene.tracks, _perturbed(scene))
+    ang = jax.vmap(euler_from_rotation)(rec.rotations)
+    np.testing.assert_allclose(ang[0], 0.0, atol=1e-12)  # alpha_1 = beta_1 = gamma_1 = 0 (section 5.2)
+    back = jax.vmap(rotation_from_euler)(ang[:, 0], ang[:, 1], ang[:, 2])
+    np.testing.assert_allclose(back, rec.rotations, atol=1e-10)
+
+
+# ------------------------------------------------------------------------------------- paper scenario
+
+
+@pytest.mark.parametrize("depth", [3.0, 10.0])
+def test_paraperspective_start_reaches_noise_level(depth):
+    scene = _pk_scene(depth)
+    with _allow():  # factorize scores the mirror pair with sj.project
+        para = sj.factorize(scene.tracks, "paraperspective", throw=False)
+    rec = sj.refine(scene.tracks, para)
+    assert rec.result == RESULTS.successful
+    rms_px = float(rec.stats.rms * scene.focal_px)
+    # The least-squares residual of 2FP observations with 6F + 3P - 7 free parameters: ~0.96 sigma.
+    assert 0.85 * 2.0 < rms_px < 1.1 * 2.0
+    assert float(rec.stats.initial_rms * scene.focal_px) > rms_px
+    e_para = _errors(para, scene)
+    e_ref = _errors(rec, scene)
+    assert float(e_ref.shape) < 0.5 * float(e_para.shape)
+    assert float(e_ref.rotation) < float(e_para.rotation)
+    # the mirror solution was refined too and is the worse one
+    assert rec.mirror is not None and rec.mirror.mirror is None
+    assert float(rec.stats.final_cost) <= float(rec.mirror.stats.final_cost)
+
+
+def test_try_mirror_false_skips_the_mirror():
+    scene = _pk_scene(3.0)
+    with _allow():  # factorize scores the mirror pair with sj.project
+        para = sj.factorize(scene.tracks, "paraperspective", throw=False)
+    rec = sj.refine(scene.tracks, para, try_mirror=False)
+    assert rec.mirror is None
+
+
+# --------------------------------------------------------------------------------------- both methods
+
+
+def test_both_methods_reach_the_same_minimum():
+    scene = _scene(noise=2e-3, seed=4)
+    init = _perturbed(scene, seed=5)
+    joint = sj.refine(scene.tracks, init, rtol=1e-14, atol=1e-16)
+    alt = sj.refine(scene.tracks, init, method="alternating", rtol=1e-14, max_steps=3000, throw=False)
+    assert alt.result in (RESULTS.successful, RESULTS.not_converged)
+    assert alt.stats.method == "alternating" and joint.stats.method == "joint"
+    np.testing.assert_allclose(alt.stats.final_cost, joint.stats.final_cost, rtol=1e-6)
+    np.testing.assert_allclose(alt.points, joint.points, atol=1e-4)
+    np.testing.assert_allclose(alt.rotations, joint.rotations, atol=1e-4)
+    # joint LM takes far fewer iterations than the alternating sweeps
+    assert int(joint.stats.num_steps) < int(alt.stats.num_steps)
+
+
+def test_cholesky_and_pcg_agree():
+    scene = _scene(noise=2e-3, seed=6)
+    init = _perturbed(scene, seed=7)
+    a = sj.refine(scene.tracks, init, linear_solver="cholesky", rtol=1e-12)
+    b = sj.refine(scene.tracks, init, linear_solver="pcg", rtol=1e-12)
+    assert a.stats.linear_solver == "cholesky" and b.stats.linear_solver == "pcg"
+    assert int(b.stats.cg_iterations) > 0 and int(a.stats.cg_iterations) == 0
+    np.testing.assert_allclose(a.stats.final_cost, b.stats.final_cost, rtol=1e-8)
+    np.testing.assert_allclose(a.points, b.points, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------ masks and losses
+
+
+def test_missing_entries_mask_and_nan_agree_and_recover():
+    scene = _scene(seed=8)
+    rng = np.random.default_rng(0)
+    mask = rng.random((F, P)) > 0.3  # 30% missing
+    mask[:, :] |= np.eye(F, P, dtype=bool)  # keep every point and frame observed a few times
+    assert mask.sum(1).min() >= 3 and mask.sum(0).min() >= 2
+    init = _perturbed(scene, seed=9)
+    garbage = jnp.where(jnp.asarray(mask)[..., None], scene.tracks, 1e3)
+    rec_mask = sj.refine(garbage, init, mask=mask)
+    nan_tracks = jnp.where(jnp.asarray(mask)[..., None], scene.tracks, jnp.nan)
+    rec_nan = sj.refine(nan_tracks, init)
+    assert rec_mask.result == RESULTS.successful and rec_nan.result == RESULTS.successful
+    assert int(rec_mask.stats.num_observations) == int(mask.sum())
+    _assert_exact(rec_mask, scene, 1e-8)
+    np.testing.assert_allclose(rec_nan.points, rec_mask.points, atol=1e-12)
+
+
+def test_too_few_observations_reported():
+    scene = _scene(seed=10, noise=1e-3)
+    mask = np.ones((F, P), bool)
+    mask[1:, 0] = False  # point 0 seen in a single frame: not determined
+    rec = sj.refine(scene.tracks, _perturbed(scene), mask=mask, throw=False)
+    assert rec.result == RESULTS.insufficient_data
+    with pytest.raises(Exception, match="Too few observations"):
+        sj.refine(scene.tracks, _perturbed(scene), mask=mask)
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_robust_losses_resist_gross_outliers(loss):
+    scene = _scene(seed=11, noise=1e-3)
+    rng = np.random.default_rng(1)
+    bad = rng.random((F, P)) < 0.1  # 10% gross outliers
+    kick = 0.3 * rng.choice([-1.0, 1.0], size=(F, P, 2))
+    tracks = jnp.where(jnp.asarray(bad)[..., None], scene.tracks + kick, scene.tracks)
+    init = _perturbed(scene, seed=12)
+    clean = sj.refine(scene.tracks, init)
+    plain = sj.refine(tracks, init, throw=False)
+    robust = sj.refine(tracks, init, loss=loss, loss_scale=5e-3, throw=False)
+    assert robust.result == RESULTS.successful
+    e_plain = float(jnp.max(jnp.abs(plain.points - clean.points)))
+    e_robust = float(jnp.max(jnp.abs(robust.points - clean.points)))
+    assert e_robust < 0.1 * e_plain
+    assert e_robust < 5e-3
+    # the default scale (from the median error at the start) works too
+    auto = sj.refine(tracks, init, loss=loss, throw=False)
+    assert float(jnp.max(jnp.abs(auto.points - clean.points))) < 0.2 * e_plain
+
+
+def test_reject_outliers_flags_badly_tracked_features():
+    scene = _scene(seed=13, noise=1e-3)
+    rng = np.random.default_rng(2)
+    tracks = np.asarray(scene.tracks).copy()
+    bad = [2, 7]
+    tracks[:, bad] += rng.normal(0, 0.05, (F, len(bad), 2))
+    init = _perturbed(scene, seed=14)
+    rec = sj.refine(tracks, init, throw=False)
+    out = sj.reject_outliers(tracks, rec, factor=2.0)
+    assert isinstance(out, sj.refine.OutlierRejection)
+    assert not np.any(np.asarray(out.keep)[bad])
+    assert np.sum(~np.asarray(out.keep)) <= 4
+    again = sj.refine(tracks, rec, mask=out.mask)
+    assert again.result == RESULTS.successful  # the dropped features have no observations: ignored
+    keep = np.asarray(out.keep)
+
+    def kept_error(r):
+        src, dst = np.asarray(r.points)[keep], np.asarray(scene.points)[keep]
+        c, R, t = similarity_align(src, dst)
+        return np.sqrt(np.mean(np.sum((c * src @ R.T + t - dst) ** 2, axis=1)))
+
+    assert kept_error(again) < 0.2 * kept_error(rec)
+
+
+# --------------------------------------------------------------------------------------------- failures
+
+
+def test_point_behind_camera_gives_clear_result():
+    scene = _scene(seed=15, noise=1e-3)
+    init = _perturbed(scene, seed=16)
+    t = init.positions.at[0].set(init.points[0] + 0.5 * init.rotations[0, 2])  # point 0 behind camera 0
+    bad = eqx.tree_at(lambda r: r.positions, init, t)
+    rec = sj.refine(scene.tracks, bad, throw=False)
+    assert rec.result == RESULTS.behind_camera
+    with pytest.raises(Exception, match="behind"):
+        sj.refine(scene.tracks, bad)
+
+
+def test_nan_init_gives_nonfinite_result():
+    scene = _scene(seed=17)
+    init = _perturbed(scene)
+    bad = eqx.tree_at(lambda r: r.points, init, init.points.at[3, 1].set(jnp.nan))
+    for method in ["joint", "alternating"]:
+        rec = sj.refine(scene.tracks, bad, method=method, throw=False)
+        assert rec.result == RESULTS.nonfinite
+        assert rec.stats.result == RESULTS.nonfinite
+
+
+def test_step_limit_gives_not_converged():
+    scene = _scene(seed=18, noise=1e-3)
+    rec = sj.refine(scene.tracks, _perturbed(scene, sigma=0.1), max_steps=1, throw=False)
+    assert rec.result == RESULTS.not_converged
+    assert np.all(np.isfinite(np.asarray(rec.points)))
+
+
+def test_bad_static_input_raises():
+    scene = _scene()
+    init = _perturbed(scene)
+    with pytest.raises(ValueError, match="method"):
+        sj.refine(scene.tracks, init, method="newton")
+    with pytest.raises(ValueError, match="loss"):
+        sj.refine(scene.tracks, init, loss="l1")
+    with pytest.raises(ValueError, match=r"tracks.*\(F, P, 2\)"):
+        sj.refine(scene.tracks[..., 0], init)
+    with pytest.raises(ValueError, match="mask"):
+        sj.refine(scene.tracks, init, mask=np.ones((F, P + 1), bool))
+    with pytest.raises(ValueError, match="init.points"):
+        sj.refine(scene.tracks[:, :-1], init)
+    with pytest.raises(ValueError, match="Reconstruction"):
+        sj.refine(scene.tracks, {"points": init.points})
+
+
+# ------------------------------------------------------------------------------------ differentiability
+
+
+def test_implicit_gradient_matches_finite_differences():
+    scene = _scene(seed=20, noise=2e-3, nF=5, nP=8)
+    init = _perturbed(scene, seed=21)
+    weights = jnp.asarray(np.random.default_rng(3).normal(size=(8, 3)))
+
+    def f(tracks):
+        rec = sj.refine(tracks, init, rtol=1e-14, atol=1e-14, try_mirror=False, throw=False)
+        return jnp.sum(weights * rec.points) + jnp.sum(rec.depths)
+
+    tracks = scene.tracks
+    g = jax.grad(f)(tracks)
+    assert np.all(np.isfinite(np.asarray(g)))
+    rng = np.random.default_rng(4)
+    eps = 1e-6
+    for _ in range(3):
+        d = jnp.asarray(rng.normal(size=tracks.shape))
+        fd = (f(tracks + eps * d) - f(tracks - eps * d)) / (2 * eps)
+        np.testing.assert_allclose(jnp.sum(g * d), fd, rtol=1e-4, atol=1e-6)
+    # forward mode through the same implicit derivative
+    d = jnp.asarray(rng.normal(size=tracks.shape))
+    _, jvp = jax.jvp(f, (tracks,), (d,))
+    np.testing.assert_allclose(jvp, jnp.sum(g * d), rtol=1e-8)
+
+
+def test_public_names():
+    assert callable(sj.refine)
+    assert sj.reject_outliers is sj.refine.reject_outliers
+    assert sj.RefineStats is sj.refine.RefineStats
+    # the module is callable too, whichever the package attribute holds
+    import sfm_jax.refine as module
+
+    assert callable(module)
+
+
+def test_enable_compilation_cache(tmp_path):
+    prev = jax.config.jax_compilation_cache_dir
+    try:
+        path = sj.refine.enable_compilation_cache(str(tmp_path / "cache"))
+        assert jax.config.jax_compilation_cache_dir == path
+    finally:
+        jax.config.update("jax_compilation_cache_dir", prev)

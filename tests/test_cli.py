@@ -141,7 +141,7 @@ def test_reconstruct_example_end_to_end(capsys, tmp_path):
     # the saved refined reconstruction explains the kept tracks at the noise level (0.5 px)
     recon = sj.io.load_reconstruction(out / "reconstruction.npz")
     assert recon.model == "perspective" and bool(recon.result == sj.RESULTS.successful)
-    rms = [float(x) for x in re.findall(r"RMS ([0-9.]+) px", report)]
+    rms = [float(x) for x in re.findall(r"error ([0-9.]+) px", report)]
     assert rms and 0.3 < rms[-1] < 0.7
     json_recon = sj.io.load_reconstruction(out / "reconstruction.json")
     np.testing.assert_array_equal(np.asarray(json_recon.points), np.asarray(recon.points))
@@ -152,3 +152,64 @@ def test_reconstruct_example_end_to_end(capsys, tmp_path):
     E = np.asarray(recon.rotations) @ np.swapaxes(R_true, 1, 2)
     angle = np.degrees(np.arccos(np.clip((np.trace(E, axis1=1, axis2=2) - 1) / 2, -1, 1)))
     assert angle.max() < 1.0, angle
+
+
+@pytest.mark.slow
+def test_study_fig6(capsys, tmp_path):
+    assert cli.main(["study", "fig6", "--trials", "1", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "fig6.png" in out and (tmp_path / "fig6.png").stat().st_size > 0
+    text = (tmp_path / "fig6.csv").read_text()
+    assert text.splitlines()[0].count(",") >= 5 and len(text.splitlines()) > 10
+
+
+@pytest.mark.slow
+def test_demo(capsys, tmp_path):
+    assert cli.main(["demo", "--trials", "1", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "paraperspective" in out and (tmp_path / "fig5.png").exists()
+
+
+@pytest.mark.slow
+def test_reconstruct_hotel(capsys, tmp_path):
+    """The real CMU hotel tracks through the pipeline with the assumed focal length (data README)."""
+    argv = ["reconstruct", str(sj.data.hotel_path()), "--focal", "10000", "--cx", "256", "--cy", "240"]
+    assert cli.main([*argv, "--refine", "--out", str(tmp_path)]) == 0
+    report = capsys.readouterr().out
+    assert "51 frames x 491 points" in report and "case 'general'" in report
+    rms = [float(x) for x in re.findall(r"error ([0-9.]+) px", report)]
+    assert 2.2 < rms[0] < 2.4  # all features: the best rank-3 fit (data README: 2.31 px)
+    assert rms[-1] < 0.6  # after section 7.1's rejection of the badly tracked features
+    kept = np.loadtxt(tmp_path / "kept_points.txt", dtype=int)
+    assert 460 < kept.size < 480
+
+
+def test_reconstruction_plots(tmp_path):
+    """The plots reconstruct writes, from a known scene (no solver)."""
+    truth = sj.data.example_truth()
+    F, P = truth["rotations"].shape[0], truth["points"].shape[0]
+    recon = sj.Reconstruction(
+        rotations=truth["rotations"],
+        positions=truth["positions"],
+        points=truth["points"],
+        depths=np.ones(F),
+        M=np.zeros((2 * F, 3)),
+        T=np.zeros(2 * F),
+        singular_values=np.ones(3),
+        Q=np.eye(3),
+        result=sj.RESULTS.successful,
+        model="perspective",
+    )
+    keep = np.ones(P, dtype=bool)
+    keep[truth["outliers"]] = False
+    fig = sj.plotting.plot_views(recon, tmp_path / "v.png", keep=keep)
+    assert len(fig.axes) == 4 and (tmp_path / "v.png").stat().st_size > 0
+    fig = sj.plotting.plot_top_views({"a": recon, "b": recon}, tmp_path / "t.png", cameras=True)
+    assert len(fig.axes) == 2
+    fig = sj.plotting.plot_rotation_angles(recon, tmp_path / "r.png", truth=truth["rotations"])
+    assert len(fig.axes) == 3
+    angles = sj.plotting.rotation_angles_deg(recon)
+    assert angles.shape == (F, 3) and np.all(np.isfinite(angles))
+    # eq. 44 angles invert rotation_from_euler
+    R = sj.rotations.rotation_from_euler(0.1, -0.2, 0.3)
+    np.testing.assert_allclose(sj.plotting.rotation_angles_deg(R[None])[0], np.rad2deg([0.1, -0.2, 0.3]))

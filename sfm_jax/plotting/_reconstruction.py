@@ -40,19 +40,21 @@ def _as_mapping(recons):
     return {getattr(recons, "model", "reconstruction"): recons}
 
 
-def _draw(ax, points, positions, rotations, a, b, sign_b, keep, arrow):
+def _draw(ax, points, positions, rotations, a, b, sign_b, keep, arrow, cameras=True):
     pts = np.asarray(points)
     cams = np.asarray(positions)
     if keep is not None:
         ax.scatter(pts[~keep, a], sign_b * pts[~keep, b], s=10, c="tab:orange", marker="x", label="rejected")
         pts = pts[keep]
     ax.scatter(pts[:, a], sign_b * pts[:, b], s=6, c="0.3", label="points")
-    ax.plot(cams[:, a], sign_b * cams[:, b], "-", c="tab:red", lw=1.2, label="camera path")
-    ax.plot(cams[:1, a], sign_b * cams[:1, b], "o", c="tab:red", ms=5, label="first frame")
-    if arrow and rotations is not None:  # viewing directions k_f, every few frames
+    if cameras:
+        ax.plot(cams[:, a], sign_b * cams[:, b], "-", c="tab:red", lw=1.2, label="camera path")
+        ax.plot(cams[:1, a], sign_b * cams[:1, b], "o", c="tab:red", ms=5, label="first frame")
+    if cameras and arrow and rotations is not None:  # viewing directions k_f, every few frames
         R = np.asarray(rotations)
         step = max(len(cams) // 8, 1)
-        scale = 0.15 * max(np.ptp(pts[:, a]), np.ptp(pts[:, b]), 1e-12)
+        extent = np.concatenate([pts[:, [a, b]], cams[:, [a, b]]])
+        scale = 0.08 * max(np.ptp(extent[:, 0]), np.ptp(extent[:, 1]), 1e-12)
         ax.quiver(
             cams[::step, a],
             sign_b * cams[::step, b],
@@ -71,6 +73,9 @@ def _draw(ax, points, positions, rotations, a, b, sign_b, keep, arrow):
 def plot_views(recon, path=None, *, title=None, keep=None, arrows=True):
     """Top and side views of a reconstruction's points with the camera path.
 
+    The first row shows the whole scene (points, camera path, viewing directions k_f); the second row the
+    same views zoomed on the points (in a distant view the object is small beside the camera path).
+
     Args:
         recon: a :class:`~sfm_jax.reconstruction.Reconstruction` (unbatched).
         path: where to write the figure (PNG, PDF, ...); None to only return it.
@@ -82,30 +87,35 @@ def plot_views(recon, path=None, *, title=None, keep=None, arrows=True):
     Returns:
         The :class:`matplotlib.figure.Figure`.
     """
-    fig, axes = _figure(1, 2, (10, 4.6))
+    fig, axes = _figure(2, 2, (10, 9))
     keep = None if keep is None else np.asarray(keep, dtype=bool)
-    top, side = axes[0]
-    _draw(top, recon.points, recon.positions, recon.rotations, 0, 2, 1.0, keep, arrows)
-    top.set_xlabel("x (right)")
-    top.set_ylabel("z (depth)")
-    top.set_title("top view")
-    _draw(side, recon.points, recon.positions, recon.rotations, 2, 1, -1.0, keep, arrows)
-    side.set_xlabel("z (depth)")
-    side.set_ylabel("-y (up)")
-    side.set_title("side view")
-    top.legend(loc="best", fontsize=7)
+    for row, cameras in ((0, True), (1, False)):
+        top, side = axes[row]
+        _draw(top, recon.points, recon.positions, recon.rotations, 0, 2, 1.0, keep, arrows, cameras)
+        top.set_xlabel("x (right)")
+        top.set_ylabel("z (depth)")
+        _draw(side, recon.points, recon.positions, recon.rotations, 2, 1, -1.0, keep, arrows, cameras)
+        side.set_xlabel("z (depth)")
+        side.set_ylabel("-y (up)")
+        what = "scene" if cameras else "points"
+        top.set_title(f"top view ({what})")
+        side.set_title(f"side view ({what})")
+    axes[0, 0].legend(loc="best", fontsize=7)
     fig.suptitle(title if title is not None else f"{recon.model} reconstruction")
     return _save(fig, path)
 
 
-def plot_top_views(recons, path=None, *, title=None, arrows=True):
+def plot_top_views(recons, path=None, *, title=None, cameras=False, arrows=True):
     """Top views of several reconstructions side by side (e.g. orthographic, paraperspective, refined).
+
+    Like Poelman & Kanade 1997 Fig. 8: the points seen from above (x to the right, depth z up the page).
 
     Args:
         recons: a mapping ``label -> Reconstruction`` (or a sequence, labelled by model).
         path: where to write the figure; None to only return it.
         title: figure title.
-        arrows: draw viewing directions.
+        cameras: also draw the camera path (it sets the scale: the object is small in a distant view).
+        arrows: with ``cameras``, draw viewing directions.
 
     Returns:
         The :class:`matplotlib.figure.Figure`.
@@ -114,7 +124,7 @@ def plot_top_views(recons, path=None, *, title=None, arrows=True):
     n = len(recons)
     fig, axes = _figure(1, n, (4.2 * n, 4.4))
     for ax, (label, r) in zip(axes[0], recons.items(), strict=True):
-        _draw(ax, r.points, r.positions, r.rotations, 0, 2, 1.0, None, arrows)
+        _draw(ax, r.points, r.positions, r.rotations, 0, 2, 1.0, None, arrows, cameras)
         ax.set_title(label)
         ax.set_xlabel("x (right)")
         ax.set_ylabel("z (depth)")

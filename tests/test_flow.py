@@ -88,6 +88,33 @@ def test_example2_pseudo_orthographic_picks_solution_i():
     np.testing.assert_allclose(po.translation_ratio[:2], [-0.02, 0.02], atol=1e-15)
 
 
+def test_example3_four_points():
+    # errata.md: the quoted u0, v0 are half of the exact fit and the quoted ratios are inconsistent; the
+    # quoted p, q, omega of both solutions and the vertex depths agree up to the velocities' rounding.
+    xy = np.array([[0.4, 0.2], [-0.4, 0.4], [-0.2, -0.4], [0.6, -0.2]])
+    uv = np.array([[-0.105, -0.015], [0.036, 0.067], [-0.085, 0.112], [-0.196, -0.011]])
+    f = 2.0
+    res = fl.fit(xy, uv)
+    assert res.result == RESULTS.successful and float(res.residual) < 1e-25  # 4 points: exact
+    np.testing.assert_allclose(
+        res.params.as_array()[2:], [-0.162, 0.124, -0.120, -0.080, 0.019, 0.059], atol=2.5e-3
+    )
+    np.testing.assert_allclose(res.params.as_array()[:2], [2 * -0.037, 2 * 0.023], atol=2e-3)
+    sols = fl.recover(res.params, f)
+    quoted = {
+        (1.24, 0.65): ((-3, -5, -9), [(0.91, 1.46), (-0.21, 0.89), (-0.41, 0.80), (0.89, 1.44)]),
+        (-0.50, 0.30): ((-5, 5, -5), [(-0.13, 0.93), (0.38, 1.19), (-0.02, 0.99), (-0.31, 0.85)]),
+    }
+    for (p, q), (omega_deg, zs) in quoted.items():
+        k = int(np.argmin(np.abs(np.asarray(sols.p) - p)))
+        assert abs(float(sols.p[k]) - p) < 0.03 and abs(float(sols.q[k]) - q) < 0.03
+        np.testing.assert_allclose(np.degrees(sols.omega[k]), omega_deg, atol=0.25)
+        # z = f (p x + q y + r) / (f - p x - q y) (eq. A.2) = z0 + z1 r
+        den = f - float(sols.p[k]) * xy[:, 0] - float(sols.q[k]) * xy[:, 1]
+        z0 = f * (float(sols.p[k]) * xy[:, 0] + float(sols.q[k]) * xy[:, 1]) / den
+        np.testing.assert_allclose(np.stack([z0, f / den], -1), zs, atol=0.025)
+
+
 # ---------------------------------------------------------------- forward model
 
 

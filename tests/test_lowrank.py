@@ -1,0 +1,298 @@
+"""Tests of sfm_jax.lowrank: weighted low-rank factorization with missing data (damped Wiberg / RW2P)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sfm_jax as sj
+from sfm_jax.lowrank import affine_low_rank, low_rank
+
+
+def band_mask(m, n, missing, rng, min_len):
+    """Each column observed on one contiguous run of rows: features entering and leaving (a flyover)."""
+    length = max(min_len, int(round((1.0 - missing) * m)))
+    starts = np.sort(rng.integers(-length // 2, m - length // 2, size=n))
+    starts = np.clip(starts, 0, m - length)
+    rows = np.arange(m)[:, None]
+    return (rows >= starts[None]) & (rows < starts[None] + length)
+
+
+def low_rank_problem(m, n, r, noise, missing, seed):
+    rng = np.random.default_rng(seed)
+    U = rng.normal(size=(m, r))
+    V = rng.normal(size=(n, r))
+    clean = U @ V.T
+    W = clean + noise * rng.normal(size=(m, n))
+    mask = np.ones((m, n), bool) if missing == 0 else band_mask(m, n, missing, rng, r + 2)
+    return W, clean, mask
+
+
+def is_ok(result):
+    return np.asarray(result._value) == np.asarray(sj.RESULTS.successful._value)
+
+
+def kkt(W, mask, U, V):
+    """Stationarity of the masked cost in U and V, relative to the data scale."""
+    R = np.where(mask, U @ V.T - W, 0.0)
+    scale = np.linalg.norm(np.where(mask, W, 0.0)) * max(np.linalg.norm(U), np.linalg.norm(V))
+    return max(np.abs(R @ V).max(), np.abs(R.T @ U).max()) / scale
+
+
+# ---------------------------------------------------------------------------------------------
+# Complete data: the SVD solution.
+# ---------------------------------------------------------------------------------------------
+
+
+def test_full_data_matches_truncated_svd():
+    W, _, mask = low_rank_problem(20, 30, 3, 0.05, 0.0, 0)
+    res = low_rank(W, mask, 3, num_starts=3)
+    u, s, vt = np.linalg.svd(W)
+    best = (u[:, :3] * s[:3]) @ vt[:3]
+    assert res.U.shape == (20, 3) and res.V.shape == (30, 3)
+    assert res.rms.shape == (3,) and res.result._value.shape == (3,)
+    assert np.all(is_ok(res.result))
+    np.testing.assert_allclose(res.U @ res.V.T, best, atol=1e-8)
+    np.testing.assert_allclose(res.singular_values, s[:3], rtol=1e-8)
+    np.testing.assert_allclose(res.rms, np.sqrt(np.sum(s[3:] ** 2) / W.size), rtol=1e-8)
+    # balanced gauge: U^T U = V^T V = diag(s)
+    np.testing.assert_allclose(res.U.T @ res.U, np.diag(s[:3]), atol=1e-8)
+    np.testing.assert_allclose(res.V.T @ res.V, np.diag(s[:3]), atol=1e-8)
+
+
+def test_affine_full_data_is_registration_plus_svd():
+    W, _, mask = low_rank_problem(16, 25, 3, 0.05, 0.0, 1)
+    W = W + np.random.default_rng(2).normal(size=(16, 1)) * 3.0  # a translation per row
+    res = affine_low_rank(W, mask, num_starts=2)
+    T = W.mean(axis=1)  # eq. 25
+    u, s, vt = np.linalg.svd(W - T[:, None])
+    assert np.all(is_ok(res.result))
+    assert res.Mhat.shape == (16, 3) and res.Shat.shape == (3, 25) and res.T.shape == (16,)
+    np.testing.assert_allclose(res.T, T, atol=1e-8)
+    np.testing.assert_allclose(res.Mhat @ res.Shat, (u[:, :3] * s[:3]) @ vt[:3], atol=1e-8)
+    np.testing.assert_allclose(res.singular_values, s[:3], rtol=1e-8)
+    np.testing.assert_allclose(res.Shat.mean(axis=1), 0.0, atol=1e-10)
+    np.testing.assert_allclose(res.rms, np.sqrt(np.sum(s[3:] ** 2) / W.size), rtol=1e-8)
+
+
+# ---------------------------------------------------------------------------------------------
+# Missing data in a band: exact recovery, recovery at noise level, random starts.
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("missing", [0.5, 0.8])
+def test_band_noiseless_exact_completion(missing):
+    W, clean, mask = low_rank_problem(30, 60, 3, 0.0, missing, 3)
+    assert abs((1 - mask.mean()) - missing) < 0.1
+    res = low_rank(W, mask, 3, num_starts=4)
+    b = int(res.best)
+    assert is_ok(res.result)[b]
+    assert res.rms[b] < 1e-9 * np.abs(W).max()
+    # the missing entries are recovered too (the band overlaps determine the completion)
+    np.testing.assert_allclose(res.U @ res.V.T, clean, atol=1e-7 * np.abs(clean).max())
+
+
+@pytest.mark.parametrize(("missing", "m", "n"), [(0.5, 30, 60), (0.8, 40, 80)])
+def test_band_noise_level_recovery(missing, m, n):
+    sigma = 0.01
+    W, clean, mask = low_rank_problem(m, n, 3, sigma, missing, 5)
+    res = low_rank(W, mask, 3, num_starts=6)
+    b = int(res.best)
+    assert is_ok(res.result)[b]
+    nobs = mask.sum()
+    dof = 3 * (m + n - 3)
+    expected = sigma * np.sqrt((nobs - dof) / nobs)  # residual RMS of a least-squares fit at the optimum
+    assert 0.8 * expected < res.rms[b] < 1.1 * sigma
+    # the fit is closer to the clean matrix than the noise, on the observed entries
+    err = np.sqrt(np.mean(((res.U @ res.V.T) - clean)[mask] ** 2))
+    assert err < sigma
+    assert kkt(W, mask, np.asarray(res.U), np.asarray(res.V)) < 1e-8
+
+
+def test_most_random_starts_reach_the_best_optimum():
+    W, _, mask = low_rank_problem(30, 60, 3, 0.01, 0.5, 5)
+    res = low_rank(W, mask, 3, num_starts=10, key=jax.random.key(7))
+    rms = np.asarray(res.rms)
+    at_best = rms <= rms.min() * (1 + 1e-6)
+    assert at_best.mean() >= 0.8
+    assert np.all(is_ok(res.result))
+    assert int(res.best) == int(np.argmin(np.asarray(res.cost)))
+
+
+def test_starts_are_reproducible_and_key_dependent():
+    W, _, mask = low_rank_problem(20, 30, 2, 0.01, 0.5, 6)
+    a = low_rank(W, mask, 2, num_starts=2, key=jax.random.key(1))
+    b = low_rank(W, mask, 2, num_starts=2, key=jax.random.key(1))
+    c = low_rank(W, mask, 2, num_starts=2, key=jax.random.key(2))
+    np.testing.assert_array_equal(a.iterations, b.iterations)
+    np.testing.assert_allclose(a.U @ a.V.T, b.U @ b.V.T)
+    assert not np.array_equal(np.asarray(a.iterations), np.asarray(c.iterations)) or not np.allclose(
+        a.rms, c.rms, rtol=0, atol=0
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Weights.
+# ---------------------------------------------------------------------------------------------
+
+
+def test_weights_scale_invariant_and_zero_weight_is_missing():
+    W, _, mask = low_rank_problem(20, 30, 2, 0.02, 0.5, 8)
+    rng = np.random.default_rng(9)
+    w = rng.uniform(0.5, 2.0, size=W.shape)
+    a = low_rank(W, mask, 2, weights=w, num_starts=2)
+    b = low_rank(W, mask, 2, weights=7.0 * w, num_starts=2)
+    np.testing.assert_allclose(a.U @ a.V.T, b.U @ b.V.T, atol=1e-7)
+    np.testing.assert_allclose(a.rms, b.rms, rtol=1e-7)
+    # zero weight on some observed entries == those entries missing
+    drop = mask & (rng.uniform(size=W.shape) < 0.1)
+    keep = mask & ~drop
+    assert keep.sum(axis=0).min() >= 2 and keep.sum(axis=1).min() >= 2
+    c = low_rank(W, mask, 2, weights=np.where(drop, 0.0, w), num_starts=2)
+    d = low_rank(W, keep, 2, weights=w, num_starts=2)
+    np.testing.assert_allclose(c.U @ c.V.T, d.U @ d.V.T, atol=1e-7)
+
+
+def test_low_weight_on_an_outlier_downweights_it():
+    W, clean, mask = low_rank_problem(20, 30, 2, 0.0, 0.0, 10)
+    W = W.copy()
+    W[3, 4] += 50.0
+    w = np.ones_like(W)
+    w[3, 4] = 1e-10
+    res = low_rank(W, mask, 2, weights=w)
+    np.testing.assert_allclose(res.U @ res.V.T, clean, atol=1e-5)
+    plain = low_rank(W, mask, 2)
+    assert np.abs(plain.U @ plain.V.T - clean).max() > 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Statuses, degenerate input, dtype, jit.
+# ---------------------------------------------------------------------------------------------
+
+
+def test_insufficient_observations_reported_and_finite():
+    W, _, mask = low_rank_problem(15, 20, 3, 0.01, 0.0, 11)
+    mask = mask.copy()
+    mask[2:, 5] = False  # column 5 seen twice, rank 3
+    res = low_rank(W, mask, 3, num_starts=2)
+    assert np.all(np.asarray(res.result._value) == sj.RESULTS.insufficient_data._value)
+    assert np.all(np.isfinite(res.U)) and np.all(np.isfinite(res.V)) and np.all(np.isfinite(res.rms))
+    mask2 = np.ones_like(mask)
+    mask2[0, 3:] = False  # row 0 seen 3 times, rank 4
+    res2 = low_rank(W, mask2, 4)
+    assert np.all(np.asarray(res2.result._value) == sj.RESULTS.insufficient_data._value)
+    # affine: a point seen in a single frame (two rows)
+    mask3 = np.ones_like(mask)
+    mask3[2:, 7] = False
+    res3 = affine_low_rank(W, mask3)
+    assert np.all(np.asarray(res3.result._value) == sj.RESULTS.insufficient_data._value)
+
+
+def test_not_converged_when_step_cap_hit():
+    W, _, mask = low_rank_problem(20, 30, 3, 0.01, 0.6, 12)
+    res = low_rank(W, mask, 3, max_steps=2)
+    assert np.asarray(res.result._value)[0] == sj.RESULTS.not_converged._value
+    assert np.all(np.isfinite(res.U))
+
+
+def test_nan_in_unobserved_entries_and_mask_none():
+    W, clean, mask = low_rank_problem(20, 30, 2, 0.0, 0.5, 13)
+    Wn = np.where(mask, W, np.nan)
+    a = low_rank(Wn, mask, 2, num_starts=2)
+    b = low_rank(Wn, None, 2, num_starts=2)  # missing = non-finite
+    assert is_ok(a.result)[int(a.best)]
+    np.testing.assert_allclose(a.U @ a.V.T, clean, atol=1e-7)
+    np.testing.assert_allclose(b.U @ b.V.T, clean, atol=1e-7)
+    # a NaN under a true mask is treated as missing, not propagated
+    c = low_rank(Wn, np.ones_like(mask), 2, num_starts=2)
+    np.testing.assert_allclose(c.U @ c.V.T, clean, atol=1e-7)
+
+
+def test_all_zero_data_is_finite():
+    res = low_rank(np.zeros((6, 8)), np.ones((6, 8), bool), 2)
+    assert np.all(np.isfinite(res.U)) and np.all(np.isfinite(res.V))
+    assert float(res.rms[0]) == 0.0
+
+
+def test_float32_honoured():
+    W, _, mask = low_rank_problem(16, 20, 2, 0.01, 0.4, 14)
+    res = low_rank(W.astype(np.float32), mask, 2, num_starts=2)
+    assert res.U.dtype == jnp.float32 and res.V.dtype == jnp.float32 and res.rms.dtype == jnp.float32
+    b = int(res.best)
+    assert np.all(np.isfinite(res.U)) and res.rms[b] < 0.02
+    aff = affine_low_rank(W.astype(np.float32), mask)
+    assert aff.Mhat.dtype == jnp.float32 and aff.T.dtype == jnp.float32
+
+
+def test_under_jit_matches_eager():
+    W, _, mask = low_rank_problem(16, 24, 2, 0.01, 0.5, 15)
+    eager = low_rank(W, mask, 2)
+    jitted = jax.jit(lambda W, mask: low_rank(W, mask, 2))(jnp.asarray(W), jnp.asarray(mask))
+    np.testing.assert_allclose(jitted.U @ jitted.V.T, eager.U @ eager.V.T, atol=1e-7)
+    np.testing.assert_allclose(jitted.rms, eager.rms, rtol=1e-7)
+
+
+def test_affine_missing_noiseless_recovers_registration():
+    rng = np.random.default_rng(16)
+    F, P = 12, 40
+    M = rng.normal(size=(2 * F, 3))
+    S = rng.normal(size=(3, P))
+    T = rng.normal(size=(2 * F,)) * 5
+    full = M @ S + T[:, None]
+    vis = band_mask(F, P, 0.5, rng, 3)
+    mask = np.concatenate([vis, vis], axis=0)
+    res = affine_low_rank(np.where(mask, full, np.nan), mask, num_starts=3)
+    b = int(res.best)
+    assert is_ok(res.result)[b]
+    fit = res.Mhat @ res.Shat + res.T[:, None]
+    np.testing.assert_allclose(fit, full, atol=1e-7)
+    # gauge: centroid of all points at the origin -> T = row means of the complete W (eq. 25)
+    np.testing.assert_allclose(res.Shat.mean(axis=1), 0.0, atol=1e-9)
+    np.testing.assert_allclose(res.T, full.mean(axis=1), atol=1e-7)
+    np.testing.assert_allclose(
+        res.singular_values, np.linalg.svd(full - full.mean(1, keepdims=True))[1][:3], rtol=1e-7
+    )
+
+
+def test_affine_translation_is_a_fixed_ones_column():
+    """The affine fit is rank-4 low_rank with V's last column fixed to ones: its cost is at least the
+    unconstrained rank-4 cost, and it is stationary in T (the residual rows sum to zero), Shat and Mhat."""
+    rng = np.random.default_rng(17)
+    W, _, mask = low_rank_problem(16, 30, 3, 0.05, 0.5, 18)
+    W = W + rng.normal(size=(16, 1)) * 4.0
+    aff = affine_low_rank(W, mask, num_starts=3)
+    free = low_rank(W, mask, 4, num_starts=3)
+    assert float(free.rms[int(free.best)]) <= float(aff.rms[int(aff.best)]) + 1e-10
+    fit = aff.Mhat @ aff.Shat + aff.T[:, None]
+    R = np.where(mask, fit - W, 0.0)
+    # stationarity with respect to T (the ones column) and to Shat and Mhat
+    assert np.abs(R.sum(axis=1)).max() < 1e-6 * np.abs(W).max()
+    assert np.abs(R @ aff.Shat.T).max() < 1e-6 * np.abs(W).max() ** 2
+    assert np.abs(aff.Mhat.T @ R).max() < 1e-6 * np.abs(W).max() ** 2
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad input.
+# ---------------------------------------------------------------------------------------------
+
+
+def test_value_errors():
+    W = np.zeros((6, 8))
+    m = np.ones((6, 8), bool)
+    with pytest.raises(ValueError, match=r"low_rank\(W=\.\.\.\)"):
+        low_rank(np.zeros(6), m, 2)
+    with pytest.raises(ValueError, match=r"low_rank\(mask=\.\.\.\).*\(6, 8\)"):
+        low_rank(W, np.ones((6, 7), bool), 2)
+    with pytest.raises(ValueError, match=r"low_rank\(weights=\.\.\.\)"):
+        low_rank(W, m, 2, weights=np.ones((8, 6)))
+    with pytest.raises(ValueError, match=r"low_rank\(weights=\.\.\.\).*>= 0"):
+        low_rank(W, m, 2, weights=-np.ones((6, 8)))
+    for rank in (0, 7, 2.0, True):
+        with pytest.raises(ValueError, match=r"low_rank\(rank=\.\.\.\)"):
+            low_rank(W, m, rank)
+    with pytest.raises(ValueError, match=r"low_rank\(num_starts=\.\.\.\)"):
+        low_rank(W, m, 2, num_starts=0)
+    with pytest.raises(ValueError, match=r"affine_low_rank\(W=\.\.\.\).*m >= 4"):
+        affine_low_rank(np.zeros((3, 8)), np.ones((3, 8), bool))
+    with pytest.raises(ValueError, match=r"affine_low_rank\(mask=\.\.\.\)"):
+        affine_low_rank(W, np.ones((3, 8), bool))

@@ -332,7 +332,11 @@ def monte_carlo(
     Draws ``num_samples`` noisy copies ``tracks + noise * N(0, 1)`` (only where ``mask`` is True), runs
     ``fn`` on them with ``jax.vmap`` in batches of ``batch_size`` (``jax.lax.map``), applies the same
     gauge fixing and summary as :func:`covariance`, and returns the sample covariance (``.mean`` is the
-    sample mean). The relative standard error of a sample variance is about ``sqrt(2 / num_samples)``.
+    sample mean). When ``fn`` returns a ``Reconstruction`` with a ``mirror``, each sample keeps the
+    member of the mirror pair closer to the noiseless solution: the first-order covariance describes one
+    branch, and far away (or on affine data, where the perspective tie-break has nothing to go on) noise
+    flips which member comes first. The relative standard error of a sample variance is about
+    ``sqrt(2 / num_samples)``.
 
     Args:
         fn: the pipeline (use ``throw=False`` inside it).
@@ -353,16 +357,31 @@ def monte_carlo(
     g = _prepare(fn)
     shapes = jax.eval_shape(g, tracks)
     _, unravel = ravel_pytree(jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes))
+    n = num_samples
+    batch = n if batch_size is None or batch_size >= n else int(batch_size)
+    padded = -(-n // batch) * batch  # whole batches only: one compiled body
 
     @jax.jit
     def sample(keys):
+        ref = ravel_pytree(g(tracks))[0]
+
         def one(k):
             eps = jax.random.normal(k, tracks.shape, dtype=tracks.dtype)
-            return ravel_pytree(g(tracks + std * eps))[0]
+            out = fn(tracks + std * eps)
+            if not isinstance(out, Reconstruction):
+                return ravel_pytree(eqx.filter(out, eqx.is_inexact_array))[0]
+            a = ravel_pytree(eqx.filter(summarize(out), eqx.is_inexact_array))[0]
+            if out.mirror is None:
+                return a
+            # Follow the branch of the mirror pair that the linearisation follows.
+            b = ravel_pytree(eqx.filter(summarize(out.mirror), eqx.is_inexact_array))[0]
+            return jnp.where(jnp.sum((a - ref) ** 2) <= jnp.sum((b - ref) ** 2), a, b)
 
-        return jax.lax.map(one, keys, batch_size=batch_size)
+        if batch >= padded:
+            return jax.vmap(one)(keys)
+        return jax.lax.map(one, keys, batch_size=batch)[:n]
 
-    Y = sample(jax.random.split(key, num_samples))
+    Y = sample(jax.random.split(key, padded))
     mean = jnp.mean(Y, axis=0)
     D = Y - mean[None, :]
     C = D.T @ D / (num_samples - 1)

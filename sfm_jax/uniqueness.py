@@ -294,9 +294,11 @@ class UniquenessReport(eqx.Module):
     case: str = eqx.field(static=True)
     """One of :data:`CASES` (see the module docstring)."""
     num_solutions: float = eqx.field(static=True)
-    """Number of solutions: 2 (a mirror pair), 4 (planar, C of rank 2), ``math.inf`` (not determined), or 0
-    for ``"insufficient_data"``. For ``"planar"`` it counts plane solutions (l1, l2); the rotations per view
-    are counted by :attr:`num_rotation_solutions`."""
+    """Number of solutions: 2 (a mirror pair), 4 (planar, C of rank 2), or ``math.inf`` (not determined,
+    including ``"insufficient_data"``). For ``"planar"`` it counts the real plane solutions (l1, l2): 2 when C
+    has rank 3; 4 when C has rank 2, or 2 when eq. (4.39) holds within the noise or when one root of eq.
+    (4.37) gives rho^2 < 0 (no real plane; see :attr:`notes`); inf when C has rank <= 1. The rotations per
+    view are counted by :attr:`num_rotation_solutions`."""
     num_rotation_solutions: int | None = eqx.field(static=True)
     """``"planar"``: rotation solutions per view of eq. (4.27) for each plane solution (2: b^f and -b^f; 1
     when every b^f is zero); ``"rotation_about_optical_axis"``: 1 (eq. 4.47); else None."""
@@ -433,7 +435,7 @@ class UniquenessReport(eqx.Module):
             )
         if self.motion is not None:
             lines.append(
-                f"  motion |w_f - w_ref| = {self.motion:.3g} (threshold {fmt(self.threshold_motion)})"
+                f"  motion |view - reference| = {self.motion:.3g} (threshold {fmt(self.threshold_motion)})"
             )
         if self.orthonormality is not None:
             lines.append(
@@ -497,8 +499,16 @@ def _probe(fn, W, sigma):
     if diff.ndim <= 2:
         norms = np.abs(diff.reshape(diff.shape[0], -1)).max(axis=1)
     else:
-        norms = np.linalg.norm(diff.reshape(diff.shape[0], diff.shape[1], -1), ord=2, axis=(1, 2))
+        norms = _spectral_norms(diff.reshape(diff.shape[0], diff.shape[1], -1))
     return float(np.sqrt(np.mean(norms**2)))
+
+
+def _spectral_norms(x: np.ndarray) -> np.ndarray:
+    """Largest singular value of each matrix in a batch ``(k, m, n)``."""
+    if x.shape[1] == 0 or x.shape[2] == 0:
+        return np.zeros(x.shape[0])
+    G = x @ np.swapaxes(x, 1, 2) if x.shape[1] <= x.shape[2] else np.swapaxes(x, 1, 2) @ x
+    return np.sqrt(np.clip(np.linalg.eigvalsh(G)[:, -1], 0.0, None))  # largest eigenvalue of the Gram matrix
 
 
 class _Tol:
@@ -531,16 +541,20 @@ class _Tol:
             tau = max(base_tau, NOISE_FACTOR * self.sigma * (math.sqrt(m) + math.sqrt(n)))
             return int(np.sum(s > tau)), tau
         X, diff = _probe_diffs(fn, W, self.sigma)
-        U, s, Vt = np.linalg.svd(X)
-        taus = []
-        for k in range(s.size):
-            proj = np.einsum("im,kij,nj->kmn", U[:, k:], diff, Vt[k:])
-            nk = np.linalg.norm(proj, ord=2, axis=(1, 2))
-            taus.append(max(base_tau, PROBE_FACTOR * float(np.sqrt(np.mean(nk**2)))))
-        rank = 0
-        while rank < s.size and s[rank] > taus[rank]:
+        U, s, Vt = np.linalg.svd(X, full_matrices=False)
+
+        def tau_k(k):
+            # (I - U_k U_k^T) dX (I - V_k V_k^T): the probe change seen by the singular values from k on.
+            left = diff - U[:, :k][None] @ (U[:, :k].T[None] @ diff)
+            proj = left - (left @ Vt[:k].T[None]) @ Vt[:k][None]
+            nk = _spectral_norms(proj)
+            return max(base_tau, PROBE_FACTOR * float(np.sqrt(np.mean(nk**2))))
+
+        rank, tau = 0, tau_k(0)
+        while rank < s.size and s[rank] > tau:  # thresholds only up to the first zero singular value
             rank += 1
-        return rank, taus[min(rank, s.size - 1)]
+            tau = tau_k(min(rank, s.size - 1))
+        return rank, tau
 
     def zero(self, value, scale, fn=None, W=None):
         """(is_zero, threshold) for a nonnegative statistic whose natural scale is ``scale``."""
@@ -713,7 +727,7 @@ def analyze(tracks, *, noise=None, rtol=None) -> UniquenessReport:
     if F < 2 or P < 3:
         return UniquenessReport(
             case="insufficient_data",
-            num_solutions=0,
+            num_solutions=math.inf,
             noise=noise,
             noise_estimated=False,
             rtol=rtol,
@@ -871,7 +885,7 @@ def _rank_le2(ctx, rank_W):
 
 
 def _motion_test(ctx, stat_fn, scale):
-    value = float(np.linalg.norm(np.asarray(stat_fn(ctx.Wj)), ord=2))
+    value = float(_spectral_norms(np.asarray(stat_fn(ctx.Wj))[None])[0])
     return value, *ctx.tol.zero(value, scale, fn=stat_fn, W=ctx.Wj)
 
 
@@ -890,7 +904,7 @@ def _section4(ctx, w, ref, extra):
         return (A @ A.transpose(0, 2, 1) - np.eye(2)[None]).reshape(2 * F, 2)
 
     A = np.asarray(_A_matrices(ctx.Wj, ref))
-    dev = float(np.linalg.norm(np.asarray(fn_orth(ctx.Wj)), ord=2))
+    dev = float(_spectral_norms(np.asarray(fn_orth(ctx.Wj))[None])[0])
     orth, tau_o = ctx.tol.zero(dev, 1.0, fn=fn_orth, W=ctx.Wj)
     extra.update(orthonormality=dev, threshold_orthonormality=tau_o)
     if still or orth:

@@ -254,7 +254,8 @@ def test_points_on_a_line_undetermined(mode):
 def test_insufficient_data(shape):
     tracks = np.random.default_rng(0).normal(size=shape)
     r = U.analyze(tracks)
-    assert r.case == "insufficient_data" and r.num_solutions == 0 and r.solutions is None
+    assert r.case == "insufficient_data" and r.num_solutions == math.inf and r.solutions is None
+    assert not r.determined
     assert "insufficient_data" in r.summary()
 
 

@@ -122,6 +122,8 @@ def test_general_mirror_pair(mode):
     assert best_point_error(r, X_true) <= 10 * sigma + 1e-8
     k = int(np.argmin([np.abs(Rk - R_true).max() for Rk in R]))
     assert np.abs(R[k] - R_true).max() <= 20 * sigma + 1e-8
+    if mode == "noise_estimated":
+        assert r.noise_estimated and 0.8 * sigma <= r.noise <= 1.2 * sigma
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -160,7 +162,7 @@ def true_plane_in_view(X, Rs, ref):
 @pytest.mark.parametrize("mode", MODES)
 def test_planar_three_views_four_solutions(mode):
     X, Rs = planar_scene(3)
-    _, sigma, r = observe(X, Rs, mode)
+    tracks, sigma, r = observe(X, Rs, mode)
     assert r.case == "planar" and r.rank_W == 2 and r.rank_C == 2
     assert r.num_solutions == 4  # C of rank 2, eq. (4.39) does not hold
     assert r.root_separation > r.threshold_root_separation and r.discriminant > 0
@@ -173,6 +175,18 @@ def test_planar_three_views_four_solutions(mode):
     assert np.min(np.linalg.norm(planes - l_true, axis=1)) <= 50 * sigma + 1e-8
     X_true, _ = truth_in_first_camera(X, Rs)
     assert best_point_error(r, X_true) <= 20 * sigma + 1e-8
+    # Any per-view choice between the two rotations of eq. (4.27) reproduces the data.
+    sols = r.solutions
+    mixed = np.asarray(sols.rotations[0]).copy()
+    mixed[2] = np.asarray(sols.rotations_alt[0])[2]
+    pred = np.einsum(
+        "fpk,fik->fpi",
+        np.asarray(sols.points[0])[None] - np.asarray(sols.positions[0])[:, None],
+        mixed[:, :2],
+    )
+    pred = pred - pred.mean(1, keepdims=True) + tracks.mean(1, keepdims=True)
+    assert np.sqrt(np.mean((pred - tracks) ** 2)) <= 2 * sigma + 1e-10
+    assert np.abs(mixed[2] - np.asarray(sols.rotations[0])[2]).max() > 1e-3  # a genuinely different rotation
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -335,3 +349,29 @@ def test_general_scenes_property(seed, F):
     check_reproduces(r, 0.0)
     X_true, _ = truth_in_first_camera(X, Rs)
     assert best_point_error(r, X_true) <= 1e-8
+
+
+def test_float32_input_keeps_dtype():
+    X, Rs = general_scene(seed=8)
+    tracks, sigma, _ = observe(X, Rs, "noise_given")
+    r = U.analyze(tracks.astype(np.float32), noise=sigma)
+    assert r.case == "general" and r.solutions.points.dtype == jnp.float32
+    assert float(np.max(r.solutions.residual)) <= 2 * sigma
+
+
+def test_small_and_perspective_inputs():
+    # Four non-coplanar points in four views: the smallest general problem (noise not estimable: rtol used).
+    X, Rs = general_scene(seed=9, F=4, P=4)
+    r = observe(X, Rs, "exact")[2]
+    assert r.case == "general" and r.rtol == U.DEFAULT_RTOL and not r.noise_estimated
+    # Two frames never determine the motion (rank D <= 5).
+    assert observe(*general_scene(seed=9, F=2), "exact")[2].case == "two_distinct_views"
+    # Close-range perspective data are not rank 3 within 1 px: said so in the notes.
+    X, Rs = general_scene(seed=10)
+    Rs = np.stack(Rs)
+    with jax.numpy_rank_promotion("allow"):
+        tr = np.asarray(
+            sj.project(jnp.asarray(X), jnp.asarray(Rs), jnp.asarray(-4.0 * Rs[:, 2]), "perspective")
+        )
+    r = U.analyze(tr, noise=1.0 / 512)
+    assert r.rank_W > 3 and any("not rigid orthographic" in n for n in r.notes)

@@ -361,15 +361,15 @@ class _Progress:
         self.total, self.k, self.quiet = total, 0, quiet
         self.times: dict[str, float] = {}
 
-    def __call__(self, name: str, announce: bool = True):
-        return _Stage(self, name, announce)
+    def __call__(self, name: str, announce: bool = True, key: str | None = None):
+        return _Stage(self, name, announce, key or name)
 
 
 class _Stage:
     """One stage: '[k/n] name ...' when it starts (if ``announce``), its time when it ends."""
 
-    def __init__(self, progress, name, announce):
-        self.progress, self.name, self.announce = progress, name, announce
+    def __init__(self, progress, name, announce, key):
+        self.progress, self.name, self.announce, self.key = progress, name, announce, key
 
     def __enter__(self):
         p = self.progress
@@ -383,7 +383,7 @@ class _Stage:
     def __exit__(self, *exc):
         p = self.progress
         dt = time.perf_counter() - self.t0
-        p.times[self.name] = p.times.get(self.name, 0.0) + dt
+        p.times[self.key] = p.times.get(self.key, 0.0) + dt
         if not p.quiet and exc[0] is None:
             head = "      " if self.announce else f"[{self.k}/{p.total}] "
             print(f"{head}{self.name}: {dt:.2f} s", file=sys.stderr, flush=True)
@@ -427,14 +427,15 @@ def _solve(tracks, args, progress, suffix=""):
     kw = {} if mask is None else {"mask": mask}
     if tracks.weights is not None:
         kw["weights"] = jnp.asarray(np.where(tracks.mask, tracks.weights, 0.0))
-    with progress(f"factorize ({args.model}){suffix}"):
+    again = "re-" if suffix else ""
+    with progress(f"factorize ({args.model}){suffix}", key=f"{again}factorize"):
         recon = jax.block_until_ready(factorization.factorize(tn, args.model, throw=False, **kw))
     stages = [("factorize", recon)]
     if args.refine:
         from . import refine as refine_mod
 
         scale = None if args.loss_scale is None else args.loss_scale / tracks.focal
-        with progress(f"refine ({args.method}, {args.loss} loss){suffix}"):
+        with progress(f"refine ({args.method}, {args.loss} loss){suffix}", key=f"{again}refine"):
             refined = refine_mod.refine(
                 tn, recon, mask=mask, method=args.method, loss=args.loss, loss_scale=scale, throw=False
             )
@@ -502,7 +503,7 @@ def _cmd_reconstruct(args) -> int:
     if not args.no_reject:
         from . import refine as refine_mod
 
-        with progress(f"reject outliers (factor {args.reject_factor:g})"):
+        with progress(f"reject outliers (factor {args.reject_factor:g})", key="reject"):
             mask = None if bool(tracks.mask.all()) else jnp.asarray(tracks.mask)
             rejection = refine_mod.reject_outliers(
                 tracks.normalized(fill=0.0), final, factor=args.reject_factor, mask=mask
@@ -546,8 +547,8 @@ def _cmd_reconstruct(args) -> int:
             plots.plot_views(final, out / "views.png", title=title)
             plots.plot_rotation_angles({final.model: final}, out / "rotations.png", title=title)
             written += [out / "views.png", out / "rotations.png"]
-    times = ", ".join(f"{k} {v:.2f} s" for k, v in progress.times.items())
-    lines.append(f"time        {times} (first calls include JIT compilation)")
+    times = ", ".join(f"{k} {v:.2f}" for k, v in progress.times.items())
+    lines.append(f"time (s)    {times} (first calls include JIT compilation)")
     lines.append(f"wrote       {', '.join(str(p) for p in written)}")
     text = "\n".join(lines)
     (out / "report.txt").write_text(text + "\n")

@@ -50,6 +50,25 @@ that rounding in noiseless data never counts as rank.
 Gauge of the returned solutions: world axes are the first frame's camera axes (``rotations[:, 0] = I``),
 world origin at the points' centroid, rotations with rows i_f, j_f, k_f (package convention, ``X_c = R_f (s -
 t_f)``). Positions put the centroid at depth 1 (orthography does not determine depth, Fact 2.2).
+
+Implementation notes (where this differs from, or makes precise, the paper's text):
+
+* D (eq. 3.2) has the rows given in the errata; d (eq. 5.6) carries a factor 2 in its middle column so that
+  ``d e(p) = 1`` holds for e(p) = [p1, p2, p3] (rank unchanged).
+* Sections 4 and 5 use as "first view" the view whose w_f is best conditioned (``reference_frame``); the
+  solutions are then re-expressed in the first frame's gauge. The plane (l1, l2) is in the reference view.
+* C of rank 2 with more than two rows: the "two independent equations" of eq. (4.37) are the projections of
+  ``[C | Delta]`` on its two leading left singular vectors (least squares); rho^2 then comes from eq. (4.43)
+  over all rows. Only real plane solutions are counted: a root of eq. (4.37) with rho^2 < 0 has no real
+  plane, so a rank-2 C can give two solutions without eq. (4.39) holding (a note says so). Eq. (4.39) is
+  decided by the angle between the two roots against its propagated noise (``root_separation``); a double
+  root is located by the optimal phi search.
+* For each plane solution, the rotation of every view has the two solutions of eq. (4.27), b^f and -b^f
+  (``Solutions.rotations`` / ``rotations_alt``); any choice per view reproduces the data, so the full motion
+  has up to 2^(F-1) solutions per plane.
+* For the cases with infinitely many solutions the listed solutions are representatives: the family of
+  metric matrices (rank D = 5, rank d = 2) is sampled along its null direction inside the positive
+  definite interval; undetermined depths are set to zero.
 """
 
 from __future__ import annotations
@@ -771,7 +790,7 @@ def _analyze(arr, dtype, noise, rtol, base, empty):
         case, nsol, nrot, sols, extra = _rank3(ctx)
     elif rank_W == 0:
         case, nsol, nrot, sols, extra = "undetermined", math.inf, None, None, {}
-        notes.append("W is zero within the noise: the points do not move relative to each other")
+        notes.append("W is zero within the noise: the points cannot be told apart from a single point")
     else:
         case, nsol, nrot, sols, extra = _rank_le2(ctx, rank_W)
     notes.extend(extra.pop("notes", []))

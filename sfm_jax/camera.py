@@ -30,7 +30,7 @@ __all__ = [
 
 
 def _project_one(points, R, t, c, model: str):
-    d = points - t  # (P, 3): s_p - t_f
+    d = points - t[None, :]  # (P, 3): s_p - t_f
     x = d @ R[0]
     y = d @ R[1]
     if model == "orthographic":  # eq. (1)
@@ -43,7 +43,7 @@ def _project_one(points, R, t, c, model: str):
     if model == "scaled_orthographic":  # eq. (50)
         return jnp.stack([x / zf, y / zf], axis=-1)
     # paraperspective, eq. (15) with l = 1, a = 1, o = 0 and a general centroid c
-    sc = points - c
+    sc = points - c[None, :]
     xi = jnp.dot(R[0], ct) / zf
     yj = jnp.dot(R[1], ct) / zf
     u = ((sc @ (R[0] - xi * R[2])) + jnp.dot(ct, R[0])) / zf

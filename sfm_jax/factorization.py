@@ -222,12 +222,15 @@ def _from_affine_factors(
     result = RESULTS.where(rank_def, RESULTS.rank_deficient, result)
 
     J = jnp.diag(jnp.array([1.0, 1.0, -1.0], dtype))
-    sols = []
-    for A in (sol.A, sol.A @ J):
+
+    def recover(A):
         R, t, pts, z, M, Q = _recover(Mhat, Shat, T, A, model)
-        rms = _perspective_rms(pts, R, t, tracks, obs)
-        sols.append((R, t, pts, z, M, Q, rms))
-    (a, b) = sols
+        return R, t, pts, z, M, Q, _perspective_rms(pts, R, t, tracks, obs)
+
+    # Both members of the pair in one vmapped trace (A and A J).
+    pair = jax.vmap(recover)(jnp.stack([sol.A, sol.A @ J]))
+    a = jax.tree_util.tree_map(lambda x: x[0], pair)
+    b = jax.tree_util.tree_map(lambda x: x[1], pair)
     first_better = ~(b[-1] < a[-1])  # NaN-safe: prefer the first unless the mirror is strictly better
 
     def pick(x, y):

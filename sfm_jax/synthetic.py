@@ -19,6 +19,8 @@ k_f, positions ``(F, 3)`` the focal points t_f, camera coordinates ``X_c = R_f (
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -152,6 +154,13 @@ def poelman_kanade_scene(
     check_option("poelman_kanade_scene", "object", object, OBJECTS)
     if not isinstance(num_frames, int) or num_frames < 2:
         raise ValueError(f"`poelman_kanade_scene(num_frames=...)` must be an int >= 2; got {num_frames!r}")
+    if not isinstance(num_points, int) or num_points < 4:
+        raise ValueError(f"`poelman_kanade_scene(num_points=...)` must be an int >= 4; got {num_points!r}")
+    return _poelman_kanade_scene(key, depth, noise_px, num_frames, num_points, object)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+def _poelman_kanade_scene(key, depth, noise_px, num_frames, num_points, object):
     dtype = jnp.result_type(float)
     k_obj, k_noise = jax.random.split(key)
     points = object_points(k_obj, object, num_points, dtype)
@@ -218,6 +227,15 @@ def random_scene(
         A :class:`Scene` with ``focal_px = 1`` and ``model=model``.
     """
     check_option("random_scene", "model", model, MODELS_ALL)
+    return _random_scene(
+        key, model, num_frames, num_points, depth, noise, rotation_scale, offset_scale, depth_spread, planar
+    )
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 9))
+def _random_scene(
+    key, model, num_frames, num_points, depth, noise, rotation_scale, offset_scale, depth_spread, planar
+):
     dtype = jnp.result_type(float)
     kp, kr, kx, kz, kn = jax.random.split(key, 5)
     points = jax.random.uniform(kp, (num_points, 3), dtype, -0.5, 0.5)

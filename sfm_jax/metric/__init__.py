@@ -100,7 +100,7 @@ def solve(Mhat: jax.Array, T: jax.Array, model: str, *, psd_rtol: float = PSD_RT
     residual = jnp.sqrt(jnp.mean(res * res))
     lam = jnp.linalg.eigvalsh(jax.lax.stop_gradient(Q_raw))
     scale = jnp.maximum(jnp.max(jnp.abs(lam)), jnp.finfo(Mhat.dtype).tiny)
-    floor = psd_rtol * scale
+    floor = jnp.maximum(psd_rtol * scale, jnp.sqrt(jnp.finfo(Mhat.dtype).tiny))
     A, eigenvalues = psd_factor(Q_raw, floor)
     result = RESULTS.where(eigenvalues[0] > floor, RESULTS.successful, RESULTS.not_positive_definite)
     return MetricSolution(

@@ -345,3 +345,25 @@ def test_ply(tmp_path):
     v2, _ = sio.load_ply(sio.save_ply(tmp_path / "p.ply", r, cameras=False))
     assert v2.shape == (6, 3)
     assert math.isfinite(float(v2.sum()))
+
+
+def test_with_intrinsics_and_properties():
+    t = _tracks()
+    assert (t.num_frames, t.num_points) == (5, 7)
+    assert t.missing_fraction == pytest.approx(3 / 35)
+    u = t.with_intrinsics(focal=1000.0)
+    assert u.focal == 1000.0 and u.principal_point == t.principal_point and t.focal == 800.0
+    with pytest.raises(ValueError, match="`focal` must be a positive number of pixels; got 0"):
+        t.with_intrinsics(focal=0)
+    with pytest.raises(ValueError, match="`aspect` must be a positive number"):
+        t.with_intrinsics(aspect=-1)
+
+
+def test_load_tracks_labels_and_comments(tmp_path):
+    path = tmp_path / "labels.csv"
+    path.write_text("# a comment\nframe,point,u,v\n\n7,30,1,2\n3,30,3,4\n7,10,5,6\n3,10,7,8\n")
+    t = sio.load_tracks(path, focal=1.0)
+    np.testing.assert_array_equal(t.frame_ids, [3, 7])
+    np.testing.assert_array_equal(t.point_ids, [10, 30])
+    np.testing.assert_array_equal(t.pixels[0, 1], [3, 4])  # frame 3, point 30
+    np.testing.assert_array_equal(t.pixels[1, 0], [5, 6])  # frame 7, point 10

@@ -1,0 +1,78 @@
+"""End to end: sj.factorize(tracks, model, mask=...) on band-shaped missing data (section 7.2)."""
+
+import jax
+import numpy as np
+import pytest
+from helpers import assert_recovered, is_success
+
+import sfm_jax as sj
+
+
+def band_visibility(F, P, missing, seed):
+    """(F, P) visibility: each point tracked over one contiguous run of frames (enter, leave)."""
+    rng = np.random.default_rng(seed)
+    length = max(2, int(round((1.0 - missing) * F)))
+    starts = np.sort(rng.integers(-length // 2, F - length // 2, size=P))
+    starts = np.clip(starts, 0, F - length)
+    frames = np.arange(F)[:, None]
+    return (frames >= starts[None]) & (frames < starts[None] + length)
+
+
+def scene(model, F=20, P=40, noise=0.0, seed=0):
+    return sj.synthetic.random_scene(
+        jax.random.key(seed), model, num_frames=F, num_points=P, depth=10.0, noise=noise
+    )
+
+
+@pytest.mark.parametrize(("missing", "F", "P"), [(0.5, 20, 40), (0.8, 30, 60)])
+@pytest.mark.parametrize("model", ["orthographic", "paraperspective"])
+def test_factorize_band_missing_noiseless_recovers_truth(model, missing, F, P):
+    sc = scene(model, F, P, seed=1)
+    vis = band_visibility(F, P, missing, seed=2)
+    assert abs((1 - vis.mean()) - missing) < 0.1
+    tracks = np.where(vis[..., None], np.asarray(sc.tracks), np.nan)  # missing entries are NaN
+    rec = sj.factorize(tracks, model, mask=vis, num_starts=6, throw=False)
+    assert is_success(rec.result), rec.result
+    assert_recovered(rec, sc, tol=1e-6, check_positions=model != "orthographic")
+
+
+def test_factorize_mask_all_observed_equals_full_data_path():
+    sc = scene("paraperspective", F=12, P=30, noise=1e-3, seed=3)
+    full = sj.factorize(sc.tracks, "paraperspective")
+    masked = sj.factorize(sc.tracks, "paraperspective", mask=np.ones((12, 30), bool), num_starts=2)
+    assert is_success(masked.result)
+    np.testing.assert_allclose(masked.singular_values[:3], full.singular_values[:3], rtol=1e-7)
+    np.testing.assert_allclose(masked.points, full.points, atol=1e-7)
+    np.testing.assert_allclose(masked.rotations, full.rotations, atol=1e-7)
+    np.testing.assert_allclose(masked.positions, full.positions, atol=1e-6)
+
+
+def test_factorize_band_missing_with_noise_fits_at_noise_level():
+    F, P, sigma = 20, 40, 1e-3
+    sc = scene("orthographic", F, P, noise=sigma, seed=4)
+    vis = band_visibility(F, P, 0.5, seed=5)
+    rec = sj.factorize(sc.tracks, "orthographic", mask=vis, num_starts=4, throw=False)
+    assert is_success(rec.result)
+    proj = sj.project(rec.points, rec.rotations, rec.positions, "orthographic")
+    rms = np.sqrt(np.mean(np.sum((np.asarray(proj) - np.asarray(sc.tracks)) ** 2, axis=-1)[vis]) / 2)
+    assert rms < 1.2 * sigma
+    e = assert_recovered(rec, sc, tol=0.05, check_positions=False)
+    assert e["rotations"] < 0.05
+
+
+def test_factorize_weights_only_path():
+    sc = scene("scaled_orthographic", F=12, P=30, seed=6)
+    w = np.ones((12, 30))
+    rec = sj.factorize(sc.tracks, "scaled_orthographic", weights=w, throw=False)
+    assert is_success(rec.result)
+    assert_recovered(rec, sc, tol=1e-6)
+
+
+def test_factorize_point_seen_once_is_insufficient():
+    sc = scene("orthographic", F=10, P=20, seed=7)
+    vis = np.ones((10, 20), bool)
+    vis[1:, 3] = False  # point 3 seen in one frame only
+    rec = sj.factorize(sc.tracks, "orthographic", mask=vis, throw=False)
+    assert rec.result == sj.RESULTS.insufficient_data
+    with pytest.raises(Exception, match="Too few observations"):
+        sj.factorize(sc.tracks, "orthographic", mask=vis)

@@ -465,6 +465,7 @@ def _cmd_reconstruct(args) -> int:
     lines.append(
         f"tracks      {args.tracks}: {tracks.num_frames} frames x {tracks.num_points} points, "
         f"{int(tracks.mask.sum())} observations, {100 * tracks.missing_fraction:.1f}% missing"
+        + (", with confidence weights" if tracks.weights is not None else "")
     )
     pp = tracks.principal_point
     lines.append(

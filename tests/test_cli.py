@@ -226,3 +226,18 @@ def test_reconstruction_plots(tmp_path):
     # eq. 44 angles invert rotation_from_euler
     R = sj.rotations.rotation_from_euler(0.1, -0.2, 0.3)
     np.testing.assert_allclose(sj.plotting.rotation_angles_deg(R[None])[0], np.rad2deg([0.1, -0.2, 0.3]))
+
+
+def test_analyze_matrix_layout_with_sentinel(capsys, tmp_path, solvers):
+    """--format / --missing / --focal / --cx / --cy reach load_tracks: a measurement-matrix file."""
+    t = sj.data.load_example()
+    path = tmp_path / "W.dat"
+    sj.io.save_tracks(path, t, missing=-1.0, sidecar=False)
+    argv = ["analyze", str(path), "--missing", "-1", "--focal", "600", "--cx", "240", "--cy", "180"]
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "24 frames x 40 points, 30.7% missing" in out and "general" in out
+    renamed = tmp_path / "W.bin"
+    path.rename(renamed)
+    _one_line_error(capsys, ["analyze", str(renamed), "--focal", "600"], "cannot tell the layout")
+    assert cli.main([*argv[:1], str(renamed), "--format", "matrix", *argv[2:]]) == 0

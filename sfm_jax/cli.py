@@ -395,13 +395,11 @@ def _rms_px(tracks, recon) -> float:
 
     The reconstruction is reprojected with its own model (:func:`sfm_jax.camera.project`).
     """
-    import jax
     import numpy as np
 
     from .camera import project
 
-    with jax.numpy_rank_promotion("allow"):
-        pred = np.asarray(project(recon.points, recon.rotations, recon.positions, recon.model))
+    pred = np.asarray(project(recon.points, recon.rotations, recon.positions, recon.model))
     scale = np.array([tracks.focal, tracks.focal * tracks.aspect])[None, None, :]
     res = (pred - np.asarray(tracks.normalized(fill=0.0))) * scale
     res = np.where(tracks.mask[..., None], res, 0.0)

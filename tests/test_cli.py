@@ -4,7 +4,6 @@ import re
 import subprocess
 import sys
 
-import jax
 import numpy as np
 import pytest
 
@@ -12,18 +11,6 @@ import sfm_jax as sj
 from sfm_jax import cli
 
 SUBCOMMANDS = ("demo", "study", "analyze", "reconstruct")
-
-
-@pytest.fixture
-def solvers():
-    """Run the real solvers with numpy-style rank promotion, as users do.
-
-    tests/conftest.py sets jax_numpy_rank_promotion="raise", and sfm_jax.camera.project (called by
-    factorize on the missing-data path and by reject_outliers) broadcasts (P, 3) - (3,); the CLI itself
-    runs with JAX's default ("allow"). Drop this fixture once camera.py broadcasts explicitly.
-    """
-    with jax.numpy_rank_promotion("allow"):
-        yield
 
 
 def _options(parser):
@@ -128,13 +115,13 @@ def test_python_m_entry_point():
 # ---------------------------------------------------------------------------- subcommands end to end
 
 
-def test_analyze_example(capsys, solvers):
+def test_analyze_example(capsys):
     assert cli.main(["analyze", str(sj.data.example_path())]) == 0
     out = capsys.readouterr().out
     assert "24 frames x 40 points" in out and "general" in out
 
 
-def test_reconstruct_example_end_to_end(capsys, tmp_path, solvers):
+def test_reconstruct_example_end_to_end(capsys, tmp_path):
     """The shipped synthetic example through the whole pipeline: factorize, refine, reject, save, plot."""
     out = tmp_path / "ex"
     rc = cli.main(["reconstruct", str(sj.data.example_path()), "--refine", "--out", str(out)])
@@ -168,7 +155,7 @@ def test_reconstruct_example_end_to_end(capsys, tmp_path, solvers):
 
 
 @pytest.mark.slow
-def test_study_fig6(capsys, tmp_path, solvers):
+def test_study_fig6(capsys, tmp_path):
     assert cli.main(["study", "fig6", "--trials", "1", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "fig6.png" in out and (tmp_path / "fig6.png").stat().st_size > 0
@@ -177,14 +164,14 @@ def test_study_fig6(capsys, tmp_path, solvers):
 
 
 @pytest.mark.slow
-def test_demo(capsys, tmp_path, solvers):
+def test_demo(capsys, tmp_path):
     assert cli.main(["demo", "--trials", "1", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "paraperspective" in out and (tmp_path / "fig5.png").exists()
 
 
 @pytest.mark.slow
-def test_reconstruct_hotel(capsys, tmp_path, solvers):
+def test_reconstruct_hotel(capsys, tmp_path):
     """The real CMU hotel tracks through the pipeline with the assumed focal length (data README)."""
     argv = ["reconstruct", str(sj.data.hotel_path()), "--focal", "10000", "--cx", "256", "--cy", "240"]
     assert cli.main([*argv, "--refine", "--out", str(tmp_path)]) == 0
@@ -228,7 +215,7 @@ def test_reconstruction_plots(tmp_path):
     np.testing.assert_allclose(sj.plotting.rotation_angles_deg(R[None])[0], np.rad2deg([0.1, -0.2, 0.3]))
 
 
-def test_analyze_matrix_layout_with_sentinel(capsys, tmp_path, solvers):
+def test_analyze_matrix_layout_with_sentinel(capsys, tmp_path):
     """--format / --missing / --focal / --cx / --cy reach load_tracks: a measurement-matrix file."""
     t = sj.data.load_example()
     path = tmp_path / "W.dat"

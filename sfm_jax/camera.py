@@ -106,7 +106,8 @@ def normalize_tracks(pixels, focal, principal_point=(0.0, 0.0), aspect=1.0) -> j
         pixels = pixels.astype(jnp.result_type(float))
     o = jnp.asarray(principal_point, dtype=pixels.dtype)
     scale = jnp.stack([jnp.asarray(focal, pixels.dtype), jnp.asarray(focal * aspect, pixels.dtype)])
-    return (pixels - o) / scale
+    lead = (1,) * (pixels.ndim - 1)
+    return (pixels - o.reshape(lead + (2,))) / scale.reshape(lead + (2,))
 
 
 def denormalize_tracks(tracks, focal, principal_point=(0.0, 0.0), aspect=1.0) -> jax.Array:
@@ -114,7 +115,8 @@ def denormalize_tracks(tracks, focal, principal_point=(0.0, 0.0), aspect=1.0) ->
     tracks = jnp.asarray(tracks)
     o = jnp.asarray(principal_point, dtype=tracks.dtype)
     scale = jnp.stack([jnp.asarray(focal, tracks.dtype), jnp.asarray(focal * aspect, tracks.dtype)])
-    return tracks * scale + o
+    lead = (1,) * (tracks.ndim - 1)
+    return tracks * scale.reshape(lead + (2,)) + o.reshape(lead + (2,))
 
 
 def measurement_matrix(tracks: jax.Array) -> jax.Array:

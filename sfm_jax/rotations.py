@@ -30,9 +30,7 @@ def hat(w: jax.Array) -> jax.Array:
     """Skew-symmetric matrix ``[w]_x`` of a 3-vector ``w`` (shape ``(3,)`` -> ``(3, 3)``)."""
     w1, w2, w3 = w[0], w[1], w[2]
     z = jnp.zeros_like(w1)
-    return jnp.stack(
-        [jnp.stack([z, -w3, w2]), jnp.stack([w3, z, -w1]), jnp.stack([-w2, w1, z])]
-    )
+    return jnp.stack([jnp.stack([z, -w3, w2]), jnp.stack([w3, z, -w1]), jnp.stack([-w2, w1, z])])
 
 
 def rotation_from_axis_angle(w: jax.Array) -> jax.Array:
@@ -46,9 +44,7 @@ def rotation_from_axis_angle(w: jax.Array) -> jax.Array:
     safe_theta2 = jnp.where(small, jnp.ones_like(theta2), theta2)
     safe_theta = jnp.sqrt(safe_theta2)
     a = jnp.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, jnp.sin(safe_theta) / safe_theta)
-    b = jnp.where(
-        small, 0.5 - theta2 / 24.0 + theta2**2 / 720.0, (1.0 - jnp.cos(safe_theta)) / safe_theta2
-    )
+    b = jnp.where(small, 0.5 - theta2 / 24.0 + theta2**2 / 720.0, (1.0 - jnp.cos(safe_theta)) / safe_theta2)
     K = hat(w)
     return jnp.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
 
@@ -140,20 +136,28 @@ def nearest_rotation(A: jax.Array) -> jax.Array:
 
     Computed from the polar decomposition by Newton iteration on the orthonormal factor (no SVD, so the
     gradient stays finite when singular values repeat); a reflection is turned into a rotation by
-    flipping the row with the smallest singular direction as in the SVD solution.
+    flipping the smallest singular direction as in the SVD solution, ``U diag(1, 1, -1) V^T``.
     """
     # Scaled Newton iteration for the orthogonal polar factor; converges quadratically for
     # well-conditioned A and is differentiable with no divisions by singular-value gaps.
-    sign = jnp.where(jnp.linalg.det(A) < 0, -1.0, 1.0).astype(A.dtype)
-    X = A * sign
-    X = X / jnp.maximum(jnp.linalg.norm(X), jnp.finfo(A.dtype).tiny) * jnp.sqrt(3.0)
+    X = A / jnp.maximum(jnp.linalg.norm(A), jnp.finfo(A.dtype).tiny) * jnp.sqrt(3.0)
 
     def body(_, X):
         Xinv_T = jnp.linalg.inv(X).T
         return 0.5 * (X + Xinv_T)
 
-    X = jax.lax.fori_loop(0, 12, body, X)
-    return X * sign
+    Qp = jax.lax.fori_loop(0, 12, body, X)  # orthogonal polar factor, det = sign(det A)
+    # For det A < 0 the nearest rotation is U diag(1, 1, -1) V^T = Qp (I - 2 v v^T), v the right singular
+    # vector of the smallest singular value (the smallest eigenvector of H = Qp^T A). Double-where: the
+    # eigendecomposition sees a well-separated matrix when the correction is not needed.
+    neg = jnp.linalg.det(A) < 0
+    H = Qp.T @ A
+    H = 0.5 * (H + H.T)
+    H_safe = jnp.where(neg, H, jnp.diag(jnp.array([1.0, 2.0, 3.0], dtype=A.dtype)))
+    _, vecs = jnp.linalg.eigh(H_safe)
+    v = vecs[:, 0]
+    flip = jnp.eye(3, dtype=A.dtype) - 2.0 * jnp.outer(v, v)
+    return jnp.where(neg, Qp @ flip, Qp)
 
 
 def nearest_orthonormal_pair(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:

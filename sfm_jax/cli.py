@@ -515,7 +515,9 @@ def _cmd_reconstruct(args) -> int:
             f"rejection   {dropped.size} of {tracks.num_points} features over {args.reject_factor:g}x the "
             f"average error (section 7.1)" + (f": points {ids}{more}" if dropped.size else "")
         )
-        if dropped.size:
+        if not dropped.size:  # nothing to re-solve
+            progress.total -= 2 if args.refine else 1
+        else:
             used = tracks.select(points=keep)
             if int(used.mask.sum(axis=0).min()) < 2 or used.num_points < 4:
                 raise _CLIError("outlier rejection left too few features to re-solve; try --no-reject")

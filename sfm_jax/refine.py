@@ -216,7 +216,7 @@ def canonical_gauge(rotations, trans, points):
     return R, T * k, S * k
 
 
-def _reconstruction_from(R, T, S, init: Reconstruction, result, stats) -> Reconstruction:
+def _reconstruction_from(R, T, S, singular_values, Q, result, stats) -> Reconstruction:
     positions = -jnp.einsum("fji,fj->fi", R, T)
     z = T[:, 2]
     zs = jnp.where(z != 0, z, 1.0)
@@ -231,8 +231,8 @@ def _reconstruction_from(R, T, S, init: Reconstruction, result, stats) -> Recons
         depths=z,
         M=jnp.concatenate([m, n], axis=0),
         T=jnp.concatenate([x, y], axis=0),
-        singular_values=init.singular_values,
-        Q=init.Q,
+        singular_values=singular_values,
+        Q=Q,
         result=result,
         model="perspective",
         mirror=None,
@@ -346,6 +346,34 @@ def _solve(
     return R, T, S, stats
 
 
+@eqx.filter_jit
+def _refine_one(tracks, mask, R_init, t_init, S_init, sv, Q, loss_scale, **opts) -> Reconstruction:
+    """Prepare the observations, solve, fix the gauge and build the result (one compiled program)."""
+    observed = jnp.all(jnp.isfinite(tracks), axis=-1)
+    if mask is not None:
+        observed = observed & mask.astype(bool)
+    w = observed.astype(tracks.dtype)
+    u = jnp.where(observed, tracks[..., 0], 0.0)
+    v = jnp.where(observed, tracks[..., 1], 0.0)
+    R, T, S, stats = _solve(u, v, w, R_init, t_init, S_init, loss_scale, **opts)
+    R, T, S = canonical_gauge(R, T, S)
+    return _reconstruction_from(R, T, S, sv, Q, stats.result, stats)
+
+
+@eqx.filter_jit
+def _pick(main: Reconstruction, other: Reconstruction) -> Reconstruction:
+    """The better-explaining of the refined pair, the other on ``.mirror``."""
+
+    def score(rec):
+        failed = rec.result != RESULTS.successful
+        return jnp.where(failed | ~jnp.isfinite(rec.stats.final_cost), jnp.inf, rec.stats.final_cost)
+
+    pick_main = score(main) <= score(other)
+    best = jax.tree.map(lambda a, b: jnp.where(pick_main, a, b), main, other)
+    second = jax.tree.map(lambda a, b: jnp.where(pick_main, b, a), main, other)
+    return eqx.tree_at(lambda r: r.mirror, best, second, is_leaf=lambda x: x is None)
+
+
 def _check_init(init, F: int, P: int):
     if not isinstance(init, Reconstruction):
         raise ValueError(f"`refine(init=...)` must be a sfm_jax.Reconstruction; got {type(init).__name__}")
@@ -448,17 +476,12 @@ def refine(
         )
     _auto_limit_blas()
     dtype = tracks.dtype
-    observed = jnp.all(jnp.isfinite(tracks), axis=-1)
     if mask is not None:
         mask = jnp.asarray(mask)
         if mask.shape != (F, P):
             raise ValueError(f"`refine(mask=...)` must have shape ({F}, {P}); got {tuple(mask.shape)}")
-        observed = observed & mask.astype(bool)
-    w = observed.astype(dtype)
     if loss_scale is not None:
         loss_scale = jnp.asarray(loss_scale, dtype)
-    u = jnp.where(observed, tracks[..., 0], 0.0)
-    v = jnp.where(observed, tracks[..., 1], 0.0)
     opts = dict(
         method=method,
         loss=loss,
@@ -471,32 +494,21 @@ def refine(
     )
 
     def one(rec):
-        R, T, S, stats = _solve(
-            u,
-            v,
-            w,
-            jnp.asarray(rec.rotations, dtype),
-            jnp.asarray(rec.positions, dtype),
-            jnp.asarray(rec.points, dtype),
+        arrays = (rec.rotations, rec.positions, rec.points)
+        return _refine_one(
+            tracks,
+            mask,
+            *(jnp.asarray(a, dtype) for a in arrays),
+            jnp.asarray(init.singular_values),
+            jnp.asarray(init.Q),
             loss_scale,
             **opts,
         )
-        R, T, S = canonical_gauge(R, T, S)
-        return _reconstruction_from(R, T, S, init, stats.result, stats)
 
     main = one(init)
     if try_mirror and init.mirror is not None:
         _check_init(init.mirror, F, P)
-        other = one(init.mirror)
-
-        def score(rec):
-            failed = rec.result != RESULTS.successful
-            return jnp.where(failed | ~jnp.isfinite(rec.stats.final_cost), jnp.inf, rec.stats.final_cost)
-
-        pick_main = score(main) <= score(other)
-        best = jax.tree.map(lambda a, b: jnp.where(pick_main, a, b), main, other)
-        second = jax.tree.map(lambda a, b: jnp.where(pick_main, b, a), main, other)
-        main = eqx.tree_at(lambda r: r.mirror, best, second, is_leaf=lambda x: x is None)
+        main = _pick(main, one(init.mirror))
     return raise_if_failed(main, main.result, throw)
 
 

@@ -40,10 +40,6 @@ class LMState(eqx.Module):
     """Half the cost, ``0.5 sum rho``, at the current iterate."""
     initial_cost: jax.Array
     """Half the cost at the start."""
-    blocks: Blocks
-    """Gauss-Newton blocks at the current iterate (when not ``stale``)."""
-    stale: jax.Array
-    """Whether the iterate moved since ``blocks`` were computed."""
     mu: jax.Array
     """Damping (1 / trust-region radius)."""
     nu: jax.Array
@@ -86,20 +82,16 @@ class SchurLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     norm: Callable = optx.max_norm
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
-        """Evaluate the initial cost; the first step linearises (so the graph holds one linearisation)."""
+        """Evaluate the initial cost (each step linearises, so the graph holds one linearisation)."""
         del fn, options, f_struct, aux_struct, tags
         omega, T, S = y
         R = pb.rotate(omega, args.R0)
         cost = pb.half_cost(R, T, S, args)
-        blocks_struct = jax.eval_shape(lambda: linearize(R, T, S, args))
-        blocks = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), blocks_struct)
         dtype = S.dtype
         return LMState(
             R=R,
             cost=cost,
             initial_cost=cost,
-            blocks=blocks,
-            stale=jnp.array(True),
             mu=jnp.asarray(self.initial_mu, dtype),
             nu=jnp.asarray(2.0, dtype),
             num_accepted=jnp.array(0),
@@ -110,12 +102,14 @@ class SchurLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         )
 
     def step(self, fn, y, args, options, state: LMState, tags):
-        """Linearise if the iterate moved, then one damped Gauss-Newton step, accepted by the gain ratio."""
+        """Linearise, then one damped Gauss-Newton step, accepted by the gain ratio."""
         del fn, options, tags
         prob = args
         _, T, S = y
         R = state.R
-        blocks = jax.lax.cond(state.stale, lambda: linearize(R, T, S, prob), lambda: state.blocks)
+        # Linearise at the current iterate every step: rejected steps are rare with Ceres' damping
+        # update, and not carrying the Jacobians in the loop state halves the memory and avoids copies.
+        blocks = linearize(R, T, S, prob)
         g_test = _max_abs(blocks.gc, blocks.gp) <= self.atol
         dcd, dpd = damping_diagonals(blocks)
         dc, dp, iters = solve_damped(
@@ -150,8 +144,6 @@ class SchurLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             R=R_out,
             cost=cost_out,
             initial_cost=state.initial_cost,
-            blocks=blocks,
-            stale=accept,
             mu=mu,
             nu=nu,
             num_accepted=state.num_accepted + jnp.where(accept, 1, 0),

@@ -119,21 +119,21 @@ def _first_order_rotate(delta, R):
 
 def _local(delta, T, S, R, prob):
     ru, rv, _ = robust_residuals(_first_order_rotate(delta, R), T, S, prob)
-    return ru, rv
+    return jnp.stack([ru, rv])
 
 
 def jacobian_blocks(R, T, S, prob: Problem, *, cameras: bool = True, points: bool = True):
     """Residuals and their per-observation Jacobian blocks at zero rotation increment.
 
     Returns:
-        ``(ru, rv, Ju, Jv)``: residuals ``(F, P)`` and Jacobians ``(K, F, P)`` whose first axis runs over
-        the camera parameters ``(delta_1..3, x, y, z)`` (if ``cameras``) then the point coordinates
-        (if ``points``).
+        ``(r, J)``: residuals ``(2, F, P)`` (u then v) and Jacobians ``(2, K, F, P)`` whose second axis
+        runs over the camera parameters ``(delta_1..3, x, y, z)`` (if ``cameras``) then the point
+        coordinates (if ``points``).
     """
     F, P = prob.u.shape
     dtype = S.dtype
     zero_c = jnp.zeros((F, 3), dtype)
-    (ru, rv), lin = jax.linearize(lambda d, t, s: _local(d, t, s, R, prob), zero_c, T, S)
+    r, lin = jax.linearize(lambda d, t, s: _local(d, t, s, R, prob), zero_c, T, S)
     eye3 = jnp.eye(3, dtype=dtype)
     tangents = []
     if cameras:
@@ -145,8 +145,8 @@ def jacobian_blocks(R, T, S, prob: Problem, *, cameras: bool = True, points: boo
         for k in range(3):
             tangents.append((zero_c, zero_c, jnp.broadcast_to(eye3[k], (P, 3))))
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *tangents)
-    Ju, Jv = jax.vmap(lin)(*stacked)
-    return ru, rv, Ju, Jv
+    J = jax.vmap(lin, out_axes=1)(*stacked)
+    return r, J
 
 
 def apply_step(R, T, S, dc, dp):

@@ -7,10 +7,15 @@ camera system ``S dc = b`` with ``S = U - W V^{-1} W^T`` (dense ``6F x 6F`` when
 frame), solved either
 
 * by Cholesky after forming ``S`` (``"cholesky"``: small F), or
-* by preconditioned conjugate gradients with ``S`` applied implicitly (two passes over ``W`` per product)
-  and the block-Jacobi preconditioner made of ``S``'s own ``6 x 6`` diagonal blocks (``"pcg"``: large F).
+* by preconditioned conjugate gradients with ``S`` applied implicitly, straight from the per-observation
+  Jacobian blocks (``W`` is never stored), and the block-Jacobi preconditioner made of ``S``'s own
+  ``6 x 6`` diagonal blocks (``"pcg"``: large F).
 
 The point increments follow by back-substitution, ``dp = V^{-1} (-g_p - W^T dc)``.
+
+Products are written component-wise over ``(F, P)`` arrays (sums of products, reductions along one axis)
+rather than as ``einsum``: on XLA:CPU these fuse into single passes over the Jacobians and run 2-4x faster
+than the equivalent ``dot_general`` with its transposes.
 """
 
 from __future__ import annotations
@@ -21,29 +26,57 @@ import jax.numpy as jnp
 
 
 class Blocks(eqx.Module):
-    """The Gauss-Newton blocks and gradient at one linearisation point."""
+    """The per-observation Jacobian blocks, Gauss-Newton blocks and gradient at one linearisation point."""
 
+    J: jax.Array
+    """``(2, 9, F, P)`` d(ru, rv) / d(camera parameters: rotation increment (3), then (x_f, y_f, z_f);
+    then point coordinates s_p)."""
     U: jax.Array
     """``(F, 6, 6)`` camera blocks ``sum_p Jc^T Jc``."""
     V: jax.Array
     """``(P, 3, 3)`` point blocks ``sum_f Jp^T Jp``."""
-    W: jax.Array
-    """``(F, P, 6, 3)`` camera-point blocks ``Jc^T Jp``."""
     gc: jax.Array
     """``(F, 6)`` camera gradient ``sum_p Jc^T r``."""
     gp: jax.Array
     """``(P, 3)`` point gradient ``sum_f Jp^T r``."""
 
+    @property
+    def Jc(self):
+        """``(2, 6, F, P)`` camera part of :attr:`J`."""
+        return self.J[:, :6]
 
-def blocks_from_jacobians(ru, rv, Ju, Jv) -> Blocks:
-    """Assemble :class:`Blocks` from residuals ``(F, P)`` and Jacobians ``(9, F, P)``."""
-    Jcu, Jcv, Jpu, Jpv = Ju[:6], Jv[:6], Ju[6:], Jv[6:]
-    U = jnp.einsum("afp,bfp->fab", Jcu, Jcu) + jnp.einsum("afp,bfp->fab", Jcv, Jcv)
-    V = jnp.einsum("afp,bfp->pab", Jpu, Jpu) + jnp.einsum("afp,bfp->pab", Jpv, Jpv)
-    W = jnp.einsum("afp,bfp->fpab", Jcu, Jpu) + jnp.einsum("afp,bfp->fpab", Jcv, Jpv)
-    gc = jnp.einsum("afp,fp->fa", Jcu, ru) + jnp.einsum("afp,fp->fa", Jcv, rv)
-    gp = jnp.einsum("afp,fp->pa", Jpu, ru) + jnp.einsum("afp,fp->pa", Jpv, rv)
-    return Blocks(U, V, W, gc, gp)
+    @property
+    def Jp(self):
+        """``(2, 3, F, P)`` point part of :attr:`J`."""
+        return self.J[:, 6:]
+
+
+def _sym(entries, n, batch):
+    """Assemble symmetric ``(batch, n, n)`` matrices from a dict of upper-triangle entries."""
+    rows = [jnp.stack([entries[(min(a, b), max(a, b))] for b in range(n)], axis=-1) for a in range(n)]
+    out = jnp.stack(rows, axis=-2)
+    assert out.shape == (batch, n, n)
+    return out
+
+
+def blocks_from_jacobians(r, J) -> Blocks:
+    """Assemble :class:`Blocks` from residuals ``(2, F, P)`` and Jacobians ``(2, 9, F, P)``."""
+    F = r.shape[1]
+    Jc, Jp = J[:, :6], J[:, 6:]
+    # U: 21 row reductions written out (2x faster than the einsum's transposes on XLA:CPU).
+    U = _sym(
+        {
+            (a, b): jnp.sum(Jc[0, a] * Jc[0, b] + Jc[1, a] * Jc[1, b], axis=1)
+            for a in range(6)
+            for b in range(a, 6)
+        },
+        6,
+        F,
+    )
+    V = jnp.einsum("cafp,cbfp->pab", Jp, Jp)
+    gc = jnp.einsum("cafp,cfp->fa", Jc, r)
+    gp = jnp.einsum("cafp,cfp->pa", Jp, r)
+    return Blocks(J, U, V, gc, gp)
 
 
 def damping_diagonals(blocks: Blocks, lo=1e-6, hi=1e32):
@@ -72,14 +105,28 @@ def inv_sym3(B):
     return jnp.stack([row0, row1, row2], axis=-2) * r[..., None, None]
 
 
-def _wt_x(W, x):
-    """``sum_f W_fp^T x_f`` ``(P, 3)``."""
-    return jnp.einsum("fpab,fa->pb", W, x)
+def camera_response(Jc, x):
+    """``Jc_fp x_f`` for every observation: ``(2, F, P)``."""
+    return jnp.stack([sum(Jc[c, k] * x[:, k][:, None] for k in range(6)) for c in range(2)])
 
 
-def _w_y(W, y):
-    """``sum_p W_fp y_p`` ``(F, 6)``."""
-    return jnp.einsum("fpab,pb->fa", W, y)
+def point_response(Jp, y):
+    """``Jp_fp y_p`` for every observation: ``(2, F, P)``."""
+    return jnp.stack([sum(Jp[c, j] * y[:, j][None, :] for j in range(3)) for c in range(2)])
+
+
+def wt_x(blocks: Blocks, x):
+    """``sum_f W_fp^T x_f = sum_f Jp^T (Jc x_f)``: ``(P, 3)``."""
+    a = camera_response(blocks.Jc, x)
+    Jp = blocks.Jp
+    return jnp.stack([jnp.sum(Jp[0, j] * a[0] + Jp[1, j] * a[1], axis=0) for j in range(3)], axis=-1)
+
+
+def w_y(blocks: Blocks, y):
+    """``sum_p W_fp y_p = sum_p Jc^T (Jp y_p)``: ``(F, 6)``."""
+    d = point_response(blocks.Jp, y)
+    Jc = blocks.Jc
+    return jnp.einsum("kfp,fp->fk", Jc[0], d[0]) + jnp.einsum("kfp,fp->fk", Jc[1], d[1])
 
 
 def _bmv(A, x):
@@ -115,6 +162,26 @@ def _cg(matvec, precond, b, x0, rtol, max_iter):
     return x, k
 
 
+def _form_w(blocks: Blocks):
+    """The ``(F, P, 6, 3)`` blocks ``W_fp`` (only for the explicit Schur complement, small F)."""
+    return jnp.einsum("cafp,cbfp->fpab", blocks.Jc, blocks.Jp)
+
+
+def _schur_diagonal(blocks: Blocks, A, Binv):
+    """The ``(F, 6, 6)`` diagonal blocks ``A_f - sum_p W_fp Binv_p W_fp^T`` of the reduced system.
+
+    With ``G_fp = Jp_fp Binv_p Jp_fp^T`` (2 x 2 per observation), ``W_fp Binv_p W_fp^T = Jc_fp^T G_fp Jc_fp``.
+    """
+    Jc, Jp = blocks.Jc, blocks.Jp
+    G = {}
+    for c in range(2):
+        for e in range(c, 2):
+            G[(c, e)] = sum(Jp[c, j] * Binv[:, j, l][None, :] * Jp[e, l] for j in range(3) for l in range(3))
+    K0 = G[(0, 0)][None] * Jc[0] + G[(0, 1)][None] * Jc[1]
+    K1 = G[(0, 1)][None] * Jc[0] + G[(1, 1)][None] * Jc[1]
+    return A - (jnp.einsum("afp,bfp->fab", Jc[0], K0) + jnp.einsum("afp,bfp->fab", Jc[1], K1))
+
+
 def solve_damped(blocks: Blocks, mu, dc_diag, dp_diag, method: str, cg_rtol=0.1, cg_max_iter=100):
     """Solve ``(H + mu D) d = -g`` by the Schur complement of the points.
 
@@ -134,26 +201,24 @@ def solve_damped(blocks: Blocks, mu, dc_diag, dp_diag, method: str, cg_rtol=0.1,
     A = blocks.U + jax.vmap(jnp.diag)(mu * dc_diag)
     B = blocks.V + jax.vmap(jnp.diag)(mu * dp_diag)
     Binv = inv_sym3(B)
-    W = blocks.W
-    rhs = -blocks.gc + _w_y(W, _bmv(Binv, blocks.gp))
+    rhs = -blocks.gc + w_y(blocks, _bmv(Binv, blocks.gp))
     if method == "cholesky":
+        W = _form_w(blocks)
         WB = jnp.einsum("fpab,pbc->fpac", W, Binv)
-        S = -jnp.einsum("fpac,gpdc->fagd", WB, W).reshape(6 * F, 6 * F)
-        S = S + _block_diag(A)
+        S = _block_diag(A) - jnp.einsum("fpac,gpdc->fagd", WB, W).reshape(6 * F, 6 * F)
         L = jnp.linalg.cholesky(S)
         dc = jax.scipy.linalg.cho_solve((L, True), rhs.reshape(-1)).reshape(F, 6)
         iters = jnp.array(0)
     elif method == "pcg":
-        Sdiag = A - jnp.einsum("fpab,pbc,fpdc->fad", W, Binv, W)
-        Pinv = jnp.linalg.inv(Sdiag)
+        Pinv = jnp.linalg.inv(_schur_diagonal(blocks, A, Binv))
 
         def matvec(x):
-            return _bmv(A, x) - _w_y(W, _bmv(Binv, _wt_x(W, x)))
+            return _bmv(A, x) - w_y(blocks, _bmv(Binv, wt_x(blocks, x)))
 
         dc, iters = _cg(matvec, lambda r: _bmv(Pinv, r), rhs, jnp.zeros_like(rhs), cg_rtol, cg_max_iter)
     else:  # pragma: no cover - checked by the caller
         raise ValueError(method)
-    dp = -_bmv(Binv, blocks.gp + _wt_x(W, dc))
+    dp = -_bmv(Binv, blocks.gp + wt_x(blocks, dc))
     return dc, dp, iters
 
 
@@ -165,9 +230,6 @@ def _block_diag(A):
 
 
 def quadratic_form(blocks: Blocks, dc, dp):
-    """``d^T H d`` for the undamped Gauss-Newton matrix (``= |J d|^2``)."""
-    return (
-        jnp.sum(dc * _bmv(blocks.U, dc))
-        + 2.0 * jnp.sum(dp * _wt_x(blocks.W, dc))
-        + jnp.sum(dp * _bmv(blocks.V, dp))
-    )
+    """``d^T H d = |J d|^2`` for the undamped Gauss-Newton matrix, in one pass over the Jacobians."""
+    a = camera_response(blocks.Jc, dc) + point_response(blocks.Jp, dp)
+    return jnp.sum(a * a)

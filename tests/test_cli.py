@@ -228,3 +228,16 @@ def test_analyze_matrix_layout_with_sentinel(capsys, tmp_path):
     path.rename(renamed)
     _one_line_error(capsys, ["analyze", str(renamed), "--focal", "600"], "cannot tell the layout")
     assert cli.main([*argv[:1], str(renamed), "--format", "matrix", *argv[2:]]) == 0
+
+
+@pytest.mark.slow
+def test_reconstruct_options(capsys, tmp_path):
+    """Orthographic, nothing rejected at a large factor, no plots, no uniqueness check."""
+    argv = ["reconstruct", str(sj.data.example_path()), "--model", "orthographic", "--reject-factor", "50"]
+    assert cli.main([*argv, "--no-plots", "--no-uniqueness", "--out", str(tmp_path)]) == 0
+    captured = capsys.readouterr()
+    assert "rejection   0 of 40 features" in captured.out and "uniqueness" not in captured.out
+    assert "[4/4] save" in captured.err
+    assert not (tmp_path / "views.png").exists()
+    recon = sj.io.load_reconstruction(tmp_path / "reconstruction.npz")
+    assert recon.model == "orthographic" and recon.points.shape == (40, 3)

@@ -80,6 +80,20 @@ def _finite_float(text):
     return value
 
 
+def _add_cache_options(p):
+    p.add_argument(
+        "--cache-dir",
+        metavar="DIR",
+        help="JAX persistent compilation cache, so that a second run does not recompile (default: "
+        "$SFM_JAX_CACHE, else ~/.cache/sfm_jax/jax)",
+    )
+    p.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not use the persistent compilation cache (also: environment SFM_JAX_NO_CACHE=1)",
+    )
+
+
 def _add_tracks_options(p):
     p.add_argument(
         "tracks",
@@ -148,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--trials", type=_positive_int, metavar="N", help="trials per depth and object (default: the study's)"
     )
+    _add_cache_options(p)
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser(
@@ -161,6 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--trials", type=_positive_int, metavar="N", help="trials per setting (default: the study's)"
     )
     p.add_argument("--out", default="out", metavar="DIR", help="output directory (default: out)")
+    _add_cache_options(p)
     p.set_defaults(func=_cmd_study)
 
     p = sub.add_parser(
@@ -171,6 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
         "entries the analysis uses the points seen in every frame.",
     )
     _add_tracks_options(p)
+    _add_cache_options(p)
     p.set_defaults(func=_cmd_analyze)
 
     p = sub.add_parser(
@@ -230,6 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="output directory (default: out/<TRACKS stem>)",
     )
     p.add_argument("--quiet", action="store_true", help="no per-stage progress lines on stderr")
+    _add_cache_options(p)
     p.set_defaults(func=_cmd_reconstruct)
     return parser
 
@@ -245,6 +263,7 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     try:
+        _compilation_cache(args)
         return int(args.func(args) or 0)
     except (_CLIError, ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as err:
         message = " ".join(str(err).split()) or type(err).__name__
@@ -253,6 +272,21 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"sfm-jax {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _compilation_cache(args):
+    """Turn on the persistent compilation cache (sfm_jax.refine.enable_compilation_cache) unless disabled."""
+    import os
+
+    if args.no_cache or os.environ.get("SFM_JAX_NO_CACHE", "") not in ("", "0"):
+        return None
+    from .refine import enable_compilation_cache
+
+    try:
+        return enable_compilation_cache(args.cache_dir)
+    except OSError as err:  # an unwritable cache directory is not worth failing for
+        print(f"sfm-jax {args.command}: warning: no compilation cache ({err})", file=sys.stderr)
+        return None
 
 
 # --------------------------------------------------------------------------------------------------

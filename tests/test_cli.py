@@ -13,6 +13,12 @@ from sfm_jax import cli
 SUBCOMMANDS = ("demo", "study", "analyze", "reconstruct")
 
 
+@pytest.fixture(autouse=True)
+def _no_persistent_cache(monkeypatch):
+    """Keep main() from switching on JAX's process-wide persistent cache inside the test process."""
+    monkeypatch.setenv("SFM_JAX_NO_CACHE", "1")
+
+
 def _options(parser):
     return [s for a in parser._actions for s in a.option_strings if s.startswith("--")]
 
@@ -241,3 +247,17 @@ def test_reconstruct_options(capsys, tmp_path):
     assert not (tmp_path / "views.png").exists()
     recon = sj.io.load_reconstruction(tmp_path / "reconstruction.npz")
     assert recon.model == "orthographic" and recon.points.shape == (40, 3)
+
+
+def test_compilation_cache_switch(monkeypatch, tmp_path, capsys):
+    import sfm_jax.refine as refine_mod
+
+    calls = []
+    monkeypatch.setattr(refine_mod, "enable_compilation_cache", lambda path=None: calls.append(path) or path)
+    argv = ["analyze", str(sj.data.example_path())]
+    assert cli.main(argv) == 0 and calls == []  # SFM_JAX_NO_CACHE=1 (fixture)
+    monkeypatch.delenv("SFM_JAX_NO_CACHE")
+    assert cli.main([*argv, "--no-cache"]) == 0 and calls == []
+    assert cli.main([*argv, "--cache-dir", str(tmp_path)]) == 0 and calls == [str(tmp_path)]
+    assert cli.main(argv) == 0 and calls == [str(tmp_path), None]
+    capsys.readouterr()

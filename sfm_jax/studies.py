@@ -78,6 +78,9 @@ could hope to achieve")."""
 ERRORS = ("rotation", "shape", "xy_offset", "z_offset")
 """The four error measures of section 6.2 (radians for rotation; object sizes for the others)."""
 
+_CPU_REFINE_CHUNK = 4
+"""Trials per device and chunk for studies with refinement on CPU (see :func:`fig5`)."""
+
 _RESULT_NAMES = tuple(sorted(RESULTS._name_to_item, key=lambda n: int(RESULTS._name_to_item[n]._value)))
 
 
@@ -536,8 +539,9 @@ def trial_pipeline(
         refine_options: extra keyword arguments for :func:`sfm_jax.refine`, as ``(name, value)`` pairs.
 
     Returns:
-        The pipeline; it returns ``{"rotation", "shape", "xy_offset", "z_offset", "result"}``, each of
-        shape ``(len(methods),)`` (``result`` the integer :class:`~sfm_jax.RESULTS` code).
+        The pipeline; it returns ``{"rotation", "shape", "xy_offset", "z_offset", "result", "steps"}``,
+        each of shape ``(len(methods),)`` (``result`` the integer :class:`~sfm_jax.RESULTS` code,
+        ``steps`` the refiner's iteration count, 0 for the factorizations).
     """
     from . import metrics, synthetic
     from .factorization import factorize
@@ -599,6 +603,7 @@ def trial_pipeline(
                     jnp.asarray(e.xy_offset, tracks.dtype),
                     jnp.asarray(e.z_offset, tracks.dtype),
                     _code(rec.result),
+                    jnp.asarray(0 if rec.stats is None else rec.stats.num_steps, jnp.int32),
                 )
             )
         cols = list(zip(*rows, strict=True))
@@ -608,6 +613,7 @@ def trial_pipeline(
             "xy_offset": jnp.stack(cols[2]),
             "z_offset": jnp.stack(cols[3]),
             "result": jnp.stack(cols[4]),
+            "steps": jnp.stack(cols[5]),
         }
 
     return pipeline
@@ -652,6 +658,11 @@ def _study(
     noise = np.array([g[2] for g in grid])
     trial = np.array([g[3] for g in grid], np.int64)
     keys = jax.random.split(jax.random.key(seed), len(grid))
+    if chunk_size is None and any(m.endswith("+refine") for m in methods) and jax.default_backend() == "cpu":
+        # The refiner's iteration loop runs in lockstep under vmap (a chunk takes as many steps as its
+        # slowest trial): on CPU small chunks are several times faster (measured: 4 trials per chunk
+        # 3.5x faster than 23 or 60).
+        chunk_size = _CPU_REFINE_CHUNK * jax.device_count()
     timings: dict[str, Any] = {}
     out = run(
         pipeline,
@@ -676,6 +687,7 @@ def _study(
     for name in ERRORS:
         cols[name] = out[name].reshape(-1)
     cols["result"] = result_names(out["result"].reshape(-1))
+    cols["steps"] = out["steps"].reshape(-1)
     meta = {
         "methods": list(methods),
         "objects": list(objects),
@@ -719,12 +731,14 @@ def fig5(
         refine: include paraperspective + perspective refinement and refinement from the truth.
         num_frames: F (60 in the paper).
         num_points: P (60 in the paper).
-        chunk_size: trials per compiled call (default: sized to memory, see :func:`run`).
+        chunk_size: trials per compiled call (default: sized to memory, see :func:`run`; with refinement
+            on CPU, 4 per device, because the refiner's loop runs in lockstep across a chunk).
 
     Returns:
         A :class:`Table`, one row per (object, depth, trial, method): ``object, depth, noise_px, trial,
-        method, rotation, shape, xy_offset, z_offset, result`` (``z_offset`` is NaN for orthographic;
-        ``result`` names the :class:`~sfm_jax.RESULTS` member). ``meta`` holds the parameters and timings.
+        method, rotation, shape, xy_offset, z_offset, result, steps`` (``z_offset`` is NaN for
+        orthographic; ``result`` names the :class:`~sfm_jax.RESULTS` member; ``steps`` counts the
+        refiner's iterations, 0 for the factorizations). ``meta`` holds the parameters and timings.
         Average it with :func:`summarize`; draw it with :func:`sfm_jax.plotting.fig5`.
     """
     methods = METHODS if refine else METHODS[:3]

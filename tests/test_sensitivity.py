@@ -205,3 +205,41 @@ def test_factorization_covariance_agrees_with_monte_carlo_60x60():
     # The contract: within 10% at 1 px on a 60 x 60 paraperspective scene (measured: within 1.5%).
     tracks, noise = _scene(5.0, 60, 60)
     _check_against_monte_carlo(tracks, noise, 1000, 0.10)
+
+
+@pytest.mark.slow
+def test_refined_covariance_agrees_with_monte_carlo():
+    # Through factorize and the perspective refiner (implicit differentiation of the LM solution).
+    from sfm_jax import synthetic
+
+    sc = synthetic.poelman_kanade_scene(
+        jax.random.key(3), 4.0, 0.0, num_frames=12, num_points=16, object="cloud"
+    )
+    tracks, noise = sc.tracks_clean, 1.0 / sc.focal_px
+
+    def fn(t):
+        return sj.refine(t, sj.factorize(t, "paraperspective", throw=False), throw=False)
+
+    lin = sens.covariance(fn, tracks, noise)
+    mc = sens.monte_carlo(fn, tracks, noise, jax.random.key(4), 400)
+    assert np.all(np.isfinite(lin.matrix))
+    for name in ("rotations", "positions", "points", "depths"):
+        a = float(lin.trace(lambda v, n=name: getattr(v, n)))
+        b = float(mc.trace(lambda v, n=name: getattr(v, n)))
+        assert abs(b / a - 1) < 0.15, (name, a, b)
+    # Refinement of perfect perspective data returns the truth (in the gauge) as the linearisation point.
+    truth = sens.summarize(
+        sj.Reconstruction(
+            rotations=sc.rotations,
+            positions=sc.positions,
+            points=sc.points,
+            depths=jnp.ones(12),
+            M=jnp.zeros((24, 3)),
+            T=jnp.zeros(24),
+            singular_values=jnp.zeros(16),
+            Q=jnp.eye(3),
+            result=sj.RESULTS.successful,
+            model="perspective",
+        )
+    )
+    np.testing.assert_allclose(lin.mean.points, truth.points, atol=1e-6)

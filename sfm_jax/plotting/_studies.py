@@ -37,6 +37,7 @@ def _as_table(table):
 def _figure(table, series: str, label, title: str, path):
     """A 2 x 2 figure of the four errors against depth (log-log), one line per value of ``series``."""
     from matplotlib.figure import Figure
+    from matplotlib.ticker import FixedFormatter, FixedLocator, NullFormatter
 
     from ..studies import ERRORS, summarize
 
@@ -59,9 +60,13 @@ def _figure(table, series: str, label, title: str, path):
             y = np.where(y > 0, y, np.nan)  # nothing to draw on a log axis (e.g. orthographic Z offset)
             if not np.any(np.isfinite(y)):
                 continue
-            ax.plot(depth, y, marker=_MARKERS[i % len(_MARKERS)], label=label(v))
+            ax.plot(depth, y, marker=_MARKERS[i % len(_MARKERS)], color=f"C{i % 10}", label=label(v))
         ax.set_xscale("log")
         ax.set_yscale("log")
+        depths = sorted({float(d) for d in np.asarray(summary["depth"], float)})
+        ax.xaxis.set_major_locator(FixedLocator(depths))
+        ax.xaxis.set_major_formatter(FixedFormatter([f"{d:g}" for d in depths]))
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("object depth (object sizes)")
         ax.set_title(_TITLES[err])
         ax.grid(True, which="both", alpha=0.3)

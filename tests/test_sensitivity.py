@@ -192,6 +192,25 @@ def _check_against_monte_carlo(tracks, noise, num_samples, rtol, model="parapers
     return lin
 
 
+def test_factorization_covariance_gauge_and_gain():
+    # Through the SVD and the metric solve of the orthographic method, one compiled Jacobian.
+    tracks, noise = _scene(5.0, 8, 10, "scaled_orthographic")
+
+    def fn(t):
+        return sj.factorize(t, "orthographic", throw=False)
+
+    lin = sens.covariance(fn, tracks, noise)
+    assert lin.matrix.shape == (8 * 3 + 8 * 3 + 10 * 3 + 8,) * 2
+    assert np.all(np.isfinite(lin.matrix))
+    np.testing.assert_allclose(lin.matrix, lin.matrix.T, atol=1e-18)
+    assert np.min(np.linalg.eigvalsh(np.asarray(lin.matrix))) > -1e-14
+    np.testing.assert_allclose(lin.variance().rotations[0], 0.0, atol=1e-20)
+    assert float(lin.trace(lambda v: v.points)) > 0
+    gain = sens.noise_gain(fn, tracks)  # reuses the compiled Jacobian
+    np.testing.assert_allclose(gain.points * noise, lin.std().points, rtol=1e-10)
+
+
+@pytest.mark.slow
 def test_factorization_covariance_agrees_with_monte_carlo_small():
     # Through the SVD and the metric solve of the orthographic method (cheap to compile).
     tracks, noise = _scene(5.0, 10, 12, "scaled_orthographic")

@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._results import RESULTS
+from .camera import denormalize_tracks, normalize_tracks
 from .reconstruction import Reconstruction
 
 __all__ = [
@@ -143,21 +144,16 @@ class Tracks(eqx.Module):
                 f"the focal length{where} is not known: pass focal=... (CLI: --focal) or write a sidecar "
                 '{"focal": ..., "principal_point": [cx, cy]} next to the file'
             )
-        # the formula of sfm_jax.camera.normalize_tracks, with explicit broadcasting (rank promotion safe)
-        o = np.asarray(self.principal_point, dtype=np.float64)[None, None, :]
-        scale = np.asarray([self.focal, self.focal * self.aspect], dtype=np.float64)[None, None, :]
-        out = np.where(self.mask[..., None], (np.nan_to_num(self.pixels) - o) / scale, fill)
-        return jnp.asarray(out)
+        pixels = jnp.asarray(np.nan_to_num(self.pixels))
+        out = normalize_tracks(pixels, self.focal, self.principal_point, self.aspect)
+        mask = jnp.asarray(self.mask)[..., None]
+        return jnp.where(mask, out, jnp.asarray(fill, dtype=out.dtype))
 
     def to_pixels(self, tracks):
         """Convert normalized ``(..., 2)`` coordinates back to pixels with these intrinsics."""
         if self.focal is None:
             raise ValueError("the focal length is not known: pass focal=... to load_tracks")
-        tracks = jnp.asarray(tracks)
-        shape = (1,) * (tracks.ndim - 1) + (2,)
-        o = jnp.asarray(self.principal_point, dtype=tracks.dtype).reshape(shape)
-        scale = jnp.asarray([self.focal, self.focal * self.aspect], dtype=tracks.dtype).reshape(shape)
-        return tracks * scale + o
+        return denormalize_tracks(tracks, self.focal, self.principal_point, self.aspect)
 
     def select(self, frames=None, points=None) -> Tracks:
         """A subset: ``frames`` and ``points`` are index arrays or boolean masks (None keeps all)."""

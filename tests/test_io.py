@@ -130,7 +130,7 @@ def test_normalized_matches_camera(tmp_path):
     t = _tracks()
     n = t.normalized()
     assert n.shape == t.pixels.shape and n.dtype == jnp.float64
-    expected = (np.nan_to_num(t.pixels) - np.array([250.0, 240.0])) / 800.0
+    expected = sj.normalize_tracks(jnp.asarray(np.nan_to_num(t.pixels)), 800.0, (250.0, 240.0))
     np.testing.assert_allclose(np.asarray(n)[t.mask], np.asarray(expected)[t.mask], rtol=1e-15)
     assert np.all(np.isnan(np.asarray(n)[~t.mask]))
     assert np.all(np.asarray(t.normalized(fill=0.0))[~t.mask] == 0.0)

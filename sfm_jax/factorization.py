@@ -83,9 +83,16 @@ def _safe_inv(x, tol):
     return jnp.where(small, 0.0, 1.0 / jnp.where(small, 1.0, x))
 
 
+def _svd(Ws):
+    # LAPACK's QR-iteration SVD (gesvd): on CPU several times faster than the default divide-and-conquer
+    # driver for these small, tall matrices, and as accurate.
+    U, s, Vt = jax.lax.linalg.svd(Ws, full_matrices=False, algorithm=jax.lax.linalg.SvdAlgorithm.QR)
+    return U, s, Vt
+
+
 @jax.custom_jvp
 def _rank3(Ws: jax.Array):
-    U, s, Vt = jnp.linalg.svd(Ws, full_matrices=False)
+    U, s, Vt = _svd(Ws)
     r3 = jnp.sqrt(jnp.maximum(s[:3], 0.0))
     return U[:, :3] * r3[None, :], r3[:, None] * Vt[:3], s
 
@@ -100,7 +107,7 @@ def _rank3_jvp(primals, tangents):
     # the truncation itself is ambiguous (sigma_3 = sigma_4), and by s_i (zero for sigma_i = 0).
     (Ws,) = primals
     (dW,) = tangents
-    U, s, Vt = jnp.linalg.svd(Ws, full_matrices=False)
+    U, s, Vt = _svd(Ws)
     V = Vt.T
     dtype = Ws.dtype
     k = 3

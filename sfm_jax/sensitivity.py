@@ -86,24 +86,36 @@ class Covariance(eqx.Module):
     unravel_fn: Callable = eqx.field(static=True)
     """Maps a flat ``(n,)`` vector to the output pytree."""
 
+    def _unravel_batched(self, flat: jax.Array) -> Any:
+        f = self.unravel_fn
+        for _ in range(flat.ndim - 1):  # batched covariances (from jax.vmap): map over leading axes
+            f = jax.vmap(f)
+        return f(flat)
+
     def unravel(self, flat: jax.Array) -> Any:
-        """The output pytree holding the entries of the flat vector ``flat`` ``(n,)``."""
-        return self.unravel_fn(flat)
+        """The output pytree holding the entries of the flat vector ``flat`` ``(..., n)``."""
+        return self._unravel_batched(flat)
 
     def variance(self) -> Any:
-        """Per-output variances, as a pytree shaped like the output."""
-        return self.unravel_fn(jnp.diagonal(self.matrix))
+        """Per-output variances, as a pytree shaped like the output (with any leading batch axes)."""
+        return self._unravel_batched(jnp.diagonal(self.matrix, axis1=-2, axis2=-1))
 
     def std(self) -> Any:
         """Per-output standard deviations, as a pytree shaped like the output."""
-        return self.unravel_fn(jnp.sqrt(jnp.clip(jnp.diagonal(self.matrix), 0.0)))
+        return self._unravel_batched(jnp.sqrt(jnp.clip(jnp.diagonal(self.matrix, axis1=-2, axis2=-1), 0.0)))
 
     def trace(self, select: Callable[[Any], Any] | None = None) -> jax.Array:
-        """Total variance; ``select`` picks a sub-pytree of the variances, e.g. ``lambda v: v.points``."""
+        """Total variance; ``select`` picks a sub-pytree of the variances, e.g. ``lambda v: v.points``.
+
+        For a batched covariance (leading axes from ``jax.vmap``), one total per batch entry.
+        """
         var = self.variance()
         if select is not None:
             var = select(var)
-        return sum(jnp.sum(leaf) for leaf in jax.tree_util.tree_leaves(var))
+        b = self.matrix.ndim - 2
+        return sum(
+            jnp.sum(leaf.reshape(leaf.shape[:b] + (-1,)), axis=-1) for leaf in jax.tree_util.tree_leaves(var)
+        )
 
 
 def gauge_fixed(reconstruction: Reconstruction) -> Reconstruction:

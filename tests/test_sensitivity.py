@@ -262,3 +262,16 @@ def test_refined_covariance_agrees_with_monte_carlo():
         )
     )
     np.testing.assert_allclose(lin.mean.points, truth.points, atol=1e-6)
+
+
+def test_vmapped_covariance():
+    A = jax.random.normal(jax.random.key(8), (3, 1 * 4 * 2))
+    tracks = jax.random.normal(jax.random.key(9), (5, 1, 4, 2))
+    sigma = jnp.linspace(0.1, 0.5, 5)
+    covs = jax.vmap(lambda t, s: sens.covariance(_linear_fn(A), t, s))(tracks, sigma)
+    assert covs.matrix.shape == (5, 3, 3)
+    np.testing.assert_allclose(
+        covs.variance()["y"], sigma[:, None] ** 2 * jnp.sum(A**2, 1)[None, :], rtol=1e-12
+    )
+    np.testing.assert_allclose(covs.trace(), sigma**2 * jnp.sum(A**2), rtol=1e-12)
+    assert covs.std()["y"].shape == (5, 3)

@@ -76,7 +76,7 @@ def run_sfm_jax(F, P, method, repeats):
     scene, init, np = _scene(F, P)
     kw = dict(method=method, try_mirror=False, throw=False)
     if method == "alternating":
-        kw["max_steps"] = 500
+        kw["max_steps"] = 200
     t0 = time.perf_counter()
     rec = sj.refine(scene.tracks, init, **kw)
     jax.block_until_ready(rec.points)

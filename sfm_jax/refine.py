@@ -14,8 +14,9 @@ zero, unlike eq. (44)'s Euler angles. Two methods:
   (``optimistix.least_squares`` with the custom solver ``SchurLevenbergMarquardt``): per-observation
   Jacobian blocks by forward-mode autodiff, the point blocks eliminated by the Schur complement, the
   reduced camera system solved by Cholesky (small F) or by conjugate gradients with implicit Schur
-  products and a 6x6 block-Jacobi preconditioner (large F), Ceres' damping update and termination tests
-  on every step. The dense 2FP x (6F + 3P) Jacobian is never formed.
+  products and a 6x6 block-Jacobi preconditioner (large F; the damped camera blocks as in Ceres'
+  ITERATIVE_SCHUR + JACOBI, or the diagonal blocks of the Schur complement), Ceres' damping update and
+  termination tests on every step. The dense 2FP x (6F + 3P) Jacobian is never formed.
 * ``method="alternating"``: the paper's method (section 5.2): a 6-parameter fit per frame with the shape
   fixed (all frames at once by ``jax.vmap``), then a 3-parameter fit per point with the motion fixed,
   repeated until a sweep gives no significant reduction.
@@ -70,6 +71,7 @@ __all__ = [
 
 METHODS = ("joint", "alternating")
 LINEAR_SOLVERS = ("auto", "cholesky", "pcg")
+PRECONDITIONERS = ("jacobi", "schur_jacobi")
 #: ``linear_solver="auto"`` uses Cholesky on the formed reduced camera system up to this many frames,
 #: implicit-Schur PCG beyond (measured in benchmarks/refine.py).
 AUTO_CHOLESKY_MAX_FRAMES = 100
@@ -279,6 +281,7 @@ def _solve(
     method,
     loss,
     linear_solver,
+    preconditioner,
     max_steps,
     rtol,
     atol,
@@ -298,7 +301,9 @@ def _solve(
         scale = _default_scale(R0, T0, S_init, prob) if loss_scale is None else jnp.asarray(loss_scale, dtype)
         prob = eqx.tree_at(lambda p: p.scale, prob, scale)
     if method == "joint":
-        solver = SchurLevenbergMarquardt(rtol=rtol, atol=atol, xtol=xtol, linear_solver=linear_solver)
+        solver = SchurLevenbergMarquardt(
+            rtol=rtol, atol=atol, xtol=xtol, linear_solver=linear_solver, preconditioner=preconditioner
+        )
     else:
         solver = AlternatingLevenbergMarquardt(rtol=rtol, atol=atol)
     y0 = (jnp.zeros((F, 3), dtype), T0, S_init)
@@ -403,6 +408,7 @@ def refine(
     atol: float = 1e-10,
     xtol: float = 1e-8,
     linear_solver: str = "auto",
+    preconditioner: str = "jacobi",
     try_mirror: bool = True,
     adjoint: optx.AbstractAdjoint | None = None,
     throw: bool = True,
@@ -429,6 +435,10 @@ def refine(
         xtol: ``joint`` also stops when the step is below ``xtol * (|x| + xtol)``.
         linear_solver: reduced camera solver for ``joint``: ``"cholesky"``, ``"pcg"`` or ``"auto"``
             (Cholesky up to ``AUTO_CHOLESKY_MAX_FRAMES`` frames, PCG beyond).
+        preconditioner: block-Jacobi preconditioner of the ``"pcg"`` solver: ``"jacobi"`` (the damped 6x6
+            camera blocks, free to build; Ceres' JACOBI for ITERATIVE_SCHUR) or ``"schur_jacobi"`` (the
+            6x6 diagonal blocks of the reduced system: one more pass over the Jacobians per step, often
+            fewer iterations).
         try_mirror: when ``init.mirror`` is set, also refine the mirror solution and keep the better.
         adjoint: how to differentiate through the solve; default ``optimistix.ImplicitAdjoint`` with a
             dense SVD solve of the Hessian (which has the 7-dimensional gauge null space) up to 3000
@@ -455,6 +465,7 @@ def refine(
     check_option("refine", "method", method, METHODS)
     check_option("refine", "loss", loss, LOSSES)
     check_option("refine", "linear_solver", linear_solver, LINEAR_SOLVERS)
+    check_option("refine", "preconditioner", preconditioner, PRECONDITIONERS)
     tracks = jnp.asarray(tracks)
     if tracks.ndim != 3 or tracks.shape[-1] != 2 or tracks.shape[0] < 2 or tracks.shape[1] < 3:
         raise ValueError(
@@ -486,6 +497,7 @@ def refine(
         method=method,
         loss=loss,
         linear_solver=linear_solver,
+        preconditioner=preconditioner,
         max_steps=int(max_steps),
         rtol=float(rtol),
         atol=float(atol),

@@ -79,6 +79,7 @@ class SchurLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     initial_mu: float = 1e-4
     cg_rtol: float = 0.1
     cg_max_iter: int = 100
+    preconditioner: str = "jacobi"
     norm: Callable = optx.max_norm
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
@@ -113,7 +114,14 @@ class SchurLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         g_test = _max_abs(blocks.gc, blocks.gp) <= self.atol
         dcd, dpd = damping_diagonals(blocks)
         dc, dp, iters = solve_damped(
-            blocks, state.mu, dcd, dpd, self.linear_solver, self.cg_rtol, self.cg_max_iter
+            blocks,
+            state.mu,
+            dcd,
+            dpd,
+            self.linear_solver,
+            self.cg_rtol,
+            self.cg_max_iter,
+            self.preconditioner,
         )
         finite_step = jnp.all(jnp.isfinite(dc)) & jnp.all(jnp.isfinite(dp))
         dc = jnp.where(finite_step, dc, 0.0)

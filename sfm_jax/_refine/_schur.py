@@ -63,7 +63,7 @@ def blocks_from_jacobians(r, J) -> Blocks:
     """Assemble :class:`Blocks` from residuals ``(2, F, P)`` and Jacobians ``(2, 9, F, P)``."""
     F = r.shape[1]
     Jc, Jp = J[:, :6], J[:, 6:]
-    # U: 21 row reductions written out (2x faster than the einsum's transposes on XLA:CPU).
+    # U, V, gp: reductions written out (2-7x faster than the einsums' transposes on XLA:CPU).
     U = _sym(
         {
             (a, b): jnp.sum(Jc[0, a] * Jc[0, b] + Jc[1, a] * Jc[1, b], axis=1)
@@ -73,9 +73,17 @@ def blocks_from_jacobians(r, J) -> Blocks:
         6,
         F,
     )
-    V = jnp.einsum("cafp,cbfp->pab", Jp, Jp)
+    V = _sym(
+        {
+            (a, b): jnp.sum(Jp[0, a] * Jp[0, b] + Jp[1, a] * Jp[1, b], axis=0)
+            for a in range(3)
+            for b in range(a, 3)
+        },
+        3,
+        r.shape[2],
+    )
     gc = jnp.einsum("cafp,cfp->fa", Jc, r)
-    gp = jnp.einsum("cafp,cfp->pa", Jp, r)
+    gp = jnp.stack([jnp.sum(Jp[0, a] * r[0] + Jp[1, a] * r[1], axis=0) for a in range(3)], axis=-1)
     return Blocks(J, U, V, gc, gp)
 
 
@@ -182,7 +190,16 @@ def _schur_diagonal(blocks: Blocks, A, Binv):
     return A - (jnp.einsum("afp,bfp->fab", Jc[0], K0) + jnp.einsum("afp,bfp->fab", Jc[1], K1))
 
 
-def solve_damped(blocks: Blocks, mu, dc_diag, dp_diag, method: str, cg_rtol=0.1, cg_max_iter=100):
+def solve_damped(
+    blocks: Blocks,
+    mu,
+    dc_diag,
+    dp_diag,
+    method: str,
+    cg_rtol=0.1,
+    cg_max_iter=100,
+    preconditioner="schur_jacobi",
+):
     """Solve ``(H + mu D) d = -g`` by the Schur complement of the points.
 
     Args:
@@ -193,6 +210,9 @@ def solve_damped(blocks: Blocks, mu, dc_diag, dp_diag, method: str, cg_rtol=0.1,
         method: ``"cholesky"`` or ``"pcg"``.
         cg_rtol: relative residual at which conjugate gradients stop (Ceres' ``eta``).
         cg_max_iter: conjugate-gradient iteration limit.
+        preconditioner: for ``"pcg"``: ``"schur_jacobi"`` (the 6x6 diagonal blocks of S, an extra pass
+            over the Jacobians per step, fewer iterations) or ``"jacobi"`` (the damped camera blocks
+            ``U_f + mu D_f``, Ceres' JACOBI for ITERATIVE_SCHUR, free to build).
 
     Returns:
         ``(dc (F, 6), dp (P, 3), cg_iterations)``.
@@ -210,7 +230,7 @@ def solve_damped(blocks: Blocks, mu, dc_diag, dp_diag, method: str, cg_rtol=0.1,
         dc = jax.scipy.linalg.cho_solve((L, True), rhs.reshape(-1)).reshape(F, 6)
         iters = jnp.array(0)
     elif method == "pcg":
-        Pinv = jnp.linalg.inv(_schur_diagonal(blocks, A, Binv))
+        Pinv = jnp.linalg.inv(_schur_diagonal(blocks, A, Binv) if preconditioner == "schur_jacobi" else A)
 
         def matvec(x):
             return _bmv(A, x) - w_y(blocks, _bmv(Binv, wt_x(blocks, x)))

@@ -6,8 +6,9 @@ observed coordinate, a differentiable pipeline ``y = fn(tracks)`` has, to first 
     Cov[y] = sigma^2 J J^T,       J = d y / d tracks  (evaluated at the given tracks),
 
 restricted to the observed coordinates when a ``mask`` is given. :func:`covariance` builds J with
-``jax.jacrev`` or ``jax.jacfwd``, whichever needs fewer passes for the sizes at hand (one reverse pass per
-output or one forward pass per input coordinate), so the covariance flows through everything the
+``jax.jacrev`` or ``jax.jacfwd``, whichever is cheaper for the sizes at hand (one reverse pass per output
+or one forward pass per input coordinate; forward passes are cheaper to compile, so reverse mode is used
+only for outputs much smaller than the input), so the covariance flows through everything the
 pipeline does: the SVD of the factorization, the metric solve, the non-linear motion fit and the
 perspective refiner (whose solution is differentiated implicitly by optimistix).
 
@@ -221,6 +222,12 @@ def _weights(name: str, tracks: jax.Array, noise, mask) -> jax.Array:
     return std
 
 
+_REV_RATIO = 16
+"""``mode="auto"`` uses reverse mode only when the output is at least this many times smaller than the
+input: forward mode compiles about twice as fast through ``factorize`` (12 s against 23 s of CPU measured
+on a 30 x 30 scene) and its extra passes are cheap at these sizes."""
+
+
 @functools.lru_cache(maxsize=16)
 def _jacobian_program(fn: Callable[[jax.Array], Any], mode: str):
     """The jitted ``tracks -> (J, flat outputs)`` for ``fn``, cached per ``fn`` object.
@@ -246,7 +253,7 @@ def _jacobian_program(fn: Callable[[jax.Array], Any], mode: str):
 def _jacobian(fn: Callable[[jax.Array], Any], tracks: jax.Array, n_out: int, mode: str):
     """Dense Jacobian ``(n_out, tracks.size)`` of the flattened output and its value, one compiled program."""
     if mode == "auto":
-        mode = "rev" if n_out <= tracks.size else "fwd"
+        mode = "rev" if n_out * _REV_RATIO <= tracks.size else "fwd"
     if mode == "rev":
         try:
             return _jacobian_program(fn, "rev")(tracks)
@@ -281,10 +288,11 @@ def covariance(
             focal_px``): a scalar, or per observation ``(F, P)`` or per coordinate ``(F, P, 2)``.
         mask: optional ``(F, P)`` or ``(F, P, 2)`` boolean, True where a coordinate is observed (and
             noisy); unobserved coordinates contribute no noise.
-        mode: ``"auto"`` (reverse mode when the output is smaller than the input, else forward mode),
-            ``"rev"`` or ``"fwd"``. Reverse mode falls back to forward mode for pipelines that use a
-            loop without an implicit adjoint. The compiled Jacobian is cached per ``fn`` object: define
-            ``fn`` once and call again (or ``jax.vmap`` over a batch of tracks) to avoid recompiling.
+        mode: ``"auto"`` (reverse mode when the output is at least 16 times smaller than the input, else
+            forward mode, which compiles faster), ``"rev"`` or ``"fwd"``. Reverse mode falls back to
+            forward mode for pipelines that use a loop without an implicit adjoint. The compiled
+            Jacobian is cached per ``fn`` object: define ``fn`` once and call again (or ``jax.vmap``
+            over a batch of tracks) to avoid recompiling.
 
     Returns:
         A :class:`Covariance`: ``.matrix`` ``(n, n)`` over the flattened inexact outputs, ``.mean`` the

@@ -50,10 +50,12 @@ RANK_RTOL = 1e-6
 """W* counts as rank deficient (``RESULTS.rank_deficient``) when ``sigma_3 <= RANK_RTOL * sigma_1``.
 
 Affine data of a planar or collinear scene, or of a sequence without rotation, have sigma_3 = 0 up to
-rounding (about 1e-16 sigma_1). Real 3-D scenes with 2 px noise on 512 px images have sigma_3 / sigma_1
-of order 1e-2 and more, and the noise itself lifts sigma_3 of a noisy planar scene to about 1e-3 sigma_1:
-such data are not called rank deficient (they are still flagged, as ``not_positive_definite`` or by an
-unreliable reconstruction); pass a larger ``rank_rtol`` to treat the noise floor as rank deficiency."""
+rounding (about 1e-16 sigma_1), far below the threshold. The section-6.1 scenes (3-D objects, 30 degrees
+of rotation) with 2 px noise on 512 px images have sigma_3 / sigma_1 of 0.16 to 0.22, far above it, at
+every depth. Noise lifts sigma_3 of a noisy planar scene to the noise level (about 2e-2 sigma_1 for 2 px
+on 512 px), indistinguishable by rank alone from a 3-D scene with little rotation: such data are not
+called rank deficient here (pass a larger ``rank_rtol`` that matches the noise, or use
+``sfm_jax.uniqueness.analyze`` with a noise level)."""
 
 UNIQUE_RTOL = 1e-6
 """Hu & Ahuja's D matrix (of the orthonormal basis U_3 of W*'s column space) counts as rank deficient

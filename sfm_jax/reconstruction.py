@@ -45,7 +45,8 @@ class Reconstruction(eqx.Module):
     """``(min(2F, P),)`` singular values of the registered measurement matrix W*, descending."""
     Q: jax.Array
     """``(3, 3)`` the symmetric metric matrix Q = A A^T solved from the metric constraints (after the
-    nearest positive semi-definite correction when it was needed)."""
+    nearest positive semi-definite correction when it was needed), with M = M̂ A; factorization rescales
+    it with the gauge z_1 = 1 (Q -> Q / z_1^2), so that M = M̂ A holds for the returned :attr:`M`."""
     result: RESULTS
     """Outcome: ``RESULTS.successful``, or why the reconstruction should not be trusted."""
     model: str = eqx.field(static=True, default="paraperspective")

@@ -184,7 +184,7 @@ def test_grad_finite_and_correct_noiseless_rank3(model):
     _check_grad(_scene(1, model).tracks, model)
 
 
-@pytest.mark.parametrize("model", [pytest.param("orthographic", marks=pytest.mark.slow), "paraperspective"])
+@pytest.mark.parametrize("model", ["orthographic", pytest.param("paraperspective", marks=pytest.mark.slow)])
 def test_grad_finite_with_repeated_singular_values(model):
     # Cube vertices seen along three cyclically permuted axes: sigma_1 = sigma_2 = sigma_3 exactly.
     pts = jnp.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])

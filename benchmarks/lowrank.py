@@ -8,6 +8,8 @@ Problems (synthetic, generated here with a fixed seed):
   dinosaur sequence. Rank-4 ``low_rank`` (the usual benchmark) and ``affine_low_rank``.
 * ``band80``: a 60 x 200 rank-3 matrix with 0.01 noise, 80% missing in a band (features entering and
   leaving, a flyover).
+* ``hotel_band75``: the real CMU hotel tracks (``../shared/data/hotel``, 102 x 491, complete) with 75% of
+  the entries removed in a band; rank 4 and affine. (Its complete-data affine fit leaves 2.31 px RMS.)
 
 For each: compile time, time per random start (steady state: the total of 20 starts, divided by 20),
 iterations, the RMS over the observed entries (pixels for the turntable) and the fraction of the 20
@@ -93,6 +95,24 @@ def band(seed=1, m=60, n=200, r=3, missing=0.8, noise=0.01):
     starts = np.clip(np.sort(rng.integers(-length // 2, m - length // 2, size=n)), 0, m - length)
     rows = np.arange(m)[:, None]
     return W, (rows >= starts[None]) & (rows < starts[None] + length)
+
+
+def hotel_band(missing=0.75, seed=2):
+    """The real CMU hotel tracks (complete, 51 x 491, pixels) with a synthetic band of missing frames."""
+    path = Path(__file__).resolve().parents[2] / "shared" / "data" / "hotel" / "hotel_tracks.csv"
+    if not path.exists():
+        return None
+    data = np.loadtxt(path, delimiter=",", skiprows=1)
+    f, p = data[:, 0].astype(int), data[:, 1].astype(int)
+    F, P = f.max() + 1, p.max() + 1
+    W = np.zeros((2 * F, P))
+    W[f, p], W[F + f, p] = data[:, 2], data[:, 3]
+    rng = np.random.default_rng(seed)
+    length = int(round((1 - missing) * F))
+    starts = np.clip(np.sort(rng.integers(-length // 2, F - length // 2, size=P)), 0, F - length)
+    frames = np.arange(F)[:, None]
+    vis = (frames >= starts[None]) & (frames < starts[None] + length)
+    return W, np.concatenate([vis, vis], axis=0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -267,6 +287,9 @@ def bench_baseline(name, fn, W, mask, rank, starts):
 
 def main():
     problems = {"turntable": turntable(), "band80": band()}
+    hotel = hotel_band()
+    if hotel is not None and os.environ.get("LOWRANK_HOTEL", "1") == "1":
+        problems["hotel_band75"] = hotel
     out = {
         "machine": {
             "cpu_count": os.cpu_count(),
@@ -285,15 +308,16 @@ def main():
         "problems": {},
     }
     for pname, (W, mask) in problems.items():
-        rank = 4 if pname == "turntable" else 3
+        rank = {"turntable": 4, "band80": 3, "hotel_band75": 4}[pname]
         print(f"== {pname}: {W.shape}, {100 * (1 - mask.mean()):.1f}% missing, rank {rank}", flush=True)
         rows = [bench_sfm(pname, W, mask, rank)]
         print(rows[-1]["method"], rows[-1]["per_start_s"], flush=True)
-        if pname == "turntable":
+        if pname in ("turntable", "hotel_band75"):
             rows.append(bench_sfm(pname, W, mask, 4, affine=True))
             print(rows[-1]["method"], rows[-1]["per_start_s"], flush=True)
-        rows.append(bench_vmap(W, mask, rank))
-        print(rows[-1]["method"], rows[-1]["per_start_s"], flush=True)
+        if pname != "hotel_band75":
+            rows.append(bench_vmap(W, mask, rank))
+            print(rows[-1]["method"], rows[-1]["per_start_s"], flush=True)
         rows.append(bench_baseline("numpy ALS", als, W, mask, rank, ALS_STARTS))
         print(rows[-1]["method"], rows[-1]["per_start_s"], flush=True)
         rows.append(bench_baseline("scipy least_squares (trf, lsmr)", scipy_lsq, W, mask, rank, SCIPY_STARTS))

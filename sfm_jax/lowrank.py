@@ -320,6 +320,12 @@ def _groups(D):
     if is_concrete(D):
         Dn = np.asarray(D)
         patterns, inverse = np.unique(Dn.T, axis=0, return_inverse=True)
+        # Pad the number of patterns to a power of two (at most n) with unused all-ones patterns, so that
+        # problems of one size with different masks share a compiled solver; unused patterns contribute
+        # nothing (no column refers to them).
+        G = patterns.shape[0]
+        G_pad = max(G, min(n, 1 << (G - 1).bit_length()))
+        patterns = np.concatenate([patterns, np.ones((G_pad - G, Dn.shape[0]), Dn.dtype)], axis=0)
         return jnp.asarray(patterns, D.dtype), jnp.asarray(inverse.reshape(-1), jnp.int32)
     return D.T, jnp.arange(n, dtype=jnp.int32)
 

@@ -302,7 +302,7 @@ def test_recover_round_trip(p, q, r, a, b, c, w1, w2, w3, f):
     vals = np.asarray(sols.as_array())
     assert np.all(np.isfinite(vals))
     # well separated solutions only: near-coincident ones are ill-conditioned (sqrt of eq. 5.7)
-    assume(np.max(np.abs(vals[0] - vals[1])) > 1e-3)
+    assume(np.max(np.abs(vals[0] - vals[1])) > 1e-4)
     assert _codes(sols.result) == [_code(RESULTS.successful)] * 2
     truth = _truth(p, q, r, a, b, c, w, f)
     err = np.min(np.max(np.abs(vals - truth), axis=1))

@@ -86,6 +86,59 @@ def cubic_middle_root(b2, b1, b0) -> jax.Array:
     return x - jnp.clip(step, -sg(gap) / 4, sg(gap) / 4)
 
 
+def _forward(x, f):
+    """Eq. (2.3) in terms of x = (p, q, omega_1, omega_2, omega_3, a', b', c'), primes: / (f + r)."""
+    p, q, w1, w2, w3, ta, tb, tc = (x[i] for i in range(8))
+    return jnp.stack(
+        [
+            f * ta,
+            f * tb,
+            p * w2 - p * ta - tc,
+            q * w2 - w3 - q * ta,
+            -p * w1 + w3 - p * tb,
+            -q * w1 - q * tb - tc,
+            (w2 + p * tc) / f,
+            (-w1 + q * tc) / f,
+        ]
+    )
+
+
+def _solve_small(J, r):
+    """Solve J x = r (n x n, small, static n) by unrolled Gaussian elimination with partial pivoting.
+
+    Elementwise operations only (no LAPACK call), so it batches cheaply under vmap. Singular systems give
+    non-finite or huge steps, which the caller rejects.
+    """
+    n = J.shape[-1]
+    M = jnp.concatenate([J, r[:, None]], axis=1)
+    rows = jnp.arange(n)
+    for k in range(n):
+        piv = jnp.argmax(jnp.where(rows >= k, jnp.abs(M[:, k]), -1.0))
+        rk, rp = M[k], M[piv]
+        M = M.at[k].set(rp).at[piv].set(rk)
+        M = M.at[k].set(M[k] / M[k, k])
+        factor = jnp.where(rows == k, 0.0, M[:, k])
+        M = M - factor[:, None] * M[k][None, :]
+    return M[:, n]
+
+
+def _polish(x, theta, f, sep, iterations: int = 2):
+    """Newton steps on eq. (2.3) from the closed form (values only; no gradient flows through).
+
+    A step is kept only if it is finite and shorter than a quarter of the distance ``sep`` between the two
+    solutions, so that it can never jump to the twin; degenerate (singular) systems keep the closed form.
+    """
+    sg = jax.lax.stop_gradient
+    x, theta, f, sep = sg(x), sg(theta), sg(f), sg(sep)
+    for _ in range(iterations):
+        r = _forward(x, f) - theta
+        J = jax.jacfwd(_forward)(x, f)
+        dx = _solve_small(J, r)
+        ok = jnp.all(jnp.isfinite(dx)) & (jnp.max(jnp.abs(dx)) < sep / 4)
+        x = jnp.where(ok, x - jnp.where(ok, dx, 0.0), x)
+    return x
+
+
 def _tolerance(dtype, value):
     return float(jnp.finfo(dtype).eps) ** 0.5 if value is None else value
 
@@ -231,6 +284,18 @@ def recover(
     p1, q1, w1 = one(P1, Wp1)
     ratio = jnp.stack([jnp.real(U0) / f, jnp.imag(U0) / f, cprime], axis=-1)
 
+    # Newton polish on eq. (2.3) itself: near coincident solutions the closed form loses accuracy like
+    # eps / sep^3 (the cubic's root is then nearly double); two Newton steps bring it to eps / sep.
+    x0 = jnp.concatenate([jnp.stack([p0, q0]), w0, ratio])
+    x1 = jnp.concatenate([jnp.stack([p1, q1]), w1, ratio])
+    sep = jnp.max(jnp.abs(x0 - x1))
+    sep = jnp.where(c_zero, jnp.inf, sep)
+    theta = params.as_array()
+    x0 = x0 + jax.lax.stop_gradient(_polish(x0, theta, f, sep) - x0)
+    x1 = x1 + jax.lax.stop_gradient(_polish(x1, theta, f, sep) - x1)
+    p0, q0, w0 = x0[0], x0[1], x0[2:5]
+    p1, q1, w1 = x1[0], x1[1], x1[2:5]
+
     P_t1 = safe_div(S, L, small=L_small)  # Theorem 1's gradient
     index = jnp.where(abs2(P1 - P_t1) < abs2(P0 - P_t1), 1, 0).astype(jnp.int32)
 
@@ -251,7 +316,7 @@ def recover(
         p=stack(p0, p1),
         q=stack(q0, q1),
         omega=stack(w0, w1),
-        translation_ratio=stack(ratio, ratio),
+        translation_ratio=stack(x0[5:], x1[5:]),
         pseudo_orthographic_index=stack(index, index),
         result=jax.tree.map(stack, res0, res1),
     )

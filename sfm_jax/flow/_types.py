@@ -74,7 +74,8 @@ class PlanarMotion(eqx.Module):
     omega: jax.Array
     """``(..., 3)`` rotation velocity (omega_1, omega_2, omega_3) in rad/s about (0, 0, r)."""
     translation_ratio: jax.Array
-    """``(..., 3)`` the determinable (a, b, c) / (f + r) in 1/s; the same for both perspective solutions."""
+    """``(..., 3)`` the determinable (a, b, c) / (f + r) in 1/s; the same for both perspective solutions
+    (to rounding: each is polished separately)."""
     pseudo_orthographic_index: jax.Array
     """Index (0 or 1) of the perspective solution that corresponds to the pseudo-orthographic solution
     (the one whose gradient is nearest Theorem 1's; the surface far away, small projective distortion).

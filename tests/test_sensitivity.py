@@ -275,3 +275,19 @@ def test_vmapped_covariance():
     )
     np.testing.assert_allclose(covs.trace(), sigma**2 * jnp.sum(A**2), rtol=1e-12)
     assert covs.std()["y"].shape == (5, 3)
+
+
+@pytest.mark.slow
+def test_refine_jacobian_forward_equals_reverse():
+    from sfm_jax import synthetic
+
+    sc = synthetic.poelman_kanade_scene(
+        jax.random.key(5), 4.0, 0.0, num_frames=6, num_points=8, object="cloud"
+    )
+
+    def fn(t):
+        return sj.refine(t, sj.factorize(t, "paraperspective", throw=False), throw=False, try_mirror=False)
+
+    fwd = sens.covariance(fn, sc.tracks_clean, 1e-3, mode="fwd")
+    rev = sens.covariance(fn, sc.tracks_clean, 1e-3, mode="rev")
+    np.testing.assert_allclose(rev.matrix, fwd.matrix, rtol=1e-6, atol=1e-14)

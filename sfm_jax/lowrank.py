@@ -25,6 +25,12 @@ lowers the cost by less than ``rtol`` (default 1e-10) relative, after ``max_step
 stationary point). Random starts matter: the cost has local minima and long plateaus, so run several
 (``num_starts``) and keep the best; a loose tolerance such as 1e-6 stops on the plateaus.
 
+Measured (``benchmarks/lowrank.py``, float64, a shared 2-core CPU): on a synthetic 72 x 319 turntable
+matrix with 77% missing, 12 of 20 random rank-4 starts (17 of 20 for the affine fit) reach the best
+optimum, 0.7 s (affine 0.24 s) per start; on a 60 x 200 band with 80% missing, 20 of 20 in 0.06 s each.
+Running the starts in a Python loop was faster than vmapping them (the vmapped while loop runs every
+start to the slowest one's step count, with both branches of the linearisation taken).
+
 Two entry points:
 
 * :func:`low_rank` fits ``W ≈ U Vᵀ`` (no centring, no constraint).
@@ -347,6 +353,8 @@ def _run_starts(fn, prob, obs, W, r, q, key, num_starts, max_steps, rtol, U_init
     dtype = W.dtype
     if key is None:
         key = jax.random.key(0)
+    elif isinstance(key, int | np.integer):
+        key = jax.random.key(int(key))
     keys = jax.random.split(key, num_starts)
     nobs = jnp.sum(obs)
     row_counts = jnp.sum(obs, axis=1)
@@ -405,7 +413,8 @@ def low_rank(
         weights: optional ``(m, n)`` confidence weights, multiplying the squared residuals: use
             ``weight = 1 / sigma**2`` (inverse variance) for a measurement of standard deviation sigma.
             Must be finite and >= 0 on the observed entries; 0 means missing.
-        key: a ``jax.random`` key for the random starts (default ``jax.random.key(0)``).
+        key: a ``jax.random`` key (or an integer seed) for the random starts (default
+            ``jax.random.key(0)``).
         num_starts: number of random starts (>= 1). Starts are independent; the one with the lowest cost
             is returned and every start's RMS and status are reported.
         max_steps: cap on Levenberg–Marquardt trial steps per start (a few hundred is typical for 70-80%

@@ -296,3 +296,22 @@ def test_value_errors():
         affine_low_rank(np.zeros((3, 8)), np.ones((3, 8), bool))
     with pytest.raises(ValueError, match=r"affine_low_rank\(mask=\.\.\.\)"):
         affine_low_rank(W, np.ones((3, 8), bool))
+
+
+@pytest.mark.slow
+def test_turntable_hard_case_most_starts_reach_the_best():
+    """A 72 x 319, ~77%-missing turntable matrix (see benchmarks/lowrank.py): most starts reach the best."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_lowrank", Path(__file__).resolve().parents[1] / "benchmarks" / "lowrank.py"
+    )
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    W, mask = bench.turntable()
+    assert 0.7 < 1 - mask.mean() < 0.8
+    res = affine_low_rank(W, mask, num_starts=10, key=3)
+    cost = np.asarray(res.cost)
+    assert np.mean(cost <= cost.min() * (1 + 1e-6)) >= 0.6
+    assert float(res.rms[int(res.best)]) < 2.0  # pixels (1 px noise plus perspective)

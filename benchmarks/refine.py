@@ -292,6 +292,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--timeout", type=float, default=1800.0)
     ap.add_argument("--out", default=str(RESULTS / "refine"))
+    ap.add_argument("--replace", action="store_true", help="drop earlier runs instead of merging")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--solver", help=argparse.SUPPRESS)
     ap.add_argument("--size", help=argparse.SUPPRESS)
@@ -344,6 +345,14 @@ def main(argv=None):
             meta[mod] = None
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if not args.replace and out.with_suffix(".json").exists():
+        # keep the earlier runs of sizes / solvers not rerun now (so `--sizes 60x60` refreshes one row set)
+        old = json.loads(out.with_suffix(".json").read_text())
+        done = {(r["size"], r["solver"]) for r in runs}
+        kept = [r for r in old.get("runs", []) if (r["size"], r["solver"]) not in done]
+        order = {s: i for i, s in enumerate(DEFAULT_SIZES)}
+        runs = sorted(kept + runs, key=lambda r: (order.get(r["size"], 99), SOLVERS.index(r["solver"])))
+        meta["earlier_runs_meta"] = old.get("meta")
     out.with_suffix(".json").write_text(json.dumps({"meta": meta, "runs": runs}, indent=1))
     out.with_suffix(".md").write_text(_markdown(meta, runs))
     print(_markdown(meta, runs))

@@ -74,7 +74,7 @@ LINEAR_SOLVERS = ("auto", "cholesky", "pcg")
 PRECONDITIONERS = ("jacobi", "schur_jacobi")
 #: ``linear_solver="auto"`` uses Cholesky on the formed reduced camera system up to this many frames,
 #: implicit-Schur PCG beyond (measured in benchmarks/refine.py).
-AUTO_CHOLESKY_MAX_FRAMES = 100
+AUTO_CHOLESKY_MAX_FRAMES = 32
 
 
 class RefineStats(eqx.Module):

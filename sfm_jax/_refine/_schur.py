@@ -61,18 +61,10 @@ def _sym(entries, n, batch):
 
 def blocks_from_jacobians(r, J) -> Blocks:
     """Assemble :class:`Blocks` from residuals ``(2, F, P)`` and Jacobians ``(2, 9, F, P)``."""
-    F = r.shape[1]
     Jc, Jp = J[:, :6], J[:, 6:]
-    # U, V, gp: reductions written out (2-7x faster than the einsums' transposes on XLA:CPU).
-    U = _sym(
-        {
-            (a, b): jnp.sum(Jc[0, a] * Jc[0, b] + Jc[1, a] * Jc[1, b], axis=1)
-            for a in range(6)
-            for b in range(a, 6)
-        },
-        6,
-        F,
-    )
+    # V, gp: reductions over frames written out (5-7x faster than the einsums' transposes on XLA:CPU);
+    # U and gc as einsums (reductions along the contiguous point axis: fast either way, cheaper to compile).
+    U = jnp.einsum("cafp,cbfp->fab", Jc, Jc)
     V = _sym(
         {
             (a, b): jnp.sum(Jp[0, a] * Jp[0, b] + Jp[1, a] * Jp[1, b], axis=0)

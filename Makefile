@@ -25,8 +25,10 @@ demo: $(VENV)/.base
 lint: $(VENV)/.dev
 	$(VENV)/bin/ruff check .
 
+# One BLAS thread per test worker: jax's CPU LAPACK calls go through scipy's OpenBLAS, whose threads
+# collapse when two pytest workers share two cores.
 test: lint
-	$(PY) -m pytest -n 2 --dist loadfile
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist loadfile
 
 bench: $(VENV)/.bench
 	$(PY) benchmarks/run_all.py

@@ -15,36 +15,37 @@ from .camera import measurement_matrix as measurement_matrix
 from .camera import normalize_tracks as normalize_tracks
 from .camera import project as project
 from .camera import tracks_from_measurement_matrix as tracks_from_measurement_matrix
+from .factorization import factorize as factorize
 from .reconstruction import Reconstruction as Reconstruction
+from .refine import RefineStats as RefineStats
+from .refine import refine as refine
+from .refine import reject_outliers as reject_outliers
 
 try:
     __version__ = _version("sfm-jax")
 except _PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0"
 
-# Topic modules and entry points that live in higher layers are imported lazily, so that
-# `import sfm_jax` stays cheap (matplotlib and the refiner load only when used).
+# Topic modules are imported lazily on first attribute access (``sj.flow``, ``sj.plotting``, ...), so that
+# `import sfm_jax` does not load matplotlib or modules a user does not touch.
 _LAZY_MODULES = {
     "rotations", "factorization", "lowrank", "metric", "uniqueness", "flow", "synthetic", "metrics",
     "sensitivity", "studies", "plotting", "io", "cli", "data",
 }
-_LAZY_ATTRS = {
-    "factorize": "factorization",
-    "refine": "refine",
-    "reject_outliers": "refine",
-    "RefineStats": "refine",
-}
+_LAZY_ATTRS: dict[str, str] = {}
 
 
 def __getattr__(name):
     import importlib
 
     if name in _LAZY_MODULES:
-        return importlib.import_module(f".{name}", __name__)
-    if name in _LAZY_ATTRS:
-        module = importlib.import_module(f".{_LAZY_ATTRS[name]}", __name__)
-        return getattr(module, name)
-    raise AttributeError(f"module 'sfm_jax' has no attribute {name!r}")
+        value = importlib.import_module(f".{name}", __name__)
+    elif name in _LAZY_ATTRS:
+        value = getattr(importlib.import_module(f".{_LAZY_ATTRS[name]}", __name__), name)
+    else:
+        raise AttributeError(f"module 'sfm_jax' has no attribute {name!r}")
+    globals()[name] = value
+    return value
 
 
 def __dir__():

@@ -42,8 +42,6 @@ from __future__ import annotations
 import ctypes
 import glob
 import os
-import sys
-import types
 
 import equinox as eqx
 import jax
@@ -565,10 +563,9 @@ def reject_outliers(tracks, reconstruction: Reconstruction, factor: float = 2.0,
                 f"`reject_outliers(mask=...)` must have shape ({F}, {P}); got {tuple(mask.shape)}"
             )
         observed = observed & mask.astype(bool)
-    with jax.numpy_rank_promotion("allow"):  # camera.project broadcasts (P, 3) - (3,)
-        recon = project(
-            reconstruction.points, reconstruction.rotations, reconstruction.positions, reconstruction.model
-        )
+    recon = project(
+        reconstruction.points, reconstruction.rotations, reconstruction.positions, reconstruction.model
+    )
     err = jnp.where(observed[..., None], jnp.abs(jnp.where(observed[..., None], tracks, 0.0) - recon), 0.0)
     counts = 2.0 * jnp.sum(observed, axis=0)
     per_feature = jnp.sum(err, axis=(0, 2)) / jnp.maximum(counts, 1.0)
@@ -578,18 +575,9 @@ def reject_outliers(tracks, reconstruction: Reconstruction, factor: float = 2.0,
 
 
 # ----------------------------------------------------------------------------------------------------
-# `sfm_jax.refine` is both this module and, through the package's lazy attributes, the function: make the
-# module callable so that `sj.refine(tracks, init)` works whichever of the two the attribute holds.
-
-
-class _CallableModule(types.ModuleType):
-    def __call__(self, *args, **kwargs):
-        return refine(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule
-# ... and give the function the module's public names, so `sj.refine.reject_outliers` works either way.
+# `sj.refine` is this module's function (the package re-exports it over the submodule's name): give the
+# function the module's public names too, so that `sj.refine.reject_outliers`, `sj.refine.RefineStats`, ...
+# work as they would on the module.
 for _name in __all__:
     if _name != "refine":
         setattr(refine, _name, globals()[_name])
-refine.refine = refine

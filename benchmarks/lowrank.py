@@ -8,7 +8,7 @@ Problems (synthetic, generated here with a fixed seed):
   dinosaur sequence. Rank-4 ``low_rank`` (the usual benchmark) and ``affine_low_rank``.
 * ``band80``: a 60 x 200 rank-3 matrix with 0.01 noise, 80% missing in a band (features entering and
   leaving, a flyover).
-* ``hotel_band75``: the real CMU hotel tracks (``../shared/data/hotel``, 102 x 491, complete) with 75% of
+* ``hotel_band75``: the real CMU hotel tracks (``sfm_jax/data/hotel_tracks.csv``, 102 x 491) with 75% of
   the entries removed in a band; rank 4 and affine. (Its complete-data affine fit leaves 2.31 px RMS.)
 
 For each: compile time, time per random start (steady state: the total of 20 starts, divided by 20),
@@ -99,9 +99,9 @@ def band(seed=1, m=60, n=200, r=3, missing=0.8, noise=0.01):
 
 def hotel_band(missing=0.75, seed=2):
     """The real CMU hotel tracks (complete, 51 x 491, pixels) with a synthetic band of missing frames."""
-    path = Path(__file__).resolve().parents[2] / "shared" / "data" / "hotel" / "hotel_tracks.csv"
-    if not path.exists():
-        return None
+    import sfm_jax.data
+
+    path = sfm_jax.data.hotel_path()
     data = np.loadtxt(path, delimiter=",", skiprows=1)
     f, p = data[:, 0].astype(int), data[:, 1].astype(int)
     F, P = f.max() + 1, p.max() + 1

@@ -1,7 +1,8 @@
 """sfm_jax: differentiable structure from motion in JAX.
 
-Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the function; its module is
-``sfm_jax.refine``), ``sj.project``,
+Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (``sj.refine(tracks, init)``
+calls the function ``sfm_jax.refine.refine``; the callable module also holds ``RefineStats``, ...),
+``sj.project``,
 ``sj.measurement_matrix``, ``sj.normalize_tracks``; topic modules ``sj.synthetic``, ``sj.metrics``,
 ``sj.uniqueness``, ``sj.flow``, ``sj.sensitivity``, ``sj.studies``, ``sj.plotting``, ``sj.io``.
 """
@@ -9,6 +10,7 @@ Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the fun
 from importlib.metadata import PackageNotFoundError as _PackageNotFoundError
 from importlib.metadata import version as _version
 
+from . import refine as refine  # the module, callable: sj.refine(tracks, init, ...) is refine.refine
 from ._results import RESULTS as RESULTS
 from .camera import denormalize_tracks as denormalize_tracks
 from .camera import measurement_matrix as measurement_matrix
@@ -18,7 +20,6 @@ from .camera import tracks_from_measurement_matrix as tracks_from_measurement_ma
 from .factorization import factorize as factorize
 from .reconstruction import Reconstruction as Reconstruction
 from .refine import RefineStats as RefineStats
-from .refine import refine as refine
 from .refine import reject_outliers as reject_outliers
 
 try:

@@ -42,6 +42,8 @@ from __future__ import annotations
 import ctypes
 import glob
 import os
+import sys
+import types
 
 import equinox as eqx
 import jax
@@ -575,9 +577,15 @@ def reject_outliers(tracks, reconstruction: Reconstruction, factor: float = 2.0,
 
 
 # ----------------------------------------------------------------------------------------------------
-# `sj.refine` is this module's function (the package re-exports it over the submodule's name): give the
-# function the module's public names too, so that `sj.refine.reject_outliers`, `sj.refine.RefineStats`, ...
-# work as they would on the module.
-for _name in __all__:
-    if _name != "refine":
-        setattr(refine, _name, globals()[_name])
+# `sfm_jax.refine` is both this module and the package's main entry point `sj.refine(tracks, init, ...)`:
+# the package attribute is this module, made callable (it forwards to the function `refine`), so that
+# `sj.refine(...)`, `sj.refine.reject_outliers`, `import sfm_jax.refine as m` and `from sfm_jax.refine
+# import refine` all work and name the same objects.
+
+
+class _CallableModule(types.ModuleType):
+    def __call__(self, *args, **kwargs):
+        return refine(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule

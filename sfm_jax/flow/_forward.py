@@ -79,7 +79,12 @@ def flow_parameters_from_motion(motion: PlanarMotion, focal) -> FlowParameters:
     p, q = motion.p, motion.q
     w1, w2, w3 = motion.omega[..., 0], motion.omega[..., 1], motion.omega[..., 2]
     ta, tb, tc = (motion.translation_ratio[..., i] for i in range(3))
-    return FlowParameters(
+    return FlowParameters(*eq23_from_ratios(p, q, w1, w2, w3, ta, tb, tc, f))
+
+
+def eq23_from_ratios(p, q, w1, w2, w3, ta, tb, tc, f):
+    """Eq. (2.3) with the translation as ratios ta, tb, tc = (a, b, c) / (f + r): (u0, v0, A, ..., F)."""
+    return (
         f * ta,
         f * tb,
         p * w2 - p * ta - tc,

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from .._results import RESULTS, raise_if_failed
+from ._forward import eq23_from_ratios
 from ._invariants import invariants
 from ._safe import abs2, real_dtype, safe_csqrt, safe_div, safe_sqrt
 from ._types import FlowParameters, PlanarMotion
@@ -88,19 +89,7 @@ def cubic_middle_root(b2, b1, b0) -> jax.Array:
 
 def _forward(x, f):
     """Eq. (2.3) in terms of x = (p, q, omega_1, omega_2, omega_3, a', b', c'), primes: / (f + r)."""
-    p, q, w1, w2, w3, ta, tb, tc = (x[i] for i in range(8))
-    return jnp.stack(
-        [
-            f * ta,
-            f * tb,
-            p * w2 - p * ta - tc,
-            q * w2 - w3 - q * ta,
-            -p * w1 + w3 - p * tb,
-            -q * w1 - q * tb - tc,
-            (w2 + p * tc) / f,
-            (-w1 + q * tc) / f,
-        ]
-    )
+    return jnp.stack(eq23_from_ratios(*(x[i] for i in range(8)), f))
 
 
 def _solve_small(J, r):

@@ -18,12 +18,15 @@ def check_option(fn: str, name: str, value, allowed: Sequence[str]) -> None:
         raise ValueError(f"`{fn}({name}=...)` must be one of {tuple(allowed)}; got {value!r}")
 
 
-def check_tracks(fn: str, tracks, *, min_frames: int = 3, min_points: int = 4) -> jax.Array:
+def check_tracks(
+    fn: str, tracks, *, min_frames: int = 3, min_points: int = 4, check_values: bool = True
+) -> jax.Array:
     """Validate a ``(F, P, 2)`` tracks array; return it as a floating JAX array.
 
     Static checks (shape, dtype) always run. When ``tracks`` is concrete (not traced), its values are
     also checked: non-finite values and all-identical points raise ``ValueError`` here; under ``jit``
-    those become ``result`` codes in the solvers instead.
+    those become ``result`` codes in the solvers instead. ``check_values=False`` skips the value checks
+    (for functions that take NaN as "missing").
     """
     arr = tracks if isinstance(tracks, jax.Array) else jnp.asarray(tracks)
     if arr.ndim != 3 or arr.shape[-1] != 2 or arr.shape[0] < min_frames or arr.shape[1] < min_points:
@@ -33,7 +36,7 @@ def check_tracks(fn: str, tracks, *, min_frames: int = 3, min_points: int = 4) -
         )
     if not jnp.issubdtype(arr.dtype, jnp.floating):
         arr = arr.astype(jnp.result_type(float))
-    if is_concrete(arr):
+    if check_values and is_concrete(arr):
         values = np.asarray(arr)
         if not np.all(np.isfinite(values)):
             bad = int(np.sum(~np.isfinite(values)))

@@ -361,14 +361,7 @@ def factorize(
         rec = _factorize_full(tracks, model, float(rank_rtol), float(unique_rtol), float(psd_rtol))
         return raise_if_failed(rec, rec.result, throw)
 
-    arr = tracks if isinstance(tracks, jax.Array) else jnp.asarray(tracks)
-    if arr.ndim != 3 or arr.shape[-1] != 2 or arr.shape[0] < 3 or arr.shape[1] < 4:
-        raise ValueError(
-            "`factorize(tracks=...)` must have shape (F, P, 2) with F >= 3 and P >= 4; "
-            f"got {tuple(arr.shape)}"
-        )
-    if not jnp.issubdtype(arr.dtype, jnp.floating):
-        arr = arr.astype(jnp.result_type(float))
+    arr = check_tracks("factorize", tracks, check_values=False)  # NaN marks missing entries here
     F, P = arr.shape[:2]
     if mask is None:
         mask = jnp.all(jnp.isfinite(arr), axis=-1)

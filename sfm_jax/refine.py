@@ -460,20 +460,13 @@ def refine(
     Raises:
         ValueError: for bad shapes or options (at trace time).
     """
-    from ._checks import check_option
+    from ._checks import check_option, check_tracks
 
     check_option("refine", "method", method, METHODS)
     check_option("refine", "loss", loss, LOSSES)
     check_option("refine", "linear_solver", linear_solver, LINEAR_SOLVERS)
     check_option("refine", "preconditioner", preconditioner, PRECONDITIONERS)
-    tracks = jnp.asarray(tracks)
-    if tracks.ndim != 3 or tracks.shape[-1] != 2 or tracks.shape[0] < 2 or tracks.shape[1] < 3:
-        raise ValueError(
-            "`refine(tracks=...)` must have shape (F, P, 2) with F >= 2 and P >= 3; "
-            f"got {tuple(tracks.shape)}"
-        )
-    if not jnp.issubdtype(tracks.dtype, jnp.floating):
-        tracks = tracks.astype(jnp.result_type(float))
+    tracks = check_tracks("refine", tracks, min_frames=2, min_points=3, check_values=False)  # NaN: missing
     F, P = tracks.shape[:2]
     _check_init(init, F, P)
     if max_steps is None:

@@ -49,9 +49,9 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._results import RESULTS
-from .camera import denormalize_tracks, normalize_tracks
-from .reconstruction import Reconstruction
+from .._results import RESULTS
+from ..camera import denormalize_tracks, normalize_tracks
+from ..reconstruction import Reconstruction
 
 __all__ = [
     "Tracks",

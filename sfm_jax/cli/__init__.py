@@ -139,7 +139,7 @@ def _add_tracks_options(p):
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``sfm-jax`` argument parser (every option documented in ``--help``)."""
-    from . import __version__
+    from .. import __version__
 
     parser = _Parser(
         prog="sfm-jax",
@@ -280,7 +280,7 @@ def _compilation_cache(args):
 
     if args.no_cache or os.environ.get("SFM_JAX_NO_CACHE", "") not in ("", "0"):
         return None
-    from .refine import enable_compilation_cache
+    from ..refine import enable_compilation_cache
 
     try:
         return enable_compilation_cache(args.cache_dir)
@@ -295,7 +295,7 @@ def _compilation_cache(args):
 
 
 def _cmd_demo(args) -> int:
-    from . import studies
+    from .. import studies
 
     kwargs = {} if args.trials is None else {"trials": args.trials}
     out = Path(args.out)
@@ -306,7 +306,7 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_study(args) -> int:
-    from . import plotting, studies
+    from .. import plotting, studies
 
     kwargs = {} if args.trials is None else {"trials": args.trials}
     out = Path(args.out)
@@ -327,7 +327,7 @@ def _cmd_study(args) -> int:
 
 
 def _load(args):
-    from .io import load_tracks
+    from ..io import load_tracks
 
     pp = None
     if args.cx is not None or args.cy is not None:
@@ -361,7 +361,7 @@ def _complete_block(tracks):
 
 def _uniqueness(tracks, noise_px):
     """Run sfm_jax.uniqueness.analyze on the complete block; returns (report or None, note)."""
-    from . import uniqueness
+    from .. import uniqueness
 
     sub, count = _complete_block(tracks)
     if count < 4:
@@ -431,7 +431,7 @@ def _rms_px(tracks, recon) -> float:
     """
     import numpy as np
 
-    from .camera import project
+    from ..camera import project
 
     pred = np.asarray(project(recon.points, recon.rotations, recon.positions, recon.model))
     scale = np.array([tracks.focal, tracks.focal * tracks.aspect])[None, None, :]
@@ -441,7 +441,7 @@ def _rms_px(tracks, recon) -> float:
 
 
 def _result_name(result) -> str:
-    from ._results import RESULTS
+    from .._results import RESULTS
 
     return list(RESULTS._name_to_item)[int(result._value)]
 
@@ -452,7 +452,7 @@ def _solve(tracks, args, progress, suffix=""):
     import jax.numpy as jnp
     import numpy as np
 
-    from . import factorization
+    from .. import factorization
 
     tn = tracks.normalized(fill=0.0)
     mask = None if bool(tracks.mask.all()) else jnp.asarray(tracks.mask)
@@ -464,7 +464,7 @@ def _solve(tracks, args, progress, suffix=""):
         recon = jax.block_until_ready(factorization.factorize(tn, args.model, throw=False, **kw))
     stages = [("factorize", recon)]
     if args.refine:
-        from . import refine as refine_mod
+        from .. import refine as refine_mod
 
         scale = None if args.loss_scale is None else args.loss_scale / tracks.focal
         with progress(f"refine ({args.method}, {args.loss} loss){suffix}", key=f"{again}refine"):
@@ -480,7 +480,7 @@ def _cmd_reconstruct(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from . import io as sio
+    from .. import io as sio
 
     n_stages = (
         2
@@ -534,7 +534,7 @@ def _cmd_reconstruct(args) -> int:
     describe(stages, tracks)
     final, used, keep = stages[-1][1], tracks, np.ones(tracks.num_points, dtype=bool)
     if not args.no_reject:
-        from . import refine as refine_mod
+        from .. import refine as refine_mod
 
         with progress(f"reject outliers (factor {args.reject_factor:g})", key="reject"):
             mask = None if bool(tracks.mask.all()) else jnp.asarray(tracks.mask)
@@ -576,7 +576,7 @@ def _cmd_reconstruct(args) -> int:
         )
         written.append(out / "kept_points.txt")
         if not args.no_plots:
-            from .plotting import _reconstruction as plots
+            from ..plotting import _reconstruction as plots
 
             title = f"{Path(args.tracks).name}: {final.model}"
             plots.plot_views(final, out / "views.png", title=title)

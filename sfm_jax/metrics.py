@@ -4,8 +4,9 @@
 :class:`~sfm_jax.synthetic.Scene`; it is a pure function of arrays, so ``jax.vmap`` over Monte Carlo
 trials works (``jax.vmap(errors)(reconstructions, scenes)``).
 
-The ground truth is first put in the reconstruction's gauge: the world rotated so that the first
-camera's axes are the world axes (``rotations[0] = I``), origin at the points' centroid. The remaining
+The ground truth is first put in the reconstruction's gauge (:func:`sfm_jax.gauge.align_first_frame`): the
+world rotated so that the first camera's axes are the world axes (``rotations[0] = I``), origin at the
+points' centroid. The remaining
 unknown scale is removed separately for the shape and for the offsets, by the factor that minimises each
 RMS error, exactly as the paper does. Of the mirror pair (``reconstruction.mirror``) the member with the
 smaller shape error is scored (the mirror flips the depth coordinate of the shape, so the shape error
@@ -18,6 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .gauge import align_first_frame
 from .reconstruction import Reconstruction
 from .rotations import rotation_angle
 
@@ -79,11 +81,7 @@ def errors(reconstruction: Reconstruction, scene) -> Errors:
     Returns:
         An :class:`Errors`; ``z_offset`` is NaN for orthographic reconstructions.
     """
-    R1 = scene.rotations[0]
-    c = jnp.mean(scene.points, axis=0)
-    s_true = (scene.points - c[None, :]) @ R1.T
-    R_true = jnp.einsum("fij,kj->fik", scene.rotations, R1)
-    t_true = (scene.positions - c[None, :]) @ R1.T
+    R_true, t_true, s_true = align_first_frame(scene.rotations, scene.positions, scene.points)
     e = _errors_one(reconstruction, R_true, t_true, s_true)
     used = jnp.asarray(False)
     if reconstruction.mirror is not None:

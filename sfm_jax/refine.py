@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
+from . import gauge as _gauge
 from ._refine import _problem as pb
 from ._refine._alternating import AlternatingLevenbergMarquardt
 from ._refine._lm import SchurLevenbergMarquardt
@@ -196,28 +197,8 @@ def _auto_limit_blas():
 
 
 def canonical_gauge(rotations, trans, points):
-    """Put a perspective solution in the gauge of section 5.2.
-
-    Origin at the points' centroid, world axes = first frame's axes (``rotations[0] = I``), scale so that
-    the first frame's depth of the centroid is 1. The projections are unchanged.
-
-    Args:
-        rotations: ``(F, 3, 3)``, rows i_f, j_f, k_f.
-        trans: ``(F, 3)`` translations ``(x_f, y_f, z_f) = -R_f t_f`` of eq. (42).
-        points: ``(P, 3)``.
-
-    Returns:
-        ``(rotations, trans, points)`` in the canonical gauge.
-    """
-    c = jnp.mean(points, axis=0)
-    S = points - c[None]
-    T = trans + jnp.einsum("fij,j->fi", rotations, c)
-    R1 = rotations[0]
-    R = jnp.einsum("fij,kj->fik", rotations, R1)
-    S = jnp.einsum("ij,pj->pi", R1, S)
-    z1 = T[0, 2]
-    k = 1.0 / jnp.where(z1 != 0, z1, 1.0)
-    return R, T * k, S * k
+    """Put a perspective solution in the gauge of section 5.2 (see :func:`sfm_jax.gauge.canonical_gauge`)."""
+    return _gauge.canonical_gauge(rotations, trans, points)
 
 
 def _reconstruction_from(R, T, S, singular_values, Q, result, stats) -> Reconstruction:

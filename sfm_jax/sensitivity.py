@@ -17,7 +17,8 @@ The gauge
 Shape and motion are only defined up to a similarity (and the mirror). Outputs must be compared in one
 gauge, else the covariance measures the arbitrary choice of world frame. sfm_jax uses the
 *first-frame-aligned, scale-fixed* gauge: world origin at the points' centroid, world axes equal to the
-first camera's axes (``R_1 = I``) and first-frame depth ``z_1 = 1``. :func:`gauge_fixed` moves any
+first camera's axes (``R_1 = I``) and first-frame depth ``z_1 = 1`` (:mod:`sfm_jax.gauge`).
+:func:`gauge_fixed` (the same function as :func:`sfm_jax.gauge.gauge_fixed`) moves any
 :class:`~sfm_jax.Reconstruction` into it. When ``fn`` returns a ``Reconstruction``, :func:`covariance`
 applies :func:`gauge_fixed` automatically and then summarises it as a :class:`ReconstructionSummary`
 (rotation vectors, positions, points, depths), so that the covariance is over minimal, gauge-fixed
@@ -31,7 +32,6 @@ and static fields are dropped.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from collections.abc import Callable
 from typing import Any
@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
+from .gauge import gauge_fixed as gauge_fixed
 from .reconstruction import Reconstruction
 from .rotations import axis_angle_from_rotation
 
@@ -117,49 +118,6 @@ class Covariance(eqx.Module):
         return sum(
             jnp.sum(leaf.reshape(leaf.shape[:b] + (-1,)), axis=-1) for leaf in jax.tree_util.tree_leaves(var)
         )
-
-
-def gauge_fixed(reconstruction: Reconstruction) -> Reconstruction:
-    """Move a reconstruction into the first-frame-aligned, scale-fixed gauge.
-
-    World origin at the points' centroid, world axes equal to the first camera's axes (``R_1 = I``), and
-    scale such that the first frame's centroid depth ``z_1 = -t_1 . k_1`` is 1 (Poelman & Kanade 1997,
-    section 5.2; the gauge :func:`sfm_jax.factorize` and :func:`sfm_jax.refine` already return, up to
-    rounding). ``M`` and ``Q`` are transformed consistently (W* = M S is unchanged: M -> M R_1^T / a,
-    Q -> Q / a^2 for a shape scaled by a); ``T``, the singular values and ``result`` are unchanged.
-    The mirror solution, if present, is moved into its own gauge the same way.
-
-    Args:
-        reconstruction: an (unbatched) :class:`~sfm_jax.Reconstruction`; use ``jax.vmap`` for batches.
-
-    Returns:
-        The same reconstruction in the gauge.
-    """
-    rec = reconstruction
-    c = jnp.mean(rec.points, axis=0)
-    R1 = rec.rotations[0]
-    points = (rec.points - c[None, :]) @ R1.T
-    positions = (rec.positions - c[None, :]) @ R1.T
-    rotations = rec.rotations @ R1.T[None, :, :]
-    z1 = -positions[0, 2]  # k_1 = e_3 in the new frame
-    # Orthographic reconstructions have no depth: keep their scale (|m_1| = 1 already fixes it).
-    safe = jnp.abs(z1) > 0
-    a = jnp.where(safe, 1.0 / jnp.where(safe, z1, 1.0), 1.0)
-    if rec.model == "orthographic":
-        a = jnp.ones_like(a)
-    mirror = rec.mirror
-    if mirror is not None:
-        mirror = gauge_fixed(mirror)
-    return dataclasses.replace(
-        rec,
-        rotations=rotations,
-        positions=a * positions,
-        points=a * points,
-        depths=a * rec.depths,
-        M=(rec.M @ R1.T) / a,
-        Q=rec.Q / (a * a),
-        mirror=mirror,
-    )
 
 
 def summarize(reconstruction: Reconstruction) -> ReconstructionSummary:

@@ -12,6 +12,9 @@ from importlib.metadata import version as _version
 
 from . import refine as refine  # the module, callable: sj.refine(tracks, init, ...) is refine.refine
 from ._results import RESULTS as RESULTS
+from ._results import result_from_code as result_from_code
+from ._results import result_from_name as result_from_name
+from ._results import result_name as result_name
 from .camera import denormalize_tracks as denormalize_tracks
 from .camera import measurement_matrix as measurement_matrix
 from .camera import normalize_tracks as normalize_tracks
@@ -19,6 +22,7 @@ from .camera import project as project
 from .camera import tracks_from_measurement_matrix as tracks_from_measurement_matrix
 from .factorization import factorize as factorize
 from .reconstruction import Reconstruction as Reconstruction
+from .reconstruction import SolverStats as SolverStats
 from .refine import RefineStats as RefineStats
 from .refine import reject_outliers as reject_outliers
 

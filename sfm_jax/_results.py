@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["RESULTS", "raise_if_failed"]
+__all__ = ["RESULTS", "raise_if_failed", "result_from_code", "result_from_name", "result_name"]
 
 
 class RESULTS(eqx.Enumeration):
@@ -67,3 +68,52 @@ def raise_if_failed(value, result: RESULTS, throw: bool):
 
 def _any_failed(result: RESULTS) -> jnp.ndarray:
     return result != RESULTS.successful
+
+
+# Code <-> name: the one place that reads equinox's private enumeration tables.
+
+
+def _names() -> tuple[str, ...]:
+    """Member names of :class:`RESULTS` ordered by integer code."""
+    items = RESULTS._name_to_item
+    return tuple(sorted(items, key=lambda n: int(items[n]._value)))
+
+
+def result_name(result) -> str | np.ndarray:
+    """The member name(s) (``"successful"``, ``"not_converged"``, ...) of a result.
+
+    Args:
+        result: a :class:`RESULTS` (scalar or batched, e.g. from ``jax.vmap``) or integer codes.
+
+    Returns:
+        A ``str`` for a scalar result, else a string array of the same shape.
+    """
+    codes = np.asarray(result._value if isinstance(result, RESULTS) else result).astype(int)
+    names = _names()
+    if np.any((codes < 0) | (codes >= len(names))):
+        raise ValueError(f"`result_name(result=...)` codes must lie in 0..{len(names) - 1}; got {codes}")
+    if codes.ndim == 0:
+        return names[int(codes)]
+    return np.array(names, dtype=object)[codes].astype(str)
+
+
+def result_from_code(code) -> RESULTS:
+    """The :class:`RESULTS` holding integer code(s) ``code`` (any shape)."""
+    codes = np.asarray(code, dtype=np.int32)
+    n = len(_names())
+    if np.any((codes < 0) | (codes >= n)):
+        raise ValueError(f"`result_from_code(code=...)` must lie in 0..{n - 1}; got {codes}")
+    return eqx.tree_at(lambda r: r._value, RESULTS.successful, jnp.asarray(codes))
+
+
+def result_from_name(name) -> RESULTS:
+    """The :class:`RESULTS` for member name(s) ``name`` (a string or an array of strings)."""
+    table = {n: i for i, n in enumerate(_names())}
+    arr = np.asarray(name, dtype=object)
+    try:
+        codes = np.vectorize(lambda s: table[str(s)], otypes=[np.int32])(arr) if arr.ndim else table[str(arr)]
+    except KeyError as err:
+        raise ValueError(
+            f"`result_from_name(name=...)` must be a RESULTS member name {sorted(table)}; got {err.args[0]!r}"
+        ) from None
+    return result_from_code(codes)

@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import equinox as eqx
 import jax
 
 from ._results import RESULTS
 
-__all__ = ["Reconstruction"]
+__all__ = ["Reconstruction", "SolverStats"]
+
+
+class SolverStats(eqx.Module):
+    """Base class of the statistics an iterative solver attaches to its result (``Reconstruction.stats``).
+
+    Subclasses hold the solver's counters and costs as array fields (batched under ``jax.vmap``), e.g.
+    :class:`sfm_jax.refine.RefineStats`. Closed-form solvers (factorization) attach none.
+    """
 
 
 class Reconstruction(eqx.Module):
@@ -57,5 +63,6 @@ class Reconstruction(eqx.Module):
     It explains affine data exactly as well; the pair is ordered so that ``self`` explains the tracks
     better under full perspective (the tie is broken at close range; far away the pair is a genuine
     ambiguity)."""
-    stats: Any = None
-    """Refinement statistics (a ``sfm_jax.refine.RefineStats``) on results of ``refine``, else None."""
+    stats: SolverStats | None = None
+    """Solver statistics: a :class:`sfm_jax.refine.RefineStats` (a :class:`SolverStats`) on results of
+    ``refine``, else None."""

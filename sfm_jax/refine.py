@@ -59,7 +59,7 @@ from ._refine._alternating import AlternatingLevenbergMarquardt
 from ._refine._lm import SchurLevenbergMarquardt
 from ._refine._losses import LOSSES
 from ._results import RESULTS, raise_if_failed
-from .reconstruction import Reconstruction
+from .reconstruction import Reconstruction, SolverStats
 from .rotations import nearest_orthonormal_pair
 
 __all__ = [
@@ -80,7 +80,7 @@ PRECONDITIONERS = ("jacobi", "schur_jacobi")
 AUTO_CHOLESKY_MAX_FRAMES = 32
 
 
-class RefineStats(eqx.Module):
+class RefineStats(SolverStats):
     """Statistics of one :func:`refine` call (on ``Reconstruction.stats``).
 
     Costs are eq. (43), ``sum_fp rho(|e_fp|^2)`` over observed entries, with ``rho(s) = s`` for the squared

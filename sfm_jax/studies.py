@@ -54,7 +54,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ._results import RESULTS
+from ._results import RESULTS, result_name
 
 __all__ = [
     "ERRORS",
@@ -86,13 +86,12 @@ ERRORS = ("rotation", "shape", "xy_offset", "z_offset")
 _CPU_REFINE_CHUNK = 4
 """Trials per device and chunk for studies with refinement on CPU (see :func:`fig5`)."""
 
-_RESULT_NAMES = tuple(sorted(RESULTS._name_to_item, key=lambda n: int(RESULTS._name_to_item[n]._value)))
-
-
 def result_names(codes) -> np.ndarray:
-    """Names of :class:`~sfm_jax.RESULTS` members (``"successful"``, ...) for an array of integer codes."""
-    codes = np.asarray(codes).astype(int)
-    return np.array(_RESULT_NAMES, dtype=object)[codes].astype(str)
+    """Names of :class:`~sfm_jax.RESULTS` members (``"successful"``, ...) for an array of integer codes.
+
+    The array form of :func:`sfm_jax.result_name` (which also takes a ``RESULTS``).
+    """
+    return np.asarray(result_name(np.asarray(codes).astype(int)), dtype=str)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -441,9 +441,9 @@ def _rms_px(tracks, recon) -> float:
 
 
 def _result_name(result) -> str:
-    from .._results import RESULTS
+    from .._results import result_name
 
-    return list(RESULTS._name_to_item)[int(result._value)]
+    return str(result_name(result))
 
 
 def _solve(tracks, args, progress, suffix=""):

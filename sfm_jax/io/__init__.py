@@ -49,7 +49,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._results import RESULTS
+from .._results import RESULTS, result_from_code, result_from_name, result_name
 from ..camera import denormalize_tracks, normalize_tracks
 from ..reconstruction import Reconstruction
 
@@ -666,31 +666,15 @@ _FORMAT_VERSION = 1
 
 
 def _result_names(result) -> np.ndarray:
-    names = list(RESULTS._name_to_item)
-    idx = np.asarray(result._value)
-    return (
-        np.vectorize(lambda i: names[int(i)], otypes=[object])(idx)
-        if idx.ndim
-        else np.asarray(names[int(idx)], dtype=object)
-    )
+    return np.asarray(result_name(result), dtype=object)
 
 
 def _result_from(index) -> RESULTS:
-    idx = np.asarray(index, dtype=np.int32)
-    n = len(RESULTS._name_to_item)
-    if np.any((idx < 0) | (idx >= n)):
-        raise ValueError(f"result index out of range 0..{n - 1}: {idx}")
-    return eqx.tree_at(lambda r: r._value, RESULTS.successful, jnp.asarray(idx))
+    return result_from_code(index)
 
 
 def _result_from_names(names) -> RESULTS:
-    table = {name: i for i, name in enumerate(RESULTS._name_to_item)}
-    arr = np.asarray(names, dtype=object)
-    try:
-        idx = np.vectorize(lambda s: table[str(s)], otypes=[np.int32])(arr) if arr.ndim else table[str(arr)]
-    except KeyError as err:
-        raise ValueError(f"unknown result code {err.args[0]!r}; known {sorted(table)}") from None
-    return _result_from(idx)
+    return result_from_name(names)
 
 
 def _is_result(x) -> bool:

@@ -173,7 +173,7 @@ def test_fig5_findings_and_demo(tmp_path):
     assert s[("paraperspective", 3.0)]["rotation"] < 0.5 * s[("scaled_orthographic", 3.0)]["rotation"]
     assert s[("paraperspective+refine", 3.0)]["shape"] < 0.5 * s[("paraperspective", 3.0)]["shape"]
     assert np.isnan(s[("orthographic", 3.0)]["z_offset"])
-    text = studies.demo(tmp_path / "out", trials=1, progress=False)
+    text = studies.demo(tmp_path / "out", trials=1, progress=False, plot=sj.plotting.fig5)
     assert "paraperspective+refine" in text and "| method" in text
     for name in ("fig5.csv", "fig5_summary.csv", "fig5.png"):
         assert (tmp_path / "out" / name).stat().st_size > 0

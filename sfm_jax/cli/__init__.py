@@ -295,12 +295,12 @@ def _compilation_cache(args):
 
 
 def _cmd_demo(args) -> int:
-    from .. import studies
+    from .. import plotting, studies
 
     kwargs = {} if args.trials is None else {"trials": args.trials}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    text = studies.demo(out, **kwargs)
+    text = studies.demo(out, plot=plotting.fig5, **kwargs)
     print(text)
     return 0
 

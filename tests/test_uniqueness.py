@@ -325,7 +325,9 @@ def test_jittable_helpers():
     with pytest.raises(ValueError, match="shape"):
         U.rank_threshold(sW, noise=1e-3)
     # The errata's D rows express eq. (3.8): D e(P) = B for P = A A^T with M = L A.
-    L, _, _ = U._factor3(W)
+    from sfm_jax.uniqueness._matrices import _factor3
+
+    L, _, _ = _factor3(W)
     M = np.concatenate([np.asarray(Rs)[:, 0], np.asarray(Rs)[:, 1]], axis=0)
     A = np.linalg.lstsq(np.asarray(L), M, rcond=None)[0]
     P = A @ A.T

@@ -13,6 +13,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._numeric import array_module
 from .._results import RESULTS
 
 __all__ = [
@@ -49,10 +50,13 @@ class MetricSolution(eqx.Module):
 
 
 def quadratic_rows(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Rows ``r(a, b)`` with ``a Q b^T = r(a, b) . vec_from_sym(Q)``; ``(..., 3), (..., 3) -> (..., 6)``."""
+    """Rows ``r(a, b)`` with ``a Q b^T = r(a, b) . vec_from_sym(Q)``; ``(..., 3), (..., 3) -> (..., 6)``.
+
+    Also the coefficients of ``a^T P b`` in Hu & Ahuja's e(P) (eq. 3.9). NumPy in, NumPy out.
+    """
     a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2]
     b1, b2, b3 = b[..., 0], b[..., 1], b[..., 2]
-    return jnp.stack(
+    return array_module(a).stack(
         [a1 * b1, a1 * b2 + a2 * b1, a1 * b3 + a3 * b1, a2 * b2, a2 * b3 + a3 * b2, a3 * b3], axis=-1
     )
 

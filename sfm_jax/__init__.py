@@ -10,7 +10,22 @@ calls the function ``sfm_jax.refine.refine``; the callable module also holds ``R
 from importlib.metadata import PackageNotFoundError as _PackageNotFoundError
 from importlib.metadata import version as _version
 
+from . import cli as cli
+from . import data as data
+from . import factorization as factorization
+from . import flow as flow
+from . import gauge as gauge
+from . import io as io
+from . import lowrank as lowrank
+from . import metric as metric
+from . import metrics as metrics
+from . import plotting as plotting  # matplotlib is imported when a figure is first drawn
 from . import refine as refine  # the module, callable: sj.refine(tracks, init, ...) is refine.refine
+from . import rotations as rotations
+from . import sensitivity as sensitivity
+from . import studies as studies
+from . import synthetic as synthetic
+from . import uniqueness as uniqueness
 from ._results import RESULTS as RESULTS
 from ._results import result_from_code as result_from_code
 from ._results import result_from_name as result_from_name
@@ -30,28 +45,3 @@ try:
     __version__ = _version("sfm-jax")
 except _PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0"
-
-# Topic modules are imported lazily on first attribute access (``sj.flow``, ``sj.plotting``, ...), so that
-# `import sfm_jax` does not load matplotlib or modules a user does not touch.
-_LAZY_MODULES = {
-    "rotations", "factorization", "lowrank", "metric", "uniqueness", "flow", "synthetic", "metrics",
-    "sensitivity", "studies", "plotting", "io", "cli", "data",
-}
-_LAZY_ATTRS: dict[str, str] = {}
-
-
-def __getattr__(name):
-    import importlib
-
-    if name in _LAZY_MODULES:
-        value = importlib.import_module(f".{name}", __name__)
-    elif name in _LAZY_ATTRS:
-        value = getattr(importlib.import_module(f".{_LAZY_ATTRS[name]}", __name__), name)
-    else:
-        raise AttributeError(f"module 'sfm_jax' has no attribute {name!r}")
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | _LAZY_MODULES | set(_LAZY_ATTRS))

@@ -55,34 +55,3 @@ from ._segment import grow_region as grow_region
 from ._segment import segment as segment
 from ._types import FlowParameters as FlowParameters
 from ._types import PlanarMotion as PlanarMotion
-
-__all__ = [
-    "Adjacency",
-    "Bounds",
-    "FlowFit",
-    "FlowParameters",
-    "Invariants",
-    "MotionCovariance",
-    "PlanarMotion",
-    "RigidInterpretation",
-    "Segmentation",
-    "adjacency",
-    "bounds",
-    "covariance",
-    "cubic_middle_root",
-    "fit",
-    "flow_field",
-    "flow_parameters",
-    "flow_parameters_from_invariants",
-    "flow_parameters_from_motion",
-    "grow_region",
-    "image_velocity",
-    "invariants",
-    "pseudo_orthographic",
-    "recover",
-    "relative_depth",
-    "rigid_interpretation",
-    "rotate",
-    "rotate_invariants",
-    "segment",
-]

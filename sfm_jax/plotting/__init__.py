@@ -4,34 +4,12 @@
 * Reconstructions: top and side views of the points with the camera path, rotation angles per frame
   (like the paper's Fig. 9) (``_reconstruction.py``).
 
-Only imports matplotlib when a plotting function is first used.
+Only imports matplotlib when a plotting function is first called.
 """
 
-import importlib
-
-_SUBMODULES = ("_studies", "_reconstruction")
-
-
-def _public_names():
-    names = {}
-    for sub in _SUBMODULES:
-        try:
-            module = importlib.import_module(f".{sub}", __name__)
-        except ModuleNotFoundError as err:  # a submodule not written yet
-            if err.name != f"{__name__}.{sub}":
-                raise
-            continue
-        for name in getattr(module, "__all__", ()):
-            names[name] = module
-    return names
-
-
-def __getattr__(name):
-    names = _public_names()
-    if name in names:
-        return getattr(names[name], name)
-    raise AttributeError(f"module 'sfm_jax.plotting' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_public_names()))
+from ._reconstruction import plot_rotation_angles as plot_rotation_angles
+from ._reconstruction import plot_top_views as plot_top_views
+from ._reconstruction import plot_views as plot_views
+from ._reconstruction import rotation_angles_deg as rotation_angles_deg
+from ._studies import fig5 as fig5
+from ._studies import fig6 as fig6

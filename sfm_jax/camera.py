@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from ._checks import MODELS_ALL, check_option
+from ._numeric import array_module
 
 __all__ = [
     "project",
@@ -128,11 +129,14 @@ def measurement_matrix(tracks: jax.Array) -> jax.Array:
     """The measurement matrix W ``(2F, P)`` of eq. (5) from tracks ``(F, P, 2)``.
 
     Rows ``0..F-1`` hold u_fp, rows ``F..2F-1`` hold v_fp. Inverse: :func:`tracks_from_measurement_matrix`.
+    A NumPy array gives a NumPy array (host-level code keeps its precision without x64); anything else a
+    JAX array.
     """
-    tracks = jnp.asarray(tracks)
+    xp = array_module(tracks)
+    tracks = xp.asarray(tracks)
     if tracks.ndim != 3 or tracks.shape[-1] != 2:
         raise ValueError(f"`measurement_matrix(tracks=...)` must have shape (F, P, 2); got {tracks.shape}")
-    return jnp.concatenate([tracks[..., 0], tracks[..., 1]], axis=0)
+    return xp.concatenate([tracks[..., 0], tracks[..., 1]], axis=0)
 
 
 def tracks_from_measurement_matrix(W: jax.Array) -> jax.Array:

@@ -39,6 +39,7 @@ import numpy as np
 
 from . import metric
 from ._checks import MODELS_AFFINE, check_option, check_tracks, is_concrete
+from ._numeric import safe_div
 from ._results import RESULTS, raise_if_failed
 from .camera import measurement_matrix
 from .lowrank import low_rank as low_rank
@@ -81,8 +82,7 @@ def register(W: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def _safe_inv(x, tol):
-    small = jnp.abs(x) <= tol
-    return jnp.where(small, 0.0, 1.0 / jnp.where(small, 1.0, x))
+    return safe_div(1.0, x, tol=tol)
 
 
 def _svd(Ws):

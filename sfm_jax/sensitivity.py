@@ -32,7 +32,7 @@ and static fields are dropped.
 
 from __future__ import annotations
 
-import functools
+import weakref
 from collections.abc import Callable
 from typing import Any
 
@@ -186,15 +186,37 @@ input: forward mode compiles about twice as fast through ``factorize`` (12 s aga
 on a 30 x 30 scene) and its extra passes are cheap at these sizes."""
 
 
-@functools.lru_cache(maxsize=16)
+_PROGRAMS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""Jitted programs per user function (held weakly: the entries die with the function), then per key."""
+
+
+def _cached_program(fn: Callable, key, build: Callable[[Callable[[], Callable]], Callable]) -> Callable:
+    """``build(get_fn)``, cached per ``fn`` object and ``key``.
+
+    The program reaches ``fn`` through ``get_fn()`` (a weak reference), so the cache never keeps a user
+    function (or its closure) alive. Functions that cannot be weakly referenced are not cached.
+    """
+    try:
+        get_fn = weakref.ref(fn)
+        programs = _PROGRAMS.setdefault(fn, {})
+    except TypeError:
+        return build(lambda: fn)
+    if key not in programs:
+        programs[key] = build(get_fn)
+    return programs[key]
+
+
 def _jacobian_program(fn: Callable[[jax.Array], Any], mode: str):
     """The jitted ``tracks -> (J, flat outputs)`` for ``fn``, cached per ``fn`` object.
 
     Calling :func:`covariance` again with the same ``fn`` and shapes reuses the compiled program.
     """
-    g = _prepare(fn)
+    return _cached_program(fn, ("jacobian", mode), lambda get_fn: _build_jacobian_program(get_fn, mode))
 
+
+def _build_jacobian_program(get_fn, mode: str):
     def program(tracks):
+        g = _prepare(get_fn())
         flat = tracks.reshape(-1)
 
         def h(v):
@@ -213,11 +235,13 @@ def _jacobian(fn: Callable[[jax.Array], Any], tracks: jax.Array, n_out: int, mod
     if mode == "auto":
         mode = "rev" if n_out * _REV_RATIO <= tracks.size else "fwd"
     if mode == "rev":
-        try:
-            return _jacobian_program(fn, "rev")(tracks)
-        except Exception as err:  # e.g. a lax.while_loop without an implicit adjoint: use forward mode
-            if "while_loop" not in str(err) and "Reverse-mode" not in str(err):
-                raise
+        program = _jacobian_program(fn, "rev")
+        try:  # trace only (the trace is reused by the call below)
+            jax.eval_shape(program, tracks)
+        except ValueError:  # JAX cannot reverse-differentiate fn (e.g. a lax.while_loop without an implicit
+            # adjoint): forward mode; an error of fn itself is raised again there.
+            program = _jacobian_program(fn, "fwd")
+        return program(tracks)
     return _jacobian_program(fn, "fwd")(tracks)
 
 
@@ -339,8 +363,23 @@ def monte_carlo(
     batch = n if batch_size is None or batch_size >= n else int(batch_size)
     padded = -(-n // batch) * batch  # whole batches only: one compiled body
 
+    sample = _cached_program(
+        fn, ("monte_carlo", n, batch, padded), lambda get_fn: _build_sampler(get_fn, n, batch, padded)
+    )
+    Y = sample(tracks, std, jax.random.split(key, padded))
+    mean = jnp.mean(Y, axis=0)
+    D = Y - mean[None, :]
+    C = D.T @ D / (num_samples - 1)
+    return Covariance(matrix=C, mean=unravel(mean), noise=jnp.asarray(noise), unravel_fn=unravel)
+
+
+def _build_sampler(get_fn, n: int, batch: int, padded: int):
+    """The jitted ``(tracks, std, keys) -> (n, outputs)`` of :func:`monte_carlo` (compiled once per fn)."""
+
     @jax.jit
-    def sample(keys):
+    def sample(tracks, std, keys):
+        fn = get_fn()
+        g = _prepare(fn)
         ref = ravel_pytree(g(tracks))[0]
 
         def one(k):
@@ -359,8 +398,4 @@ def monte_carlo(
             return jax.vmap(one)(keys)
         return jax.lax.map(one, keys, batch_size=batch)[:n]
 
-    Y = sample(jax.random.split(key, padded))
-    mean = jnp.mean(Y, axis=0)
-    D = Y - mean[None, :]
-    C = D.T @ D / (num_samples - 1)
-    return Covariance(matrix=C, mean=unravel(mean), noise=jnp.asarray(noise), unravel_fn=unravel)
+    return sample

@@ -34,10 +34,7 @@ def observe(points, rotations, mode, seed=0):
     rng = np.random.default_rng(seed)
     Rs = np.stack(rotations)
     pos = np.stack([-(rng.normal(size=2) @ R[:2]) - 5.0 * R[2] for R in Rs])
-    with jax.numpy_rank_promotion("allow"):  # sj.project broadcasts (P, 3) - (3,)
-        tracks = np.asarray(
-            sj.project(jnp.asarray(points), jnp.asarray(Rs), jnp.asarray(pos), "orthographic")
-        )
+    tracks = np.asarray(sj.project(jnp.asarray(points), jnp.asarray(Rs), jnp.asarray(pos), "orthographic"))
     focal_px = 512.0 / np.max(np.ptp(tracks, axis=1))
     sigma = 1.0 / focal_px
     if mode != "exact":
@@ -371,9 +368,6 @@ def test_small_and_perspective_inputs():
     # Close-range perspective data are not rank 3 within 1 px: said so in the notes.
     X, Rs = general_scene(seed=10)
     Rs = np.stack(Rs)
-    with jax.numpy_rank_promotion("allow"):
-        tr = np.asarray(
-            sj.project(jnp.asarray(X), jnp.asarray(Rs), jnp.asarray(-4.0 * Rs[:, 2]), "perspective")
-        )
+    tr = np.asarray(sj.project(jnp.asarray(X), jnp.asarray(Rs), jnp.asarray(-4.0 * Rs[:, 2]), "perspective"))
     r = U.analyze(tr, noise=1.0 / 512)
     assert r.rank_W > 3 and any("not rigid orthographic" in n for n in r.notes)

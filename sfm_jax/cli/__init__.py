@@ -24,9 +24,9 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["main", "build_parser"]
+from .._checks import MODELS_AFFINE as MODELS
 
-MODELS = ("orthographic", "scaled_orthographic", "paraperspective")
+__all__ = ["main", "build_parser"]
 
 
 class _CLIError(Exception):

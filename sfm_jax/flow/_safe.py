@@ -5,6 +5,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .._numeric import safe_div as safe_div  # num / den, 0 where den == 0 (or small), finite gradients
+
 
 def real_dtype(x) -> jnp.dtype:
     """The real floating dtype matching ``x`` (float64 for complex128, float32 for complex64)."""
@@ -38,14 +40,6 @@ def safe_csqrt(z: jax.Array) -> jax.Array:
     """Principal complex square root with a finite gradient at ``z = 0``."""
     nz = abs2(z) > 0
     return jnp.where(nz, jnp.sqrt(jnp.where(nz, z, jnp.ones_like(z))), jnp.zeros_like(z))
-
-
-def safe_div(num: jax.Array, den: jax.Array, small: jax.Array | None = None) -> jax.Array:
-    """``num / den``, and 0 where ``den == 0`` (or where ``small`` is true), with finite gradients."""
-    bad = abs2(den) == 0 if small is None else (small | (abs2(den) == 0))
-    den_safe = jnp.where(bad, jnp.ones_like(den), den)
-    q = num / den_safe
-    return jnp.where(bad, jnp.zeros_like(q), q)
 
 
 def eps(dtype) -> float:

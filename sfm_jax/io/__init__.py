@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._results import RESULTS, result_from_code, result_from_name, result_name
-from ..camera import denormalize_tracks, normalize_tracks
+from ..camera import denormalize_tracks, measurement_matrix, normalize_tracks
 from ..reconstruction import Reconstruction
 
 __all__ = [
@@ -643,7 +643,7 @@ def save_tracks(
     else:
         if tracks.weights is not None:
             raise ValueError("the matrix layout cannot store weights: save as .csv or .npz instead")
-        W = np.concatenate([tracks.pixels[..., 0], tracks.pixels[..., 1]], axis=0)
+        W = measurement_matrix(np.asarray(tracks.pixels))
         m = np.concatenate([tracks.mask, tracks.mask], axis=0)
         fill = "nan" if missing is None else repr(float(missing))
         lines = [

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .._numeric import safe_div
 from ..rotations import nearest_orthonormal_pair
 from ._common import quadratic_rows
 
@@ -74,18 +75,12 @@ def _scale(alpha, a):
     return tuple(alpha * ai for ai in a)
 
 
-def _safe_div(num, den):
-    tiny = jnp.finfo(jnp.result_type(den)).tiny
-    ok = jnp.abs(den) > tiny
-    return jnp.where(ok, num / jnp.where(ok, den, 1.0), jnp.zeros_like(num))
-
-
 def _cross_rows_solve(g1, g2, g3, h):
     """``G^{-1} h`` for ``G = [g1; g2; g3]`` by the adjugate; zero (finite) when G is singular."""
     c23, c31, c12 = _cross(g2, g3), _cross(g3, g1), _cross(g1, g2)
     det = _dot(g1, c23)
     num = _axpy(h[0], c23, _axpy(h[1], c31, _scale(h[2], c12)))
-    return tuple(_safe_div(c, det) for c in num)
+    return tuple(safe_div(c, det, tol=jnp.finfo(jnp.result_type(det)).tiny) for c in num)
 
 
 def _spd_solve(N, g):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import weakref
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -52,7 +53,8 @@ def _device_memory(device) -> int:
     return int(host) // max(1, len(jax.local_devices()))
 
 
-_COMPILED: dict[Any, Any] = {}
+_COMPILED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""Compiled programs per pipeline object (held weakly: an entry dies with its pipeline), then per key."""
 
 
 def run(
@@ -150,17 +152,21 @@ def run(
         jax.ShapeDtypeStruct((chunk_size, *x.shape[1:]), x.dtype, sharding=sharding)
         for x in [key_data, *host_args]
     ]
-    cache_key = (pipeline, typed, str(impl), tuple((s.shape, str(s.dtype)) for s in in_specs), tuple(devices))
+    cache_key = (typed, str(impl), tuple((s.shape, str(s.dtype)) for s in in_specs), tuple(devices))
+    try:
+        programs = _COMPILED.setdefault(pipeline, {})
+    except TypeError:  # not weakly referenceable: compile without caching
+        programs = {}
     bar = tqdm(total=n, desc=desc, unit="trial", disable=not progress or jax.process_index() != 0)
     t0 = time.perf_counter()
     c0 = time.process_time()
-    compiled = _COMPILED.get(cache_key)
+    compiled = programs.get(cache_key)
     if compiled is None:
         bar.set_postfix_str("compiling (one program)")
         compiled = jax.jit(batched, in_shardings=sharding, out_shardings=sharding).lower(*in_specs).compile()
-        if len(_COMPILED) > 64:
-            _COMPILED.clear()
-        _COMPILED[cache_key] = compiled
+        if len(programs) > 8:
+            programs.clear()
+        programs[cache_key] = compiled
     compile_s = time.perf_counter() - t0
     compile_cpu_s = time.process_time() - c0
     bar.set_postfix_str("")

@@ -156,7 +156,7 @@ def _check_tracks(name: str, tracks) -> jax.Array:
     return tracks
 
 
-def _weights(name: str, tracks: jax.Array, noise, mask) -> jax.Array:
+def _noise_std(name: str, tracks: jax.Array, noise, mask) -> jax.Array:
     """Per-coordinate noise standard deviation ``(F, P, 2)``: ``noise`` where observed, 0 elsewhere."""
     F, P, _ = tracks.shape
     noise = jnp.asarray(noise, dtype=tracks.dtype)
@@ -287,7 +287,7 @@ def covariance(
     if mode not in ("auto", "fwd", "rev"):
         raise ValueError(f"`covariance(mode=...)` must be one of ('auto', 'fwd', 'rev'); got {mode!r}")
     tracks = _check_tracks("covariance", tracks)
-    std = _weights("covariance", tracks, noise, mask)
+    std = _noise_std("covariance", tracks, noise, mask)
     g = _prepare(fn)
     shapes = jax.eval_shape(g, tracks)
     zeros, unravel = ravel_pytree(jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes))
@@ -355,7 +355,7 @@ def monte_carlo(
     if not isinstance(num_samples, int) or num_samples < 2:
         raise ValueError(f"`monte_carlo(num_samples=...)` must be an int >= 2; got {num_samples!r}")
     tracks = _check_tracks("monte_carlo", tracks)
-    std = _weights("monte_carlo", tracks, noise, mask)
+    std = _noise_std("monte_carlo", tracks, noise, mask)
     g = _prepare(fn)
     shapes = jax.eval_shape(g, tracks)
     _, unravel = ravel_pytree(jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes))

@@ -52,6 +52,7 @@ import numpy as np
 from .._results import RESULTS
 from ..camera import denormalize_tracks, normalize_tracks
 from ..reconstruction import Reconstruction
+from ._images import load_images as load_images  # image sequences (issue 13)
 
 __all__ = [
     "Tracks",
@@ -66,6 +67,7 @@ __all__ = [
     "save_ply",
     "load_ply",
     "TRACK_FORMATS",
+    "load_images",
 ]
 
 TRACK_FORMATS = ("csv", "npz", "matrix")

@@ -1,0 +1,36 @@
+"""Feature detection and tracking: from images to tracks (a differentiable pyramidal KLT tracker in JAX).
+
+* :func:`detect`: Shi-Tomasi corners (minimum eigenvalue of the structure tensor, CVPR 1994);
+* :func:`track`: pyramidal Lucas-Kanade frame to frame (Bouguet 2000) with the forward-backward check
+  (Kalal et al. 2010), Shi & Tomasi's affine dissimilarity check and redetection; returns a
+  :class:`TrackResult` whose ``pixels`` / ``mask`` mean what :class:`sfm_jax.io.Tracks`' do;
+* :func:`track_points`: the differentiable core (given points, JAX arrays; gradients with respect to the
+  image intensities by the implicit function theorem at the LK optimum).
+
+Conventions: 0-based pixel centres, u to the right, v down; intensities in [0, 1] (uint8 is divided by
+255); float32 unless the input is a float64 array.
+"""
+
+from ._detect import Corners as Corners
+from ._detect import detect as detect
+from ._detect import min_eigenvalue as min_eigenvalue
+from ._synthetic import SyntheticSequence as SyntheticSequence
+from ._synthetic import homography_sequence as homography_sequence
+from ._track import TrackOptions as TrackOptions
+from ._track import TrackResult as TrackResult
+from ._track import TrackStatus as TrackStatus
+from ._track import track as track
+from ._track import track_points as track_points
+
+__all__ = [
+    "Corners",
+    "SyntheticSequence",
+    "TrackOptions",
+    "TrackResult",
+    "TrackStatus",
+    "detect",
+    "homography_sequence",
+    "min_eigenvalue",
+    "track",
+    "track_points",
+]

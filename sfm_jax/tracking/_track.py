@@ -567,6 +567,7 @@ def track(images, points=None, *, progress=False, **options) -> TrackResult:
         capacity = max(p0, target)
     else:
         capacity = p0 if points is not None else target
+    capacity = -(-capacity // 32) * 32 if capacity else 0
     if capacity == 0:
         raise ValueError("`track(points=...)` is empty and redetect=False: nothing to track")
     if points is None and not opts.redetect:
@@ -574,12 +575,16 @@ def track(images, points=None, *, progress=False, **options) -> TrackResult:
     else:
         opts_init = opts
     frames_j = jnp.asarray(frames)
-    carry, first = _init_jit(opts_init, frames_j[0], jnp.asarray(pts), capacity, target, opts_init.redetect)
+    padded = np.full((capacity, 2), np.nan, pts.dtype)  # slots past the given points start empty
+    padded[:p0] = pts
+    carry, first = _init_jit(opts_init, frames_j[0], jnp.asarray(padded), capacity, target, opts_init.redetect)
     outs = [jax.tree.map(np.asarray, first)]
     outs[0] = {k: v[None] for k, v in outs[0].items()}
     bar = _progress_bar(progress, f)
     done = 1
-    step = min(opts.chunk, f - 1)
+    # compiled shapes are bucketed so that similar calls reuse one compilation: the chunk of frames is a
+    # power of two (the last chunk padded), the slots a multiple of 32 (extra slots stay empty)
+    step = min(opts.chunk, 1 << (f - 2).bit_length())
     for start in range(1, f, step):
         chunk = frames_j[start : start + step]
         n = chunk.shape[0]

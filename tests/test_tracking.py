@@ -1,0 +1,381 @@
+"""sfm_jax.tracking: Shi-Tomasi detection and the pyramidal KLT tracker (issue 13).
+
+Ground truth: a textured plane under known homographies (sfm_jax.tracking.homography_sequence); the CMU
+hotel images against the course's reference KLT tracks; finite differences for the implicit gradient.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sfm_jax as sj
+from sfm_jax import tracking
+
+HOTEL = Path(sj.data.__file__).parent / "hotel"
+
+
+# --------------------------------------------------------------------------------------------------
+# fixtures
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sequence():
+    return tracking.homography_sequence(20, (256, 192), noise=0.005, blur=0.7, seed=1)
+
+
+@pytest.fixture(scope="module")
+def occluded_sequence():
+    return tracking.homography_sequence(20, (256, 192), noise=0.005, blur=0.7, seed=2, occluder=True)
+
+
+def _corners(image, n=150):
+    c = tracking.detect(image.astype(np.float32), max_features=n, quality=0.01, min_distance=8.0, border=12)
+    return np.asarray(c.points)[: int(c.count)]
+
+
+def _hotel_frames(n):
+    return sj.io.load_images([HOTEL / f"hotel.seq{i}.png" for i in range(n)])
+
+
+def _hotel_keypoints():
+    return np.loadtxt(HOTEL / "initial_keypoints.csv", delimiter=",", skiprows=1) - 1.0  # MATLAB 1-based
+
+
+def _hotel_reference(n):
+    """Reference tracks (0-based) of the keypoints, and which never jump more than 5 px between frames."""
+    ref = sj.data.load_hotel()
+    r = ref.pixels[:n] - 1.0
+    kp = _hotel_keypoints()
+    idx = np.argmin(np.linalg.norm(r[0][:, None] - kp[None], axis=-1), axis=1)
+    jump = np.max(np.linalg.norm(np.diff(ref.pixels, axis=0), axis=-1), axis=0)
+    return r, idx, jump <= 5.0
+
+
+# one setting for the cheap synthetic tests, so that they share compilations
+SYN = dict(window=11, levels=2, fb_threshold=1.0, max_dissimilarity=None)
+
+# settings documented in docs/tracking.md: OpenCV's best on the reference (window 7) with our checks on
+HOTEL_SETTINGS = dict(window=7, levels=2, fb_threshold=1.0, max_dissimilarity=None)
+
+
+# --------------------------------------------------------------------------------------------------
+# detect
+# --------------------------------------------------------------------------------------------------
+
+
+def test_detect_finds_square_corners_with_min_distance():
+    img = np.zeros((64, 80), np.float32)
+    img[20:40, 30:55] = 1.0
+    c = tracking.detect(img, max_features=10, quality=0.1, min_distance=5.0, block_size=3)
+    pts = np.asarray(c.points)[: int(c.count)]
+    assert int(c.count) == 4
+    truth = np.array([[29.5, 19.5], [54.5, 19.5], [29.5, 39.5], [54.5, 39.5]])
+    d = np.linalg.norm(pts[:, None] - truth[None], axis=-1).min(axis=0)
+    assert np.all(d <= 1.5)
+    assert np.all(np.isnan(np.asarray(c.points)[int(c.count) :]))
+
+
+def test_detect_quality_min_distance_and_mask(sequence):
+    img = sequence.images[0].astype(np.float32)
+    c = tracking.detect(img, max_features=200, quality=0.01, min_distance=10.0)
+    pts = np.asarray(c.points)[: int(c.count)]
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(len(pts)) * 1e9
+    assert d.min() >= 10.0
+    s = np.asarray(c.score)[: int(c.count)]
+    assert np.all(np.diff(s) <= 0) and s[-1] >= 0.01 * s[0]
+    mask = np.zeros(img.shape, bool)
+    mask[:, : img.shape[1] // 2] = True
+    cm = tracking.detect(img, max_features=200, quality=0.01, min_distance=10.0, mask=mask)
+    assert np.all(np.asarray(cm.points)[: int(cm.count), 0] < img.shape[1] // 2)
+
+
+def test_detect_constant_image_has_no_corners():
+    c = tracking.detect(np.full((40, 50), 0.5), max_features=20, quality=0.01, min_distance=3.0)
+    assert int(c.count) == 0
+    assert np.all(np.isnan(np.asarray(c.points)))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(max_features=0), "max_features"),
+        (dict(quality=0.0), "quality"),
+        (dict(block_size=4), "block_size"),
+        (dict(mask=np.ones((3, 3), bool)), "mask"),
+    ],
+)
+def test_detect_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        tracking.detect(np.zeros((32, 32)), **kwargs)
+
+
+# --------------------------------------------------------------------------------------------------
+# accuracy against ground truth
+# --------------------------------------------------------------------------------------------------
+
+
+def _kept_and_error(seq, res, pts, window):
+    truth = seq.truth(pts)
+    w, h = res.image_size
+    half = window // 2 + 1
+    inside = np.all(
+        (truth[..., 0] >= half)
+        & (truth[..., 0] <= w - 1 - half)
+        & (truth[..., 1] >= half)
+        & (truth[..., 1] <= h - 1 - half),
+        axis=0,
+    )
+    err = np.linalg.norm(res.pixels - truth, axis=-1)
+    return inside, err
+
+
+def test_synthetic_accuracy_median_below_a_tenth_of_a_pixel(sequence):
+    pts = _corners(sequence.images[0])
+    res = tracking.track(sequence.images.astype(np.float32), pts, **SYN)
+    assert res.pixels.shape == (20, len(pts), 2)
+    inside, err = _kept_and_error(sequence, res, pts, 11)
+    kept = res.mask[-1][inside].mean()
+    med = np.nanmedian(err[1:][:, inside])
+    assert med <= 0.1, med
+    assert kept >= 0.9, kept
+    assert not np.any(np.isnan(res.pixels[res.mask]))
+    assert np.all(np.isnan(res.pixels[~res.mask]))
+    np.testing.assert_array_equal(res.pixels[0], pts.astype(np.float32))  # given points first, in order
+
+
+def test_forward_backward_check_drops_features_pushed_onto_the_occluder(occluded_sequence):
+    seq = occluded_sequence
+    pts = _corners(seq.images[0])
+    truth = seq.truth(pts)
+    covered = seq.occluded_at(truth).any(axis=0)
+    assert covered.sum() >= 10
+    off = tracking.track(seq.images.astype(np.float32), pts, **{**SYN, "fb_threshold": None})
+    on = tracking.track(seq.images.astype(np.float32), pts, **SYN)
+    err_off = np.linalg.norm(off.pixels[-1] - truth[-1], axis=-1)
+    err_on = np.linalg.norm(on.pixels[-1] - truth[-1], axis=-1)
+    wrong_off = np.sum(off.mask[-1] & covered & (err_off > 2.0))
+    wrong_on = np.sum(on.mask[-1] & covered & (err_on > 2.0))
+    assert wrong_off >= 0.5 * covered.sum()  # without the check the tracker is dragged along
+    assert wrong_on <= 0.05 * covered.sum()
+    assert np.any(on.status == tracking.TrackStatus.LOST_FB)
+    fb = on.fb_error[on.status == tracking.TrackStatus.LOST_FB]
+    assert np.all(fb > 1.0)
+
+
+@pytest.mark.slow
+def test_dissimilarity_check_alone_drops_occluded_features(occluded_sequence):
+    seq = occluded_sequence
+    pts = _corners(seq.images[0])
+    truth = seq.truth(pts)
+    covered = seq.occluded_at(truth).any(axis=0)
+    res = tracking.track(
+        seq.images.astype(np.float32), pts, window=11, levels=2, fb_threshold=None, max_dissimilarity=0.7
+    )
+    err = np.linalg.norm(res.pixels[-1] - truth[-1], axis=-1)
+    assert np.sum(res.mask[-1] & covered & (err > 2.0)) <= 0.15 * covered.sum()
+    assert np.any(res.status == tracking.TrackStatus.LOST_DISSIMILAR)
+
+
+def test_redetection_keeps_the_target_count_and_given_points_first(sequence):
+    pts = _corners(sequence.images[0], n=20)
+    res = tracking.track(
+        sequence.images.astype(np.float32), pts, **SYN, redetect=True, max_features=60, min_distance=8.0
+    )
+    assert res.num_given == len(pts)
+    np.testing.assert_allclose(res.pixels[0, : len(pts)], pts, atol=1e-5)
+    alive = res.mask.sum(axis=1)
+    assert np.all(alive >= 55)  # refilled to the target each frame
+    assert np.all(alive <= 60)
+    new = res.status == tracking.TrackStatus.NEW
+    assert np.all(new.sum(axis=0) == 1)  # every column starts once
+    # tracks go into Tracks / factorization
+    t = res.to_tracks(focal=500.0)
+    assert t.pixels.shape[1] <= res.num_points and np.all(t.mask.sum(axis=0) >= 2)
+    # no points given: detection in frame 0 (same compiled shapes: 60 slots -> 64)
+    res = tracking.track(sequence.images.astype(np.float32), **SYN, max_features=60, min_distance=8.0)
+    assert res.num_given == 0
+    assert res.mask[0].sum() == 60
+
+
+# --------------------------------------------------------------------------------------------------
+# hotel
+# --------------------------------------------------------------------------------------------------
+
+
+def _hotel_agreement(n):
+    frames = _hotel_frames(n)
+    kp = _hotel_keypoints()
+    res = tracking.track(frames, kp, **HOTEL_SETTINGS)
+    ref, idx, good = _hotel_reference(n)
+    ours = res.pixels[:, idx[good]]
+    err = np.linalg.norm(ours - ref[:, good], axis=-1)
+    m = res.mask[:, idx[good]]
+    return res, err[m], m
+
+
+def test_hotel_agreement_short():
+    res, err, m = _hotel_agreement(11)
+    assert res.pixels.shape == (11, 555, 2)
+    assert np.median(err) <= 0.18
+    assert np.mean(err <= 1.0) >= 0.95
+    assert m.mean() >= 0.95
+
+
+@pytest.mark.slow
+def test_hotel_agreement_51_frames_matches_opencv():
+    """OpenCV calcOpticalFlowPyrLK (window 7, 2 levels): median 0.18 px, 95% within 1.0 px."""
+    res, err, m = _hotel_agreement(51)
+    assert np.median(err) <= 0.18
+    assert np.mean(err <= 1.0) >= 0.95
+    assert m.mean() >= 0.9
+
+
+def _reconstruct_rms(tracks):
+    """factorize (mask) -> section 7.1 rejection -> refine; the refined RMS in pixels per coordinate."""
+    tn = tracks.normalized(fill=0.0)
+    mask = jnp.asarray(tracks.mask)
+    para = sj.factorize(tn, "paraperspective", mask=mask, throw=False)
+    keep = np.asarray(sj.reject_outliers(tn, para, factor=2.0, mask=mask).keep)
+    kept = tracks.select(points=keep)
+    kn = kept.normalized(fill=0.0)
+    km = jnp.asarray(kept.mask)
+    para = sj.factorize(kn, "paraperspective", mask=km, throw=False)
+    refined = sj.refine(kn, para, mask=km, throw=False)
+    return float(refined.stats.rms) * tracks.focal, int((~keep).sum())
+
+
+def _e2e(n):
+    frames = _hotel_frames(n)
+    res = tracking.track(frames, _hotel_keypoints(), **HOTEL_SETTINGS)
+    ours = res.to_tracks(focal=sj.data.HOTEL_FOCAL_ASSUMED, principal_point=(255.0, 239.0))
+    ref = sj.data.load_hotel().select(frames=np.arange(n))
+    return _reconstruct_rms(ours), _reconstruct_rms(ref)
+
+
+def test_end_to_end_hotel_short_factorization_is_as_good_as_the_reference_tracks():
+    """Cheap version: 11 frames, the tracks seen in all of them, paraperspective after rejection."""
+    frames = _hotel_frames(11)
+    res = tracking.track(frames, _hotel_keypoints(), **HOTEL_SETTINGS)
+    ours = res.to_tracks(focal=sj.data.HOTEL_FOCAL_ASSUMED, principal_point=(255.0, 239.0))
+    ours = ours.select(points=ours.mask.all(axis=0))
+    ref = sj.data.load_hotel().select(frames=np.arange(11))
+
+    def rms(tracks):
+        tn = tracks.normalized()
+        para = sj.factorize(tn, "paraperspective", throw=False)
+        keep = np.asarray(sj.reject_outliers(tn, para, factor=2.0).keep)
+        kn = tracks.select(points=keep).normalized()
+        para = sj.factorize(kn, "paraperspective", throw=False)
+        pred = np.asarray(sj.project(para.points, para.rotations, para.positions, para.model))
+        return float(np.sqrt(np.mean((pred - np.asarray(kn)) ** 2))) * tracks.focal
+
+    assert ours.num_points >= 450
+    assert rms(ours) <= rms(ref)
+
+
+@pytest.mark.slow
+def test_end_to_end_hotel_short_with_refine_and_mask():
+    (ours, _), (ref, _) = _e2e(11)
+    assert np.isfinite(ours)
+    assert ours <= ref
+
+
+@pytest.mark.slow
+def test_end_to_end_hotel_51_frames_refined_rms_at_most_0433():
+    (ours, dropped), (ref, _) = _e2e(51)
+    assert ours <= 0.433, (ours, dropped)
+    assert ours <= ref + 1e-6
+
+
+# --------------------------------------------------------------------------------------------------
+# gradients by the implicit function theorem
+# --------------------------------------------------------------------------------------------------
+
+
+def test_gradient_wrt_intensities_matches_finite_differences():
+    seq = tracking.homography_sequence(
+        2, (48, 40), noise=0.0, blur=1.0, step=(0.7, -0.4), rotation=0.5, zoom=1.0, tilt=0.0, seed=3
+    )
+    images = jnp.asarray(seq.images)  # float64
+    pts = jnp.asarray([[20.0, 18.0], [27.5, 22.25], [16.0, 24.0]])
+    opts = dict(
+        window=9,
+        levels=1,
+        iterations=200,
+        epsilon=1e-11,
+        fb_threshold=None,
+        max_dissimilarity=None,
+        min_eigenvalue=1e-9,
+    )
+    weights = jnp.asarray([[1.0, -0.5], [0.3, 0.8], [-0.7, 0.2]])
+
+    def f(imgs):
+        pix, _ = tracking.track_points(imgs, pts, **opts)
+        return jnp.sum(pix[1] * weights)
+
+    g = jax.grad(f)(images)
+    assert np.all(np.isfinite(np.asarray(g)))
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        v = jnp.asarray(rng.standard_normal(images.shape))
+        h = 1e-5
+        fd = (f(images + h * v) - f(images - h * v)) / (2 * h)
+        an = jnp.sum(g * v)
+        np.testing.assert_allclose(float(an), float(fd), rtol=1e-4, atol=1e-7)
+
+    # a constant image: the points are lost (status), the gradient stays finite
+    flat = jnp.full_like(images, 0.5)
+    pix, st = tracking.track_points(flat, pts, **opts)
+    assert np.all(np.asarray(st[1]) == tracking.TrackStatus.LOST_EIGEN)
+    g = jax.grad(lambda im: jnp.nansum(tracking.track_points(im, pts, **opts)[0]))(flat)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+# --------------------------------------------------------------------------------------------------
+# bad input
+# --------------------------------------------------------------------------------------------------
+
+
+def test_bad_inputs_give_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="empty"):
+        tracking.track([])
+    with pytest.raises(ValueError, match="different sizes"):
+        tracking.track([np.zeros((32, 32)), np.zeros((32, 40))])
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        tracking.track(np.zeros((1, 32, 32)))
+    with pytest.raises(ValueError, match="one image"):
+        tracking.track(np.zeros((32, 32)))
+    with pytest.raises(ValueError, match="colour"):
+        tracking.track(np.zeros((3, 32, 32, 3)))
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        tracking.track(np.full((2, 32, 32), 7.0))
+    with pytest.raises(ValueError, match=r"points"):
+        tracking.track(np.zeros((2, 32, 32)), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="window"):
+        tracking.track(np.zeros((2, 32, 32)), np.zeros((3, 2)), window=1)
+    with pytest.raises(FileNotFoundError, match="missing.png"):
+        tracking.track([tmp_path / "missing.png", tmp_path / "missing2.png"])
+
+
+def test_points_outside_and_constant_images_get_a_status_not_nan(sequence):
+    imgs = sequence.images.astype(np.float32)
+    good = _corners(imgs[0])[:-3]
+    pts = np.concatenate([good, [[-20.0, 10.0], [10.0, 1000.0], [np.nan, 3.0]]])
+    res = tracking.track(imgs, pts, **SYN)
+    assert res.pixels.shape == (20, len(pts), 2)
+    assert np.all(res.status[0, -3:] == tracking.TrackStatus.LOST_OUT)
+    assert np.all(np.isnan(res.pixels[:, -3:]))
+    assert res.mask[0, :-3].all()
+    flat = np.full_like(imgs, 0.3)
+    res = tracking.track(flat, pts, **SYN)
+    assert np.all(res.status[1, :-3] == tracking.TrackStatus.LOST_EIGEN)
+    assert not res.mask[1:].any()
+    assert not np.any(np.isnan(res.fb_error[1, :-3]) & ~np.isnan(res.min_eigenvalue[1, :-3]))
+    res = tracking.track(flat, **SYN, max_features=60)  # no corners: no tracks, no crash
+    assert res.num_points == 0

@@ -9,6 +9,7 @@ Subcommands:
 * ``sfm-jax reconstruct TRACKS [--model M] [--refine] [--focal F --cx X --cy Y] [--out DIR]``: load ->
   uniqueness check -> factorize -> (refine) -> outlier rejection (section 7.1) -> save (NPZ, JSON, PLY)
   and plots (top and side views with the camera path; rotation angles per frame, like Fig. 9).
+* ``sfm-jax track IMAGES... --out DIR``: images -> tracks.csv (+ sidecar) and tracks.png (sfm_jax.cli._track).
 
 Tracks files: see :mod:`sfm_jax.io` (CSV ``frame,point,u,v[,weight]``, NPZ, measurement-matrix text), in
 pixels; the intrinsics come from the options or a JSON sidecar next to the file.
@@ -249,6 +250,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no per-stage progress lines on stderr")
     _add_cache_options(p)
     p.set_defaults(func=_cmd_reconstruct)
+
+    from ._track import add_parser as _add_track  # sfm-jax track IMAGES... --out DIR (issue 13)
+
+    _add_track(sub, _positive_int, _positive_float, _add_cache_options)
     return parser
 
 

@@ -577,7 +577,9 @@ def track(images, points=None, *, progress=False, **options) -> TrackResult:
     frames_j = jnp.asarray(frames)
     padded = np.full((capacity, 2), np.nan, pts.dtype)  # slots past the given points start empty
     padded[:p0] = pts
-    carry, first = _init_jit(opts_init, frames_j[0], jnp.asarray(padded), capacity, target, opts_init.redetect)
+    carry, first = _init_jit(
+        opts_init, frames_j[0], jnp.asarray(padded), capacity, target, opts_init.redetect
+    )
     outs = [jax.tree.map(np.asarray, first)]
     outs[0] = {k: v[None] for k, v in outs[0].items()}
     bar = _progress_bar(progress, f)

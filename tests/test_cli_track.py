@@ -21,7 +21,7 @@ def _write_frames(folder, n=6):
     return seq
 
 
-def test_track_then_reconstruct(tmp_path, capsys):
+def test_track_writes_tracks_sidecar_and_plot(tmp_path, capsys):
     _write_frames(tmp_path / "img")
     out = tmp_path / "out"
     code = main(

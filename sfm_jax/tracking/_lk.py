@@ -8,6 +8,8 @@ Python on traced values.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -59,52 +61,77 @@ def _structure(tpl):
     return a, b, c, det, mineig
 
 
-def _lk_one(prev, nxt, p, guess, *, window, iterations, epsilon, margin, min_det):
-    """One feature: Bouguet's coarse-to-fine iteration. Returns (q, min eigenvalue at level 0, iters)."""
-    levels = len(prev) - 1
-    dtype = p.dtype
-    g = guess / (2.0**levels)
-    mineig0 = jnp.zeros((), dtype)
-    used = jnp.zeros((), jnp.int32)
-    for lev in range(levels, -1, -1):
-        scale = 2.0**lev
-        pl = _clip_centre(p / scale, prev[lev], margin, window)
-        tpl = window_patch_with_gradient(prev[lev], margin, pl, window)
-        a, b, c, det, mineig = _structure(tpl)
-        ok = det > min_det * (a + c + 1e-30) ** 2
-        inv = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
-        img_j = nxt[lev]
-
-        def cond(state):
-            k, _, _, done = state
-            return (k < iterations) & ~done
-
-        def body(state, pl=pl, tpl=tpl, a=a, b=b, c=c, inv=inv, img_j=img_j):
-            k, d, prev_step, _ = state
-            centre = _clip_centre(pl + d, img_j, margin, window)
-            jw = window_patch(img_j, margin, centre, window)
-            e = tpl[0] - jw
-            bu, bv = jnp.sum(e * tpl[1]), jnp.sum(e * tpl[2])
-            step = inv * jnp.stack([c * bu - b * bv, a * bv - b * bu])
-            # OpenCV's rule for oscillation: a step that undoes the previous one is halved and ends
-            osc = (k > 0) & jnp.all(jnp.abs(step + prev_step) < epsilon)
-            step = jnp.where(osc, 0.5 * step, step)
-            d = centre - pl + step
-            done = osc | (jnp.sum(step * step) < epsilon * epsilon)
-            return k + 1, d, step, done
-
-        zero2 = jnp.zeros((2,), dtype)
-        k, d, _, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), g, zero2, jnp.asarray(False)))
-        used = used + k
-        if lev > 0:
-            g = 2.0 * d
-        else:
-            mineig0 = mineig
-    return p + d, mineig0, used
+def _lk_step(state, inputs, *, img_j, window, epsilon, margin):
+    """One Gauss-Newton step of one feature at one level (Bouguet eqs. 28-31)."""
+    k, d, prev_step, _ = state
+    pl, tpl, a, b, c, inv = inputs
+    centre = _clip_centre(pl + d, img_j, margin, window)
+    jw = window_patch(img_j, margin, centre, window)
+    e = tpl[0] - jw
+    bu, bv = jnp.sum(e * tpl[1]), jnp.sum(e * tpl[2])
+    step = inv * jnp.stack([c * bu - b * bv, a * bv - b * bu])
+    # OpenCV's rule for oscillation: a step that undoes the previous one is halved and ends the iteration
+    osc = (k > 0) & jnp.all(jnp.abs(step + prev_step) < epsilon)
+    step = jnp.where(osc, 0.5 * step, step)
+    d = centre - pl + step
+    done = osc | (jnp.sum(step * step) < epsilon * epsilon)
+    return k + 1, d, step, done
 
 
-def lk_batch(prev, nxt, points, guess=None, *, window, iterations, epsilon, margin):
-    """Track ``points`` ``(N, 2)`` from the frame ``prev`` to ``nxt`` (levels).
+def _iterate(state, inputs, *, iterations, first_pass, tail, **kw):
+    """Iterate every feature until its step is below epsilon or it has had ``iterations`` steps.
+
+    A batched loop runs while any feature is active, so a few slow features would make every one pay for
+    ``iterations`` steps. Instead: ``first_pass`` steps for all, then the still-active features are
+    gathered ``tail`` at a time into a small batch that iterates on its own (same result per feature).
+    """
+    step = jax.vmap(functools.partial(_lk_step, **kw))
+
+    def active(st):
+        return (st[0] < iterations) & ~st[3]
+
+    def masked(st, inp):
+        new = step(st, inp)
+        act = active(st)
+        return jax.tree.map(
+            lambda n, o: jnp.where(act.reshape(act.shape + (1,) * (n.ndim - 1)), n, o), new, st
+        )
+
+    def cond1(carry):
+        it, st = carry
+        return (it < first_pass) & jnp.any(active(st))
+
+    def body1(carry):
+        it, st = carry
+        return it + 1, masked(st, inputs)
+
+    _, state = jax.lax.while_loop(cond1, body1, (jnp.int32(0), state))
+    n = state[0].shape[0]
+    if tail >= n:
+        _, state = jax.lax.while_loop(
+            lambda c: jnp.any(active(c[1])), lambda c: (c[0], masked(c[1], inputs)), (0, state)
+        )
+        return state
+
+    def cond2(st):
+        return jnp.any(active(st))
+
+    def body2(st):
+        _, idx = jax.lax.top_k(active(st).astype(jnp.int32), tail)
+        sub = jax.tree.map(lambda x: x[idx], st)
+        sub_in = jax.tree.map(lambda x: x[idx], inputs)
+        sub = jax.lax.while_loop(lambda c: jnp.any(active(c)), lambda c: masked(c, sub_in), sub)
+        return jax.tree.map(lambda x, y: x.at[idx].set(y), st, sub)
+
+    return jax.lax.while_loop(cond2, body2, state)
+
+
+def lk_batch(prev, nxt, points, guess=None, *, window, iterations, epsilon, margin, first_pass=6, tail=32):
+    """Track ``points`` ``(N, 2)`` from the frame ``prev`` to ``nxt`` (levels), coarse to fine (Bouguet).
+
+    At each level from the coarsest: the window's gradient matrix G at the point in ``prev``, then
+    Gauss-Newton steps on the displacement until a step is below ``epsilon`` px or ``iterations`` steps
+    (OpenCV's oscillation rule included); the displacement doubles into the next level.
 
     Not differentiable (a while loop); use :func:`implicit_displacement` on the result for derivatives.
 
@@ -113,21 +140,36 @@ def lk_batch(prev, nxt, points, guess=None, *, window, iterations, epsilon, marg
     """
     if guess is None:
         guess = jnp.zeros_like(points)
-    min_det = jnp.finfo(points.dtype).eps * 16
-    f = jax.vmap(
-        lambda p, g0: _lk_one(
-            prev,
-            nxt,
-            p,
-            g0,
-            window=window,
+    dtype = points.dtype
+    min_det = jnp.finfo(dtype).eps * 16
+    levels = len(prev) - 1
+    n = points.shape[0]
+    g = guess / (2.0**levels)
+    used = jnp.zeros((n,), jnp.int32)
+    mineig0 = jnp.zeros((n,), dtype)
+    kw = dict(window=window, epsilon=epsilon, margin=margin)
+    for lev in range(levels, -1, -1):
+        pl = jax.vmap(lambda p, lev=lev: _clip_centre(p / 2.0**lev, prev[lev], margin, window))(points)
+        tpl = jax.vmap(lambda c, lev=lev: window_patch_with_gradient(prev[lev], margin, c, window))(pl)
+        a, b, c, det, mineig = jax.vmap(_structure)(tpl)
+        ok = det > min_det * (a + c + 1e-30) ** 2
+        inv = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
+        state = (jnp.zeros((n,), jnp.int32), g, jnp.zeros((n, 2), dtype), jnp.zeros((n,), bool))
+        k, d, _, _ = _iterate(
+            state,
+            (pl, tpl, a, b, c, inv),
             iterations=iterations,
-            epsilon=epsilon,
-            margin=margin,
-            min_det=min_det,
+            first_pass=first_pass,
+            tail=tail,
+            img_j=nxt[lev],
+            **kw,
         )
-    )
-    return f(points, guess)
+        used = used + k
+        if lev > 0:
+            g = 2.0 * d
+        else:
+            mineig0 = mineig
+    return points + d, mineig0, used
 
 
 def _residual(d, prev0, nxt0, p, window, margin):

@@ -584,9 +584,10 @@ def track(images, points=None, *, progress=False, **options) -> TrackResult:
     outs[0] = {k: v[None] for k, v in outs[0].items()}
     bar = _progress_bar(progress, f)
     done = 1
-    # compiled shapes are bucketed so that similar calls reuse one compilation: the chunk of frames is a
-    # power of two (the last chunk padded), the slots a multiple of 32 (extra slots stay empty)
-    step = min(opts.chunk, 1 << (f - 2).bit_length())
+    # the frames go in equal chunks (the last padded), one compilation per chunk length; the slots are
+    # a multiple of 32 (extra slots stay empty) so that similar calls share compilations
+    pieces = -(-(f - 1) // opts.chunk)
+    step = -(-(f - 1) // pieces)  # equal chunks: at most pieces - 1 padded frames
     for start in range(1, f, step):
         chunk = frames_j[start : start + step]
         n = chunk.shape[0]
@@ -628,32 +629,31 @@ def _assemble(cat, opts, p0, size) -> TrackResult:
     gen_after = cat["gen"].astype(np.int64)
     new = cat["new"]
     gen_before = gen_after - new
-    keys = {}
-    order = []
-    for s in range(p0):
-        keys[(s, 0)] = len(order)
-        order.append((s, 0))
-    recs = []  # (frame, slot, gen, kind)
+    # a track is a (generation, slot) pair, keyed gen * c + slot: given points first, then by start
+    new_t, new_s = np.nonzero(new)  # row-major: by frame, then slot
+    start_keys = gen_after[new_t, new_s] * c + new_s
+    given = np.arange(p0, dtype=np.int64)
+    _, first = np.unique(start_keys, return_index=True)
+    later = start_keys[np.sort(first)]
+    later = later[~np.isin(later, given)]
+    order = np.concatenate([given, later])
+    sorter = np.argsort(order, kind="stable")
+    sorted_keys = order[sorter]
+
+    def column(keys):
+        pos = np.clip(np.searchsorted(sorted_keys, keys), 0, max(len(sorted_keys) - 1, 0))
+        hit = sorted_keys[pos] == keys if len(sorted_keys) else np.zeros(keys.shape, bool)
+        return np.where(hit, sorter[pos] if len(sorted_keys) else -1, -1)
+
     obs_t, obs_s = np.nonzero(cat["status"] != TrackStatus.INACTIVE)
-    new_t, new_s = np.nonzero(new)
-    # start order: by frame, then slot
-    starts = sorted(zip(new_t.tolist(), new_s.tolist(), strict=True))
-    for t, s in starts:
-        k = (s, int(gen_after[t, s]))
-        if k not in keys:
-            keys[k] = len(order)
-            order.append(k)
     n = len(order)
     pixels = np.full((f, n, 2), np.nan)
     status = np.full((f, n), TrackStatus.INACTIVE, np.int8)
     fb = np.full((f, n), np.nan)
     dis = np.full((f, n), np.nan)
     eig = np.full((f, n), np.nan)
-    if obs_t.size:
-        gb = gen_before[obs_t, obs_s]
-        cols = np.array(
-            [keys.get((int(s), int(g)), -1) for s, g in zip(obs_s, gb, strict=True)], dtype=np.int64
-        )
+    if obs_t.size and n:
+        cols = column(gen_before[obs_t, obs_s] * c + obs_s)
         ok = cols >= 0
         t_, s_, c_ = obs_t[ok], obs_s[ok], cols[ok]
         status[t_, c_] = cat["status"][t_, s_]
@@ -662,12 +662,11 @@ def _assemble(cat, opts, p0, size) -> TrackResult:
         dis[t_, c_] = cat["dis"][t_, s_]
         eig[t_, c_] = cat["eig"][t_, s_]
     if new_t.size:
-        cols = np.array([keys[(int(s), int(gen_after[t, s]))] for t, s in zip(new_t, new_s, strict=True)])
+        cols = column(start_keys)
         status[new_t, cols] = TrackStatus.NEW
         pixels[new_t, cols] = cat["newpos"][new_t, new_s]
     mask = np.isin(status, [int(s) for s in _OBSERVED])
     pixels = np.where(mask[..., None], pixels, np.nan)
-    del recs
     return TrackResult(
         pixels=pixels,
         mask=mask,

@@ -1,0 +1,259 @@
+"""Benchmark the KLT tracker sfm_jax.tracking.track against OpenCV (goodFeaturesToTrack + PyrLK).
+
+* **hotel** (the 51 CMU frames shipped in sfm_jax/data/hotel, the 555 course keypoints): agreement with the
+  reference tracks that never jump more than 5 px (median difference, 95th percentile, fraction within 1 px)
+  and speed (features x frames per second at steady state, compile time) at OpenCV's settings: window 7 with
+  maxLevel 1 and 2, window 15 with maxLevel 3; criteria 30 iterations / 0.01 px for both. sfm_jax runs with
+  its checks off (the same work as OpenCV's call) and, in a second row, with the forward-backward check on.
+* **synthetic** (sfm_jax.tracking.homography_sequence: a textured plane under known homographies, blur 0.7
+  px, noise 0.005, 20 frames of 320x240): accuracy against ground truth for both trackers from the same
+  Shi-Tomasi corners, and OpenCV from its own goodFeaturesToTrack corners.
+
+Times: ``compile`` = first call - steady; ``steady`` = best of ``--repeats`` calls. The machine is shared:
+``os.getloadavg()`` is recorded before and after. Results: benchmarks/results/tracking.json and .md.
+
+Usage::
+
+    python benchmarks/tracking.py [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+SETTINGS = [(7, 1), (7, 2), (15, 3)]
+
+
+def _hotel():
+    import sfm_jax as sj
+
+    folder = Path(sj.data.__file__).parent / "hotel"
+    frames = sj.io.load_images([folder / f"hotel.seq{i}.png" for i in range(51)])
+    kp = np.loadtxt(folder / "initial_keypoints.csv", delimiter=",", skiprows=1) - 1.0
+    ref = sj.data.load_hotel()
+    r = ref.pixels - 1.0
+    idx = np.argmin(np.linalg.norm(r[0][:, None] - kp[None], axis=-1), axis=1)
+    good = np.max(np.linalg.norm(np.diff(r, axis=0), axis=-1), axis=0) <= 5.0
+    return frames, kp, r, idx, good
+
+
+def _agreement(pixels, mask, r, idx, good):
+    ours = pixels[:, idx[good]]
+    m = mask[:, idx[good]]
+    e = np.linalg.norm(ours - r[:, good], axis=-1)[m]
+    return {
+        "median_px": float(np.median(e)),
+        "p95_px": float(np.percentile(e, 95)),
+        "within_1px": float(np.mean(e <= 1.0)),
+        "observations_kept": float(m.mean()),
+    }
+
+
+def _opencv_track(cv2, frames, pts, win, level):
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+    p = pts.astype(np.float32).reshape(-1, 1, 2)
+    alive = np.ones(len(pts), bool)
+    out = [pts.astype(np.float64)]
+    for i in range(len(frames) - 1):
+        q, st, _ = cv2.calcOpticalFlowPyrLK(
+            frames[i], frames[i + 1], p, None, winSize=(win, win), maxLevel=level, criteria=crit
+        )
+        alive &= st[:, 0] == 1
+        out.append(np.where(alive[:, None], q[:, 0].astype(np.float64), np.nan))
+        p = q
+    px = np.stack(out)
+    return px, np.all(np.isfinite(px), axis=-1)
+
+
+def _time(fn, repeats):
+    t0 = time.perf_counter()
+    out = fn()
+    first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return out, first, best
+
+
+def bench_hotel(repeats):
+    import cv2
+
+    from sfm_jax import tracking
+
+    frames, kp, r, idx, good = _hotel()
+    work = len(kp) * (len(frames) - 1)
+    rows = []
+    for win, level in SETTINGS:
+        (px, m), first, best = _time(
+            lambda win=win, level=level: _opencv_track(cv2, frames, kp, win, level), repeats
+        )
+        rows.append(
+            {
+                "tracker": "opencv",
+                "window": win,
+                "levels": level,
+                "checks": "none",
+                "compile_s": None,
+                "steady_s": best,
+                "feature_frames_per_s": work / best,
+                **_agreement(px, m, r, idx, good),
+            }
+        )
+        for checks, kw in (
+            ("none", dict(fb_threshold=None, max_dissimilarity=None)),
+            ("fb 1 px", dict(fb_threshold=1.0, max_dissimilarity=None)),
+        ):
+            res, first, best = _time(
+                lambda win=win, level=level, kw=kw: tracking.track(
+                    frames, kp, window=win, levels=level, **kw
+                ),
+                repeats,
+            )
+            rows.append(
+                {
+                    "tracker": "sfm_jax",
+                    "window": win,
+                    "levels": level,
+                    "checks": checks,
+                    "compile_s": first - best,
+                    "steady_s": best,
+                    "feature_frames_per_s": work / best,
+                    **_agreement(res.pixels, res.mask, r, idx, good),
+                }
+            )
+        print(rows[-3:], flush=True)
+    return rows
+
+
+def bench_synthetic():
+    import cv2
+
+    from sfm_jax import tracking
+
+    seq = tracking.homography_sequence(20, (320, 240), noise=0.005, blur=0.7, seed=0)
+    u8 = np.round(seq.images * 255).astype(np.uint8)
+    f32 = u8.astype(np.float32) / 255.0
+    c = tracking.detect(f32[0], max_features=300, quality=0.01, min_distance=8.0, border=10)
+    pts = np.asarray(c.points)[: int(c.count)]
+    cvpts = cv2.goodFeaturesToTrack(u8[0], 300, 0.01, 8.0, blockSize=3)[:, 0].astype(np.float64)
+    w, h = 320, 240
+    rows = []
+
+    def score(name, px, mask, p0, win):
+        truth = seq.truth(p0)
+        half = win // 2 + 1
+        inside = np.all(
+            (truth[..., 0] >= half)
+            & (truth[..., 0] <= w - 1 - half)
+            & (truth[..., 1] >= half)
+            & (truth[..., 1] <= h - 1 - half),
+            axis=0,
+        )
+        e = np.linalg.norm(px - truth, axis=-1)[1:][:, inside]
+        m = mask[1:][:, inside]
+        rows.append(
+            {
+                "tracker": name,
+                "window": win,
+                "features": int(len(p0)),
+                "median_error_px": float(np.median(e[m])),
+                "p95_error_px": float(np.percentile(e[m], 95)),
+                "kept_last_frame": float(m[-1].mean()),
+            }
+        )
+
+    for win, level in ((7, 2), (11, 2), (15, 3)):
+        px, m = _opencv_track(cv2, u8, pts, win, level)
+        score(f"opencv (maxLevel {level}), sfm_jax corners", px, m, pts, win)
+        res = tracking.track(f32, pts, window=win, levels=level, fb_threshold=None, max_dissimilarity=None)
+        score(f"sfm_jax (levels {level}), no checks", res.pixels, res.mask, pts, win)
+        res = tracking.track(f32, pts, window=win, levels=level)
+        score(f"sfm_jax (levels {level}), default checks", res.pixels, res.mask, pts, win)
+        px, m = _opencv_track(cv2, u8, cvpts, win, level)
+        score(f"opencv (maxLevel {level}), opencv corners", px, m, cvpts, win)
+    return rows
+
+
+def _markdown(meta, hotel, syn):
+    lines = [
+        "# Tracking benchmark (benchmarks/tracking.py)",
+        "",
+        f"Machine: {meta['machine']}, {meta['cpus']} CPUs, load average {meta['load_before']} before and "
+        f"{meta['load_after']} after (the machine is shared by several jobs: times are inflated and noisy, "
+        "for both trackers alike). "
+        f"jax {meta['jax']}, OpenCV {meta['opencv']} ({meta['opencv_threads']} threads).",
+        "",
+        "## Hotel: 555 keypoints through 51 frames (50 steps)",
+        "",
+        "Agreement with the reference tracks that never jump more than 5 px; speed at steady state.",
+        "",
+        "| tracker | window | levels | checks | median (px) | 95% (px) | within 1 px | kept | steady (ms) | "
+        "feature-frames/s | compile (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in hotel:
+        comp = "" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
+        lines.append(
+            f"| {r['tracker']} | {r['window']} | {r['levels']} | {r['checks']} | {r['median_px']:.3f} | "
+            f"{r['p95_px']:.3f} | {r['within_1px']:.3f} | {r['observations_kept']:.3f} | "
+            f"{1e3 * r['steady_s']:.0f} | {r['feature_frames_per_s']:.3g} | {comp} |"
+        )
+    lines += [
+        "",
+        "## Synthetic: textured plane under known homographies (20 frames, 320x240, blur 0.7 px, "
+        "noise 0.005)",
+        "",
+        "| tracker | window | features | median error (px) | 95% error (px) | kept in the last frame |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in syn:
+        lines.append(
+            f"| {r['tracker']} | {r['window']} | {r['features']} | {r['median_error_px']:.3f} | "
+            f"{r['p95_error_px']:.3f} | {r['kept_last_frame']:.3f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    import cv2
+    import jax
+
+    load_before = [round(x, 2) for x in os.getloadavg()]
+    hotel = bench_hotel(args.repeats)
+    syn = bench_synthetic()
+    meta = {
+        "machine": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "load_before": load_before,
+        "load_after": [round(x, 2) for x in os.getloadavg()],
+        "jax": jax.__version__,
+        "opencv": cv2.__version__,
+        "opencv_threads": cv2.getNumThreads(),
+        "python": platform.python_version(),
+    }
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "tracking.json").write_text(
+        json.dumps({"meta": meta, "hotel": hotel, "synthetic": syn}, indent=2)
+    )
+    md = _markdown(meta, hotel, syn)
+    (RESULTS / "tracking.md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -30,7 +30,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
-SETTINGS = [(7, 1), (7, 2), (15, 3)]
+SETTINGS = [(5, 2), (7, 1), (7, 2), (15, 3)]
 
 
 def _hotel():

@@ -60,8 +60,8 @@ def _hotel_reference(n):
 # one setting for the cheap synthetic tests, so that they share compilations
 SYN = dict(window=11, levels=2, fb_threshold=1.0, max_dissimilarity=None)
 
-# settings documented in docs/tracking.md: OpenCV's best on the reference (window 7) with our checks on
-HOTEL_SETTINGS = dict(window=7, levels=2, fb_threshold=1.0, max_dissimilarity=None)
+# settings documented in docs/tracking.md: a small window agrees best with the reference (as for OpenCV)
+HOTEL_SETTINGS = dict(window=5, levels=2, fb_threshold=1.0, max_dissimilarity=None)
 
 
 # --------------------------------------------------------------------------------------------------

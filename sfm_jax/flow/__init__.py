@@ -32,6 +32,8 @@ from ._adjacency import adjacency as adjacency
 from ._adjacency import relative_depth as relative_depth
 from ._covariance import MotionCovariance as MotionCovariance
 from ._covariance import covariance as covariance
+from ._estimate import FlowEstimate as FlowEstimate
+from ._estimate import estimate as estimate  # dense LK flow from two images (issue 13)
 from ._fit import FlowFit as FlowFit
 from ._fit import fit as fit
 from ._forward import flow_field as flow_field
@@ -59,6 +61,7 @@ from ._types import PlanarMotion as PlanarMotion
 __all__ = [
     "Adjacency",
     "Bounds",
+    "FlowEstimate",
     "FlowFit",
     "FlowParameters",
     "Invariants",
@@ -69,6 +72,7 @@ __all__ = [
     "adjacency",
     "bounds",
     "covariance",
+    "estimate",
     "cubic_middle_root",
     "fit",
     "flow_field",

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow"]
+SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow", "tracking"]
 
 
 def main(argv: list[str]) -> int:

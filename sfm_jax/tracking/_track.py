@@ -219,7 +219,7 @@ class TrackResult(eqx.Module):
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".pbm", ".tif", ".tiff", ".bmp")
 
 
-def as_frames(images, dtype=None) -> np.ndarray:
+def as_frames(images, dtype=None, *, keep_uint8=False) -> np.ndarray:
     """``images`` as a host array ``(F, H, W)`` of intensities in [0, 1].
 
     Accepts an array ``(F, H, W)`` (uint8, or float in [0, 1]), a sequence of ``(H, W)`` arrays, a list of
@@ -254,6 +254,8 @@ def as_frames(images, dtype=None) -> np.ndarray:
         raise ValueError("`track(images=...)` is empty: give at least one frame")
     if min(arr.shape[1:]) < 16:
         raise ValueError(f"`track(images=...)` frames must be at least 16 x 16 pixels; got {arr.shape[1:]}")
+    if arr.dtype == np.uint8 and keep_uint8 and dtype is None:
+        return arr  # converted to float32 on the device, frame by frame
     if arr.dtype == np.uint8:
         out_dtype = np.float32 if dtype is None else dtype
         return (
@@ -349,8 +351,14 @@ def _refill(opts, stack0, image, pos, alive, gen, tmpl, D, target, margin, allow
     del dtype
 
 
+def _float_image(image):
+    """uint8 frames become float32 in [0, 1] inside the compiled code (a quarter of the transfer)."""
+    return image.astype(jnp.float32) / 255.0 if image.dtype == jnp.uint8 else image
+
+
 def _init(opts, image0, points, capacity, target, redetect):
     """Frame 0: stacks, the given points (valid if inside), then detections to fill up to ``target``."""
+    image0 = _float_image(image0)
     margin = margin_for(opts.window, opts.awin)
     h, w = image0.shape
     stacks = level_images(image0, opts.levels, margin)
@@ -391,6 +399,7 @@ def _init(opts, image0, points, capacity, target, redetect):
 
 def _step(opts, target, redetect, carry: _Carry, image):
     """One frame: LK from the previous frame, checks, optional refill."""
+    image = _float_image(image)
     margin = margin_for(opts.window, opts.awin)
     h, w = image.shape
     nxt = level_images(image, opts.levels, margin)
@@ -551,16 +560,17 @@ def track(images, points=None, *, progress=False, **options) -> TrackResult:
     if opts.redetect is None:
         opts = dataclasses.replace(opts, redetect=points is None)
     opts = opts.checked()
-    frames = as_frames(images, dtype)
-    if dtype is None and frames.dtype not in (np.float32, np.float64, jnp.float32, jnp.float64):
+    frames = as_frames(images, dtype, keep_uint8=True)
+    if frames.dtype not in (np.uint8, np.float32, np.float64, jnp.float32, jnp.float64):
         frames = frames.astype(np.float32)
+    work_dtype = np.float32 if frames.dtype == np.uint8 else frames.dtype
     f, h, w = frames.shape
     if f < 2:
         raise ValueError(f"`track(images=...)` must have at least 2 frames to track; got {f}")
     if points is None:
-        pts = np.zeros((0, 2), frames.dtype)
+        pts = np.zeros((0, 2), work_dtype)
     else:
-        pts = _check_points(points, frames.dtype)
+        pts = _check_points(points, work_dtype)
     p0 = pts.shape[0]
     target = opts.max_features
     if opts.redetect:

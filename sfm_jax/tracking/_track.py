@@ -8,9 +8,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
-import glob as _glob
 import os
-from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -688,10 +686,3 @@ def _assemble(cat, opts, p0, size) -> TrackResult:
         options=opts,
         num_given=p0,
     )
-
-
-def _glob_paths(pattern):  # used by sfm_jax.io.load_images too
-    return sorted(_glob.glob(str(pattern)))
-
-
-_ = Path

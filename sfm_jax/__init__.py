@@ -25,6 +25,7 @@ from . import rotations as rotations
 from . import sensitivity as sensitivity
 from . import studies as studies
 from . import synthetic as synthetic
+from . import tracking as tracking
 from . import uniqueness as uniqueness
 from ._results import RESULTS as RESULTS
 from ._results import result_from_code as result_from_code

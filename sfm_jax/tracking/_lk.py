@@ -1,0 +1,276 @@
+"""Pyramidal Lucas-Kanade between two frames (Bouguet 2000), its implicit derivative, the affine check.
+
+Shi & Tomasi's affine dissimilarity (CVPR 1994) is here too. Frames come as *levels*: for each pyramid level
+``l`` the image ``(H_l + 2 m, W_l + 2 m)`` padded by ``m`` pixels (:func:`level_images`); window
+derivatives are taken on the sampled windows. Everything is vmapped over features; nothing branches in
+Python on traced values.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from ._pyramid import pad, pyramid, sample_points, scharr, window_patch, window_patch_with_gradient
+
+__all__ = [
+    "level_images",
+    "gradient_stack",
+    "margin_for",
+    "lk_batch",
+    "implicit_displacement",
+    "affine_dissimilarity",
+]
+
+
+def margin_for(window: int, affine_window: int) -> int:
+    """Padding (pixels) so that every window sample near the image stays inside the padded array."""
+    return max(window, affine_window) + 3
+
+
+def level_images(image: jax.Array, levels: int, margin: int) -> list[jax.Array]:
+    """Pyramid of ``image`` (``levels + 1`` images), each padded by ``margin`` (edge replication)."""
+    return [pad(img, margin) for img in pyramid(image, levels)]
+
+
+def gradient_stack(image: jax.Array, margin: int) -> jax.Array:
+    """``(3, H + 2m, W + 2m)``: the image and its Scharr derivatives, padded (for the affine check)."""
+    gu, gv = scharr(image)
+    return pad(jnp.stack([image, gu, gv]), margin)
+
+
+def _clip_centre(c, stack, margin, win):
+    """Keep the window of a centre inside the padded level (centres far outside are lost anyway)."""
+    hp, wp = stack.shape[-2:]
+    lim = margin - (win - 1) / 2.0 - 1.0
+    lo = -lim
+    hi_u = wp - 2 * margin - 1 + lim
+    hi_v = hp - 2 * margin - 1 + lim
+    return jnp.stack([jnp.clip(c[0], lo, hi_u), jnp.clip(c[1], lo, hi_v)])
+
+
+def _structure(tpl):
+    """Spatial gradient matrix G (Bouguet eq. 24) of a template ``(3, w, w)`` and its min eigenvalue / px."""
+    gu, gv = tpl[1], tpl[2]
+    a, b, c = jnp.sum(gu * gu), jnp.sum(gu * gv), jnp.sum(gv * gv)
+    n = gu.size
+    mineig = 0.5 * ((a + c) - jnp.sqrt((a - c) ** 2 + 4.0 * b * b)) / n
+    det = a * c - b * b
+    return a, b, c, det, mineig
+
+
+def _lk_step(state, inputs, *, img_j, window, epsilon, margin):
+    """One Gauss-Newton step of one feature at one level (Bouguet eqs. 28-31)."""
+    k, d, prev_step, _ = state
+    pl, tpl, a, b, c, inv = inputs
+    centre = _clip_centre(pl + d, img_j, margin, window)
+    jw = window_patch(img_j, margin, centre, window)
+    e = tpl[0] - jw
+    bu, bv = jnp.sum(e * tpl[1]), jnp.sum(e * tpl[2])
+    step = inv * jnp.stack([c * bu - b * bv, a * bv - b * bu])
+    # OpenCV's rule for oscillation: a step that undoes the previous one is halved and ends the iteration
+    osc = (k > 0) & jnp.all(jnp.abs(step + prev_step) < epsilon)
+    step = jnp.where(osc, 0.5 * step, step)
+    d = centre - pl + step
+    done = osc | (jnp.sum(step * step) < epsilon * epsilon)
+    return k + 1, d, step, done
+
+
+def _iterate(state, inputs, *, iterations, first_pass, tail, **kw):
+    """Iterate every feature until its step is below epsilon or it has had ``iterations`` steps.
+
+    A batched loop runs while any feature is active, so a few slow features would make every one pay for
+    ``iterations`` steps. Instead: ``first_pass`` steps for all, then the still-active features are
+    gathered ``tail`` at a time into a small batch that iterates on its own (same result per feature).
+    """
+    step = jax.vmap(functools.partial(_lk_step, **kw))
+
+    def active(st):
+        return (st[0] < iterations) & ~st[3]
+
+    def masked(st, inp):
+        new = step(st, inp)
+        act = active(st)
+        return jax.tree.map(
+            lambda n, o: jnp.where(act.reshape(act.shape + (1,) * (n.ndim - 1)), n, o), new, st
+        )
+
+    def cond1(carry):
+        it, st = carry
+        return (it < first_pass) & jnp.any(active(st))
+
+    def body1(carry):
+        it, st = carry
+        return it + 1, masked(st, inputs)
+
+    _, state = jax.lax.while_loop(cond1, body1, (jnp.int32(0), state))
+    n = state[0].shape[0]
+    if tail >= n:
+        _, state = jax.lax.while_loop(
+            lambda c: jnp.any(active(c[1])), lambda c: (c[0], masked(c[1], inputs)), (0, state)
+        )
+        return state
+
+    def cond2(st):
+        return jnp.any(active(st))
+
+    def body2(st):
+        _, idx = jax.lax.top_k(active(st).astype(jnp.int32), tail)
+        sub = jax.tree.map(lambda x: x[idx], st)
+        sub_in = jax.tree.map(lambda x: x[idx], inputs)
+        sub = jax.lax.while_loop(lambda c: jnp.any(active(c)), lambda c: masked(c, sub_in), sub)
+        return jax.tree.map(lambda x, y: x.at[idx].set(y), st, sub)
+
+    return jax.lax.while_loop(cond2, body2, state)
+
+
+def lk_batch(prev, nxt, points, guess=None, *, window, iterations, epsilon, margin, first_pass=6, tail=32):
+    """Track ``points`` ``(N, 2)`` from the frame ``prev`` to ``nxt`` (levels), coarse to fine (Bouguet).
+
+    At each level from the coarsest: the window's gradient matrix G at the point in ``prev``, then
+    Gauss-Newton steps on the displacement until a step is below ``epsilon`` px or ``iterations`` steps
+    (OpenCV's oscillation rule included); the displacement doubles into the next level.
+
+    Not differentiable (a while loop); use :func:`implicit_displacement` on the result for derivatives.
+
+    Returns:
+        ``(q (N, 2), min eigenvalue (N,), iterations used (N,))``.
+    """
+    if guess is None:
+        guess = jnp.zeros_like(points)
+    dtype = points.dtype
+    min_det = jnp.finfo(dtype).eps * 16
+    levels = len(prev) - 1
+    n = points.shape[0]
+    g = guess / (2.0**levels)
+    used = jnp.zeros((n,), jnp.int32)
+    mineig0 = jnp.zeros((n,), dtype)
+    kw = dict(window=window, epsilon=epsilon, margin=margin)
+    for lev in range(levels, -1, -1):
+        pl = jax.vmap(lambda p, lev=lev: _clip_centre(p / 2.0**lev, prev[lev], margin, window))(points)
+        tpl = jax.vmap(lambda c, lev=lev: window_patch_with_gradient(prev[lev], margin, c, window))(pl)
+        a, b, c, det, mineig = jax.vmap(_structure)(tpl)
+        ok = det > min_det * (a + c + 1e-30) ** 2
+        inv = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
+        state = (jnp.zeros((n,), jnp.int32), g, jnp.zeros((n, 2), dtype), jnp.zeros((n,), bool))
+        k, d, _, _ = _iterate(
+            state,
+            (pl, tpl, a, b, c, inv),
+            iterations=iterations,
+            first_pass=first_pass,
+            tail=tail,
+            img_j=nxt[lev],
+            **kw,
+        )
+        used = used + k
+        if lev > 0:
+            g = 2.0 * d
+        else:
+            mineig0 = mineig
+    return points + d, mineig0, used
+
+
+def _residual(d, prev0, nxt0, p, window, margin):
+    """LK optimality condition at level 0 for one feature: sum_w grad I (I - J(x + d)) (Bouguet eq. 28)."""
+    pl = _clip_centre(p, prev0, margin, window)
+    tpl = window_patch_with_gradient(prev0, margin, pl, window)
+    jw = window_patch(nxt0, margin, _clip_centre(pl + d, nxt0, margin, window), window)
+    e = tpl[0] - jw
+    return jnp.stack([jnp.sum(e * tpl[1]), jnp.sum(e * tpl[2])])
+
+
+def implicit_displacement(d_star, prev0, nxt0, p, *, window, margin):
+    """``d_star`` ``(N, 2)`` (converged LK displacements) with derivatives by the implicit function theorem.
+
+    At the optimum r(d; I, J, p) = 0, so dd = -(dr/dd)^{-1} (dr/dI dI + dr/dJ dJ + dr/dp dp).
+
+    ``prev0``, ``nxt0`` are the level-0 stacks (image and derivatives), ``p`` ``(N, 2)`` the start points.
+    Reverse mode (custom VJP); the forward value is ``d_star`` unchanged.
+    """
+    res = jax.vmap(lambda d, q: _residual(d, prev0, nxt0, q, window, margin))
+
+    @jax.custom_vjp
+    def ident(d, prev0_, nxt0_, p_):
+        return d
+
+    def fwd(d, prev0_, nxt0_, p_):
+        return d, (d, prev0_, nxt0_, p_)
+
+    def bwd(saved, gbar):
+        d, prev0_, nxt0_, p_ = saved
+
+        def r_all(dd, a, b, q):
+            return jax.vmap(lambda d1, q1: _residual(d1, a, b, q1, window, margin))(dd, q)
+
+        jac = jax.vmap(jax.jacfwd(lambda d1, q1: _residual(d1, prev0_, nxt0_, q1, window, margin)))(d, p_)
+        det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+        scale = jnp.sum(jac**2, axis=(1, 2))
+        ok = jnp.abs(det) > 1e-12 * scale + 1e-300
+        sdet = jnp.where(ok, det, 1.0)
+        # lambda solves J^T lambda = gbar
+        lu = jnp.where(ok, (jac[:, 1, 1] * gbar[:, 0] - jac[:, 1, 0] * gbar[:, 1]) / sdet, 0.0)
+        lv = jnp.where(ok, (-jac[:, 0, 1] * gbar[:, 0] + jac[:, 0, 0] * gbar[:, 1]) / sdet, 0.0)
+        lam = jnp.stack([lu, lv], axis=-1)
+        _, vjp = jax.vjp(lambda a, b, q: r_all(d, a, b, q), prev0_, nxt0_, p_)
+        ga, gb, gq = vjp(-lam)
+        return jnp.zeros_like(d), ga, gb, gq
+
+    ident.defvjp(fwd, bwd)
+    del res
+    return ident(jax.lax.stop_gradient(d_star), prev0, nxt0, p)
+
+
+def affine_dissimilarity(template, stack0, q, D, *, margin, iterations=4):
+    """Shi & Tomasi's affine check of ``template`` ``(N, w, w)`` (the first appearance) against a frame.
+
+    Aligns the template to the level-0 stack at ``q`` ``(N, 2)`` by an affine warp x = q + e + (1 + D) w
+    with a gain and a bias
+    (Gauss-Newton, ``iterations`` steps from the previous ``D`` ``(N, 4)``), and measure what is left.
+
+    Returns:
+        ``(dissimilarity (N,), D (N, 4))``: dissimilarity = sqrt(1 - ncc^2) of the aligned patches, 0 for a
+        perfect match and about 1 for unrelated texture; D the new affine part (row-major 2x2).
+    """
+    n, w, _ = template.shape
+    dtype = q.dtype
+    half = (w - 1) / 2.0
+    off = jnp.arange(w, dtype=dtype) - half
+    wv, wu = jnp.meshgrid(off, off, indexing="ij")
+    wu, wv = wu.reshape(1, -1), wv.reshape(1, -1)
+    T = template.reshape(n, -1)
+    Tc = T - jnp.mean(T, axis=1, keepdims=True)
+
+    def warp(D, e):
+        xu = q[:, 0:1] + e[:, 0:1] + (1 + D[:, 0:1]) * wu + D[:, 1:2] * wv
+        xv = q[:, 1:2] + e[:, 1:2] + D[:, 2:3] * wu + (1 + D[:, 3:4]) * wv
+        return jnp.stack([xu, xv], axis=-1)
+
+    def step(state, _):
+        D, e = state
+        s = sample_points(stack0, margin, warp(D, e))  # (3, N, w*w)
+        Jx, Ju, Jv = s[0], s[1], s[2]
+        A = jnp.stack([Ju * wu, Ju * wv, Jv * wu, Jv * wv, Ju, Jv, T, jnp.ones_like(T)], axis=-1)
+        # model: J(x(theta)) ~ gain * T + bias; unknowns: dD, de, gain, bias (gain and bias solved fresh)
+        rhs = -Jx  # J + A[:, :6] dtheta - gain T - bias = 0
+        A = A.at[..., 6].multiply(-1.0).at[..., 7].multiply(-1.0)
+        N = jnp.einsum("npi,npj->nij", A, A)
+        b = jnp.einsum("npi,np->ni", A, rhs)
+        tr = jnp.trace(N, axis1=1, axis2=2)[:, None, None]
+        N = N + (1e-6 * tr + 1e-12) * jnp.eye(8, dtype=dtype)[None]
+        x = jnp.linalg.solve(N, b[..., None])[..., 0]
+        D = jnp.clip(D + x[:, :4], -0.5, 0.5)
+        e = jnp.clip(e + x[:, 4:6], -half, half)
+        return (D, e), None
+
+    (D, e), _ = jax.lax.scan(step, (D, jnp.zeros((n, 2), dtype)), None, length=iterations)
+    Jx = sample_points(stack0[:1], margin, warp(D, e))[0]
+    Jc = Jx - jnp.mean(Jx, axis=1, keepdims=True)
+    num = jnp.sum(Jc * Tc, axis=1)
+    den = jnp.sqrt(jnp.sum(Jc * Jc, axis=1) * jnp.sum(Tc * Tc, axis=1))
+    ok = den > 1e-12
+    ncc = jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+    dis = jnp.sqrt(jnp.clip(1.0 - ncc * ncc, 0.0, 1.0))
+    dis = jnp.where(ncc < 0, 1.0, dis)
+    return dis, D

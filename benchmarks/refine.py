@@ -78,7 +78,8 @@ def run_sfm_jax(F, P, method, repeats):
 
     import sfm_jax as sj
 
-    sj.refine.enable_compilation_cache()
+    sj.runtime.enable_compilation_cache()
+    sj.runtime.limit_blas_threads()  # opt-in since refine stopped doing it (SFM_JAX_BLAS_THREADS)
     scene, init, np = _scene(F, P)
     kw = dict(method=method, try_mirror=False, throw=False)
     if method == "alternating":

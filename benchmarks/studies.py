@@ -41,6 +41,8 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 
 import sfm_jax as sj  # noqa: E402
 
+sj.runtime.limit_blas_threads()  # opt-in since refine stopped doing it (SFM_JAX_BLAS_THREADS)
+
 RESULTS = Path(__file__).resolve().parent / "results"
 DEPTHS = (3.0, 5.0, 10.0, 20.0, 30.0, 60.0)
 NOISES = (0.0, 1.0, 2.0, 3.0, 4.0)

@@ -1,16 +1,19 @@
 """sfm_jax: differentiable structure from motion in JAX.
 
-Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (``sj.refine(tracks, init)``
-calls the function ``sfm_jax.refine.refine``; the callable module also holds ``RefineStats``, ...),
-``sj.project``,
+Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the function
+:func:`sfm_jax.refinement.refine`), ``sj.reject_outliers``, ``sj.project``,
 ``sj.measurement_matrix``, ``sj.normalize_tracks``; topic modules ``sj.synthetic``, ``sj.metrics``,
-``sj.uniqueness``, ``sj.flow``, ``sj.sensitivity``, ``sj.studies``, ``sj.plotting``, ``sj.io``.
+``sj.uniqueness``, ``sj.flow``, ``sj.sensitivity``, ``sj.studies``, ``sj.plotting``, ``sj.io``,
+``sj.runtime`` (opt-in process settings: compilation cache, BLAS threads).
 """
 
 from importlib.metadata import PackageNotFoundError as _PackageNotFoundError
 from importlib.metadata import version as _version
 
-from . import refine as refine  # the module, callable: sj.refine(tracks, init, ...) is refine.refine
+# The deprecated module sfm_jax.refine is registered first (binding the package attribute to it), then the
+# attribute is rebound to the function; a later `import sfm_jax.refine` finds the module in sys.modules and
+# leaves the attribute alone.
+from . import refine as _refine_module  # noqa: F401
 from ._results import RESULTS as RESULTS
 from .camera import denormalize_tracks as denormalize_tracks
 from .camera import measurement_matrix as measurement_matrix
@@ -18,9 +21,11 @@ from .camera import normalize_tracks as normalize_tracks
 from .camera import project as project
 from .camera import tracks_from_measurement_matrix as tracks_from_measurement_matrix
 from .factorization import factorize as factorize
+from .outliers import OutlierRejection as OutlierRejection
+from .outliers import reject_outliers as reject_outliers
 from .reconstruction import Reconstruction as Reconstruction
-from .refine import RefineStats as RefineStats
-from .refine import reject_outliers as reject_outliers
+from .refinement import RefineStats as RefineStats
+from .refinement import refine as refine
 
 try:
     __version__ = _version("sfm-jax")
@@ -31,7 +36,7 @@ except _PackageNotFoundError:  # pragma: no cover - running from a source tree
 # `import sfm_jax` does not load matplotlib or modules a user does not touch.
 _LAZY_MODULES = {
     "rotations", "factorization", "lowrank", "metric", "uniqueness", "flow", "synthetic", "metrics",
-    "sensitivity", "studies", "plotting", "io", "cli", "data",
+    "sensitivity", "studies", "plotting", "io", "cli", "data", "runtime",
 }
 _LAZY_ATTRS: dict[str, str] = {}
 

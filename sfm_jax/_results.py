@@ -12,10 +12,33 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 
-__all__ = ["RESULTS", "raise_if_failed"]
+__all__ = ["RESULTS", "raise_if_failed", "ResultError", "jit_throw", "SOFT_FAILURES", "is_hard_failure"]
 
 
-class RESULTS(eqx.Enumeration):
+class _ResultsMeta(type(eqx.Enumeration)):
+    """Enumeration metaclass whose ``RESULTS[item]`` (hence ``repr(item)``) starts with the member's name.
+
+    equinox prints an item as ``RESULTS<message>``, so success printed as an empty ``RESULTS<>``; here it is
+    ``RESULTS<successful>`` and a failure ``RESULTS<rank_deficient: The registered ...>`` (batched items
+    show the names only). The messages raised by ``throw=True`` are unchanged.
+    """
+
+    def __getitem__(cls, item) -> str:
+        import numpy as np
+
+        text = super().__getitem__(item)
+        value = item._value
+        if text in ("traced", "unknown") or not isinstance(value, np.ndarray | jnp.ndarray):
+            return text
+        names = list(cls._name_to_item)
+        idx = np.asarray(value)
+        if idx.ndim:
+            return str(np.vectorize(lambda i: names[int(i)])(idx))
+        message = cls._index_to_message[int(idx)]
+        return names[int(idx)] + (f": {message}" if message else "")
+
+
+class RESULTS(eqx.Enumeration, metaclass=_ResultsMeta):
     """Outcome of a numerical routine. Compare with ``result == RESULTS.successful``."""
 
     successful = ""
@@ -52,18 +75,111 @@ class RESULTS(eqx.Enumeration):
         "The planar patches share no common rotation or are not adjacent (Kanatani 1987, section 6): "
         "they are not images of one rigidly moving object."
     )
+    collapsed = (
+        "The solution is degenerate: the points collapsed onto one (no spread, no depth relief) or the "
+        "cameras do not move; a small reprojection error is then no evidence of a fit."
+    )
+    bad_init = (
+        "refine was started from a reconstruction that had failed hard (rank deficient, non-finite, "
+        "insufficient data or degenerate); its refinement would mean nothing. Fix the input, or pass "
+        "refine(..., force=True) to refine it anyway."
+    )
 
 
-def raise_if_failed(value, result: RESULTS, throw: bool):
-    """Return ``value`` unchanged; if ``throw``, raise at run time when ``result`` is not successful.
+class ResultError(RuntimeError):
+    """Raised by ``throw=True`` calls made outside a user's ``jit``: the message is the result's text.
 
-    Works under ``jit`` (through ``eqx.error_if``); under ``vmap`` use ``throw=False`` and inspect
+    Under a user's ``jax.jit`` the check happens at run time through ``eqx.error_if`` instead (then JAX
+    wraps the same message in its runtime error).
+    """
+
+    def __init__(self, result: RESULTS, where: str = ""):
+        import numpy as np
+
+        idx = np.asarray(result._value)
+        failed = np.ravel(idx)[np.ravel(idx) != RESULTS.successful._value.item()]
+        first = int(failed[0]) if failed.size else 0
+        name = list(RESULTS._name_to_item)[first]
+        message = RESULTS._index_to_message[first]
+        text = message + f" (RESULTS.{name}" + (f", from {where})" if where else ")")
+        if idx.ndim and failed.size > 1:
+            text += f"; {failed.size} of {idx.size} batch entries failed"
+        super().__init__(text)
+        self.result = result
+        self.name = name
+
+
+def _is_traced(tree) -> bool:
+    import jax
+
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
+
+
+def raise_if_failed(value, result: RESULTS, throw: bool, where: str = ""):
+    """Return ``value`` unchanged; if ``throw``, raise when ``result`` is not successful.
+
+    With a concrete ``result`` (the call is not under a user's ``jit`` or ``vmap``) this checks on the
+    host and raises a plain :class:`ResultError` whose message is the result's text. Under tracing it
+    raises at run time through ``eqx.error_if``; under ``vmap`` use ``throw=False`` and inspect
     ``result``.
     """
     if not throw:
         return value
+    if not _is_traced(result):
+        import numpy as np
+
+        if np.any(np.asarray(result._value) != RESULTS.successful._value.item()):
+            raise ResultError(result, where)
+        return value
     return result.error_if(value, result != RESULTS.successful)
+
+
+def jit_throw(result_of=None, static_argnames=()):
+    """``jax.jit`` a function with a static ``throw`` keyword, raising :class:`ResultError` when eager.
+
+    The returned wrapper runs the compiled function with ``throw=False`` when its inputs are concrete and
+    then checks ``result_of(output)`` (default ``output.result``) on the host, so that a failure is one
+    plain exception instead of JAX's ``INTERNAL: CpuCallback error``; under a user's ``jit`` it passes
+    ``throw`` through (``eqx.error_if``).
+    """
+    import functools
+    import inspect
+
+    import jax
+
+    def deco(fn):
+        jitted = jax.jit(fn, static_argnames=("throw", *static_argnames))
+        default = inspect.signature(fn).parameters["throw"].default
+        get = result_of or (lambda out: out.result)
+
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            throw = kwargs.pop("throw", default)
+            if not throw or _is_traced((args, kwargs)):
+                return jitted(*args, throw=throw, **kwargs)
+            out = jitted(*args, throw=False, **kwargs)
+            return raise_if_failed(out, get(out), True, where=fn.__name__)
+
+        wrapper.lower = jitted.lower
+        return wrapper
+
+    return deco
 
 
 def _any_failed(result: RESULTS) -> jnp.ndarray:
     return result != RESULTS.successful
+
+
+SOFT_FAILURES = ("not_positive_definite", "not_unique", "not_converged", "no_second_solution")
+"""Codes that are warnings, not failures: the result is usable and a later step may repair it (a
+corrected Q, the mirror ambiguity, a step limit, the repeated flow twin). Every other code but
+``successful`` is a hard failure (rank deficient, non-finite, insufficient data, degenerate or collapsed
+solutions, ...): nothing computed from it should be trusted."""
+
+
+def is_hard_failure(result: RESULTS) -> jnp.ndarray:
+    """Bool array: ``result`` is neither ``successful`` nor one of :data:`SOFT_FAILURES` (jit-able)."""
+    soft = result == RESULTS.successful
+    for name in SOFT_FAILURES:
+        soft = soft | (result == getattr(RESULTS, name))
+    return ~soft

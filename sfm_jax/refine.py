@@ -1,586 +1,68 @@
-"""Perspective refinement of a reconstruction (Poelman & Kanade 1997 section 5, eqs. 40-44).
+"""Deprecated module: ``sj.refine`` is the function :func:`sfm_jax.refinement.refine`.
 
-:func:`refine` minimises eq. (43), the sum over frames f and points p of the squared difference between the
-tracked image coordinates and their perspective projections (eq. 41, unit focal length)
+``sfm_jax.refine`` used to be a module made callable. Its contents moved:
 
-    u_fp = (i_f . s_p + x_f) / (k_f . s_p + z_f),    v_fp = (j_f . s_p + y_f) / (k_f . s_p + z_f),
+* :func:`~sfm_jax.refinement.refine`, :class:`~sfm_jax.refinement.RefineStats`,
+  :func:`~sfm_jax.refinement.canonical_gauge` -> :mod:`sfm_jax.refinement`;
+* :func:`~sfm_jax.outliers.reject_outliers`, :class:`~sfm_jax.outliers.OutlierRejection` ->
+  :mod:`sfm_jax.outliers`;
+* :func:`~sfm_jax.runtime.enable_compilation_cache`, :func:`~sfm_jax.runtime.limit_blas_threads` ->
+  :mod:`sfm_jax.runtime` (opt-in: ``refine`` no longer limits the BLAS threads itself).
 
-over 6F + 3P parameters: per frame three rotation parameters and the translation (x_f, y_f, z_f) of
-eq. (42), per point s_p. Rotations are parametrised by axis-angle increments on the current rotation
-(``sfm_jax.rotations.rotation_from_axis_angle``), which has no gimbal singularity and is differentiable at
-zero, unlike eq. (44)'s Euler angles. Two methods:
-
-* ``method="joint"`` (default): Levenberg-Marquardt on all parameters at once, built on optimistix
-  (``optimistix.least_squares`` with the custom solver ``SchurLevenbergMarquardt``): per-observation
-  Jacobian blocks by forward-mode autodiff (of each residual pair with respect to its camera coordinates,
-  with the rigid-motion chain rule exploited, so that 6 numbers per observation are stored instead of
-  18), the point blocks eliminated by the Schur complement, the
-  reduced camera system solved by Cholesky (small F) or by conjugate gradients with implicit Schur
-  products and a 6x6 block-Jacobi preconditioner (large F; the damped camera blocks as in Ceres'
-  ITERATIVE_SCHUR + JACOBI, or the diagonal blocks of the Schur complement), Ceres' damping update and
-  termination tests on every step. The dense 2FP x (6F + 3P) Jacobian is never formed.
-* ``method="alternating"``: the paper's method (section 5.2): a 6-parameter fit per frame with the shape
-  fixed (all frames at once by ``jax.vmap``), then a 3-parameter fit per point with the motion fixed,
-  repeated until a sweep gives no significant reduction.
-
-Both reach the same minimum; ``joint`` converges in far fewer iterations. Results are differentiable with
-respect to ``tracks`` through the optimum by the implicit function theorem (``optimistix.ImplicitAdjoint``),
-for ``jax.grad`` and ``jax.jacfwd`` alike.
-
-Gauge (section 5.2): the returned reconstruction has its origin at the points' centroid, is scaled so that
-the first frame's depth (of the centroid) is 1, and rotated so that the first frame's axes are the world
-axes. Perspective data break the mirror tie of affine factorization: when ``init`` carries a ``mirror``
-both are refined and the better one is returned, the other on ``.mirror``.
-
-Example::
-
-    rec = sj.factorize(tracks, "paraperspective")
-    refined = sj.refine(tracks, rec)
-    refined.stats.rms, refined.stats.num_accepted
+``from sfm_jax.refine import X`` still works for those names, with a ``DeprecationWarning``. The package
+attribute ``sfm_jax.refine`` is the function (``sfm_jax/__init__.py`` imports this module first, so that a
+later ``import sfm_jax.refine`` finds it in ``sys.modules`` and does not rebind the attribute); the old
+names are also attributes of that function (``sj.refine.RefineStats``, without a warning), so that
+``import sfm_jax.refine as m; m.reject_outliers`` keeps working.
 """
 
 from __future__ import annotations
 
-import ctypes
-import glob
-import os
-import sys
-import types
+import importlib
+import warnings
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
-import lineax as lx
-import optimistix as optx
-
-from ._refine import _problem as pb
-from ._refine._alternating import AlternatingLevenbergMarquardt
-from ._refine._lm import SchurLevenbergMarquardt
-from ._refine._losses import LOSSES
-from ._results import RESULTS, raise_if_failed
-from .reconstruction import Reconstruction
-from .rotations import nearest_orthonormal_pair
-
-__all__ = [
-    "refine",
-    "reject_outliers",
-    "RefineStats",
-    "OutlierRejection",
-    "enable_compilation_cache",
-    "limit_blas_threads",
-    "canonical_gauge",
-]
-
-METHODS = ("joint", "alternating")
-LINEAR_SOLVERS = ("auto", "cholesky", "pcg")
-PRECONDITIONERS = ("jacobi", "schur_jacobi")
-#: ``linear_solver="auto"`` uses Cholesky on the formed reduced camera system up to this many frames,
-#: implicit-Schur PCG beyond (measured in benchmarks/refine.py).
-AUTO_CHOLESKY_MAX_FRAMES = 32
+MOVED = {
+    "refine": "refinement",
+    "RefineStats": "refinement",
+    "canonical_gauge": "refinement",
+    "METHODS": "refinement",
+    "LINEAR_SOLVERS": "refinement",
+    "PRECONDITIONERS": "refinement",
+    "AUTO_CHOLESKY_MAX_FRAMES": "refinement",
+    "reject_outliers": "outliers",
+    "OutlierRejection": "outliers",
+    "enable_compilation_cache": "runtime",
+    "limit_blas_threads": "runtime",
+}
+"""Old name -> the module of ``sfm_jax`` that now holds it."""
 
 
-class RefineStats(eqx.Module):
-    """Statistics of one :func:`refine` call (on ``Reconstruction.stats``).
-
-    Costs are eq. (43), ``sum_fp rho(|e_fp|^2)`` over observed entries, with ``rho(s) = s`` for the squared
-    loss, in normalized image units squared.
-    """
-
-    initial_cost: jax.Array
-    """Cost at the start."""
-    final_cost: jax.Array
-    """Cost at the returned solution."""
-    initial_rms: jax.Array
-    """RMS reprojection error (per image coordinate, observed entries, no robust loss) at the start."""
-    rms: jax.Array
-    """RMS reprojection error at the returned solution, in normalized image units."""
-    num_steps: jax.Array
-    """Iterations taken: LM steps for ``joint``, sweeps for ``alternating``."""
-    num_accepted: jax.Array
-    """Accepted LM steps (``joint``) or sweeps that lowered the cost (``alternating``)."""
-    num_rejected: jax.Array
-    """Rejected LM steps (``joint``) or sweeps that did not lower the cost (``alternating``)."""
-    cg_iterations: jax.Array
-    """Conjugate-gradient iterations summed over all steps (0 unless the PCG reduced solver ran)."""
-    num_observations: jax.Array
-    """Observed (frame, point) entries that entered the cost."""
-    result: RESULTS
-    """The solver's outcome (also on ``Reconstruction.result``)."""
-    method: str = eqx.field(static=True, default="joint")
-    """``"joint"`` or ``"alternating"``."""
-    linear_solver: str = eqx.field(static=True, default="cholesky")
-    """The reduced camera solver used by ``joint``: ``"cholesky"`` or ``"pcg"`` (``"none"`` for
-    ``alternating``)."""
+def _resolve(name: str):
+    return getattr(importlib.import_module(f"sfm_jax.{MOVED[name]}"), name)
 
 
-class OutlierRejection(eqx.Module):
-    """Outcome of :func:`reject_outliers` (section 7.1's feature rejection)."""
-
-    keep: jax.Array
-    """``(P,)`` bool: features kept."""
-    mask: jax.Array
-    """``(F, P)`` bool: observations to use when re-solving (the input mask with rejected features off)."""
-    errors: jax.Array
-    """``(P,)`` mean absolute reprojection error of each feature over its observed coordinates."""
-    threshold: jax.Array
-    """The rejection threshold: ``factor`` times the mean error over all observed coordinates."""
-
-
-# ----------------------------------------------------------------------------------------------------
-# Environment helpers
-
-
-def enable_compilation_cache(path: str | None = None, min_compile_time_secs: float = 0.0) -> str:
-    """Turn on JAX's persistent compilation cache so that a second process does not recompile.
-
-    Not done on import (it is process-wide JAX configuration); the CLI and ``benchmarks/refine.py`` call it.
-
-    Args:
-        path: cache directory; default ``$SFM_JAX_CACHE`` or ``~/.cache/sfm_jax/jax``.
-        min_compile_time_secs: cache only programs that took at least this long to compile.
-
-    Returns:
-        The cache directory used.
-    """
-    if path is None:
-        path = os.environ.get(
-            "SFM_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "sfm_jax", "jax")
+def __getattr__(name):
+    if name in MOVED:
+        warnings.warn(
+            f"sfm_jax.refine.{name} moved to sfm_jax.{MOVED[name]}.{name}; the module sfm_jax.refine is "
+            "deprecated (sj.refine is the function)",
+            DeprecationWarning,
+            stacklevel=2,
         )
-    os.makedirs(path, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_secs)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-    return path
+        return _resolve(name)
+    raise AttributeError(f"module 'sfm_jax.refine' has no attribute {name!r}")
 
 
-_BLAS_LIMITED: list[int] = []
+def __dir__():
+    return sorted(set(globals()) | set(MOVED))
 
 
-def limit_blas_threads(n: int = 1) -> int:
-    """Set the thread count of the OpenBLAS that JAX's CPU LAPACK calls use (scipy's bundled OpenBLAS).
-
-    XLA:CPU runs Cholesky and LU through scipy's LAPACK; on a loaded machine its OpenBLAS threads
-    collapse (a 360 x 360 Cholesky took 0.5 s with 2 threads under load, 1 ms with one). :func:`refine`
-    calls this once with ``n=1`` unless ``SFM_JAX_BLAS_THREADS`` is set (then that value is used).
-
-    Returns:
-        The number of libraries whose thread count was set.
-    """
-    count = 0
-    try:
-        import scipy
-    except ImportError:  # pragma: no cover
-        return 0
-    base = os.path.dirname(scipy.__file__)
-    for lib in glob.glob(base + ".libs/libscipy_openblas*.so*"):
-        try:
-            handle = ctypes.CDLL(lib)
-        except OSError:  # pragma: no cover
-            continue
-        for name in ("scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_"):
-            fn = getattr(handle, name, None)
-            if fn is not None:
-                fn(int(n))
-                count += 1
-                break
-    return count
+def _attach_to_function() -> None:
+    """Give the function ``sfm_jax.refinement.refine`` the old module's names as attributes."""
+    fn = _resolve("refine")
+    for name in MOVED:
+        if not hasattr(fn, name):
+            setattr(fn, name, _resolve(name))
 
 
-def _auto_limit_blas():
-    if not _BLAS_LIMITED:
-        _BLAS_LIMITED.append(limit_blas_threads(int(os.environ.get("SFM_JAX_BLAS_THREADS", "1"))))
-
-
-# ----------------------------------------------------------------------------------------------------
-# Gauge
-
-
-def canonical_gauge(rotations, trans, points):
-    """Put a perspective solution in the gauge of section 5.2.
-
-    Origin at the points' centroid, world axes = first frame's axes (``rotations[0] = I``), scale so that
-    the first frame's depth of the centroid is 1. The projections are unchanged.
-
-    Args:
-        rotations: ``(F, 3, 3)``, rows i_f, j_f, k_f.
-        trans: ``(F, 3)`` translations ``(x_f, y_f, z_f) = -R_f t_f`` of eq. (42).
-        points: ``(P, 3)``.
-
-    Returns:
-        ``(rotations, trans, points)`` in the canonical gauge.
-    """
-    c = jnp.mean(points, axis=0)
-    S = points - c[None]
-    T = trans + jnp.einsum("fij,j->fi", rotations, c)
-    R1 = rotations[0]
-    R = jnp.einsum("fij,kj->fik", rotations, R1)
-    S = jnp.einsum("ij,pj->pi", R1, S)
-    z1 = T[0, 2]
-    k = 1.0 / jnp.where(z1 != 0, z1, 1.0)
-    return R, T * k, S * k
-
-
-def _reconstruction_from(R, T, S, singular_values, Q, result, stats) -> Reconstruction:
-    positions = -jnp.einsum("fji,fj->fi", R, T)
-    z = T[:, 2]
-    zs = jnp.where(z != 0, z, 1.0)
-    x = T[:, 0] / zs
-    y = T[:, 1] / zs
-    m = (R[:, 0] - x[:, None] * R[:, 2]) / zs[:, None]  # eq. (21)
-    n = (R[:, 1] - y[:, None] * R[:, 2]) / zs[:, None]
-    return Reconstruction(
-        rotations=R,
-        positions=positions,
-        points=S,
-        depths=z,
-        M=jnp.concatenate([m, n], axis=0),
-        T=jnp.concatenate([x, y], axis=0),
-        singular_values=singular_values,
-        Q=Q,
-        result=result,
-        model="perspective",
-        mirror=None,
-        stats=stats,
-    )
-
-
-# ----------------------------------------------------------------------------------------------------
-# The solve
-
-
-def _rms(R, T, S, prob):
-    eu, ev, _ = pb.raw_errors(R, T, S, prob)
-    n = jnp.maximum(jnp.sum(prob.w), 1.0)
-    return jnp.sqrt(jnp.sum(eu * eu + ev * ev) / (2.0 * n))
-
-
-def _default_scale(R, T, S, prob):
-    """2.5 sigma, sigma estimated robustly as median |e_fp| / 1.1774 (Rayleigh median) at the start."""
-    eu, ev, _ = pb.raw_errors(R, T, S, prob)
-    norms = jnp.sqrt(eu * eu + ev * ev)
-    obs = prob.w > 0
-    med = jnp.nanmedian(jnp.where(obs, norms, jnp.nan))
-    sigma = med / 1.1774
-    return jax.lax.stop_gradient(jnp.where(jnp.isfinite(sigma) & (sigma > 0), 2.5 * sigma, 1.0))
-
-
-def _orthonormalize(R):
-    """The rotation with rows (i, j, i x j), (i, j) the orthonormal pair nearest R's first two rows."""
-    i, j = nearest_orthonormal_pair(R[0], R[1])
-    return jnp.stack([i, j, jnp.cross(i, j)])
-
-
-@eqx.filter_jit
-def _solve(
-    u,
-    v,
-    w,
-    R_init,
-    t_init,
-    S_init,
-    loss_scale,
-    *,
-    method,
-    loss,
-    linear_solver,
-    preconditioner,
-    max_steps,
-    rtol,
-    atol,
-    xtol,
-    adjoint,
-):
-    dtype = S_init.dtype
-    F, P = u.shape
-    init_finite = (
-        jnp.all(jnp.isfinite(R_init)) & jnp.all(jnp.isfinite(t_init)) & jnp.all(jnp.isfinite(S_init))
-    )
-    R0 = jax.vmap(_orthonormalize)(jnp.where(init_finite, R_init, jnp.eye(3, dtype=dtype)[None]))
-    R0 = jnp.where(init_finite, R0, R_init)
-    T0 = -jnp.einsum("fij,fj->fi", R0, t_init)
-    prob = pb.Problem(u=u, v=v, w=w, R0=R0, scale=jnp.asarray(1.0, dtype), loss=loss)
-    if loss != "squared":
-        scale = _default_scale(R0, T0, S_init, prob) if loss_scale is None else jnp.asarray(loss_scale, dtype)
-        prob = eqx.tree_at(lambda p: p.scale, prob, scale)
-    if method == "joint":
-        solver = SchurLevenbergMarquardt(
-            rtol=rtol, atol=atol, xtol=xtol, linear_solver=linear_solver, preconditioner=preconditioner
-        )
-    else:
-        solver = AlternatingLevenbergMarquardt(rtol=rtol, atol=atol)
-    y0 = (jnp.zeros((F, 3), dtype), T0, S_init)
-    sol = optx.least_squares(
-        pb.residuals,
-        solver,
-        y0,
-        prob,
-        max_steps=max_steps,
-        adjoint=adjoint,
-        throw=False,
-        tags=frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag}),
-    )
-    omega, T, S = sol.value
-    R = pb.rotate(omega, R0)
-    state = sol.state
-    _, _, behind0 = pb.raw_errors(R0, T0, S_init, prob)
-    eu, ev, behind = pb.raw_errors(R, T, S, prob)
-    n_obs = jnp.maximum(jnp.sum(w), 1.0)
-    rms = jnp.sqrt(jnp.sum(eu * eu + ev * ev) / (2.0 * n_obs))
-    finite = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(T)) & jnp.all(jnp.isfinite(S))
-    n_frame, n_point = pb.observation_counts(w)
-    # Points / frames with no observation at all are ignored (e.g. features dropped by reject_outliers).
-    insufficient = jnp.any((n_frame > 0) & (n_frame < 3)) | jnp.any((n_point > 0) & (n_point < 2))
-    result = RESULTS.where(sol.result == optx.RESULTS.successful, RESULTS.successful, RESULTS.not_converged)
-    result = RESULTS.where(insufficient, RESULTS.insufficient_data, result)
-    result = RESULTS.where(jnp.any(behind0) | jnp.any(behind), RESULTS.behind_camera, result)
-    result = RESULTS.where(
-        ~init_finite | ~finite | (sol.result == optx.RESULTS.nonfinite), RESULTS.nonfinite, result
-    )
-    stats = RefineStats(
-        initial_cost=2.0 * state.initial_cost,
-        final_cost=2.0 * state.cost,
-        initial_rms=_rms(R0, T0, S_init, prob),
-        rms=rms,
-        num_steps=sol.stats["num_steps"],
-        num_accepted=state.num_accepted,
-        num_rejected=state.num_rejected,
-        cg_iterations=state.cg_iterations,
-        num_observations=jnp.sum(w > 0),
-        result=result,
-        method=method,
-        linear_solver=linear_solver if method == "joint" else "none",
-    )
-    return R, T, S, stats
-
-
-@eqx.filter_jit
-def _refine_one(tracks, mask, R_init, t_init, S_init, sv, Q, loss_scale, **opts) -> Reconstruction:
-    """Prepare the observations, solve, fix the gauge and build the result (one compiled program)."""
-    observed = jnp.all(jnp.isfinite(tracks), axis=-1)
-    if mask is not None:
-        observed = observed & mask.astype(bool)
-    w = observed.astype(tracks.dtype)
-    u = jnp.where(observed, tracks[..., 0], 0.0)
-    v = jnp.where(observed, tracks[..., 1], 0.0)
-    R, T, S, stats = _solve(u, v, w, R_init, t_init, S_init, loss_scale, **opts)
-    R, T, S = canonical_gauge(R, T, S)
-    return _reconstruction_from(R, T, S, sv, Q, stats.result, stats)
-
-
-@eqx.filter_jit
-def _pick(main: Reconstruction, other: Reconstruction) -> Reconstruction:
-    """The better-explaining of the refined pair, the other on ``.mirror``."""
-
-    def score(rec):
-        failed = rec.result != RESULTS.successful
-        return jnp.where(failed | ~jnp.isfinite(rec.stats.final_cost), jnp.inf, rec.stats.final_cost)
-
-    pick_main = score(main) <= score(other)
-    best = jax.tree.map(lambda a, b: jnp.where(pick_main, a, b), main, other)
-    second = jax.tree.map(lambda a, b: jnp.where(pick_main, b, a), main, other)
-    return eqx.tree_at(lambda r: r.mirror, best, second, is_leaf=lambda x: x is None)
-
-
-def _check_init(init, F: int, P: int):
-    if not isinstance(init, Reconstruction):
-        raise ValueError(f"`refine(init=...)` must be a sfm_jax.Reconstruction; got {type(init).__name__}")
-    shapes = {
-        "rotations": (init.rotations, (F, 3, 3)),
-        "positions": (init.positions, (F, 3)),
-        "points": (init.points, (P, 3)),
-    }
-    for name, (arr, shape) in shapes.items():
-        if tuple(jnp.shape(arr)) != shape:
-            raise ValueError(
-                f"`refine(init=...)` must have init.{name} of shape {shape} to match tracks (F, P) = "
-                f"({F}, {P}); got {tuple(jnp.shape(arr))}"
-            )
-
-
-def refine(
-    tracks,
-    init: Reconstruction,
-    *,
-    mask=None,
-    method: str = "joint",
-    loss: str = "squared",
-    loss_scale=None,
-    max_steps: int | None = None,
-    rtol: float = 1e-6,
-    atol: float = 1e-10,
-    xtol: float = 1e-8,
-    linear_solver: str = "auto",
-    preconditioner: str = "jacobi",
-    try_mirror: bool = True,
-    adjoint: optx.AbstractAdjoint | None = None,
-    throw: bool = True,
-) -> Reconstruction:
-    """Refine shape and motion under full perspective (Poelman & Kanade 1997 section 5).
-
-    Args:
-        tracks: ``(F, P, 2)`` normalized image coordinates (unit focal length, see ``sfm_jax.camera``).
-            NaN entries are missing observations.
-        init: the starting ``Reconstruction`` (any model: from ``sfm_jax.factorize`` or a user's own);
-            only its ``rotations``, ``positions``, ``points`` and ``mirror`` are used.
-        mask: optional ``(F, P)`` bool, True where observed; combined with the NaN test of ``tracks``.
-        method: ``"joint"`` (all 6F + 3P parameters by Schur-complement LM) or ``"alternating"`` (the
-            paper's per-frame / per-point fits, section 5.2).
-        loss: ``"squared"`` (eq. 43), or the robust ``"huber"`` or ``"cauchy"`` applied to each
-            observation's squared error norm.
-        loss_scale: the robust loss's scale in normalized image units (where it turns from quadratic);
-            default 2.5 sigma with sigma = median(|e_fp|) / 1.1774 at the start.
-        max_steps: iteration limit: LM steps (``joint``, default 100) or sweeps (``alternating``, default
-            500).
-        rtol: relative cost decrease at which an accepted step (``joint``) or sweep (``alternating``)
-            ends the solve (Ceres' ``function_tolerance``).
-        atol: ``joint`` also stops when the largest gradient component is at most ``atol``.
-        xtol: ``joint`` also stops when the step is below ``xtol * (|x| + xtol)``.
-        linear_solver: reduced camera solver for ``joint``: ``"cholesky"``, ``"pcg"`` or ``"auto"``
-            (Cholesky up to ``AUTO_CHOLESKY_MAX_FRAMES`` frames, PCG beyond).
-        preconditioner: block-Jacobi preconditioner of the ``"pcg"`` solver: ``"jacobi"`` (the damped 6x6
-            camera blocks, free to build; Ceres' JACOBI for ITERATIVE_SCHUR) or ``"schur_jacobi"`` (the
-            6x6 diagonal blocks of the reduced system: one more pass over the Jacobians per step, often
-            fewer iterations).
-        try_mirror: when ``init.mirror`` is set, also refine the mirror solution and keep the better.
-        adjoint: how to differentiate through the solve; default ``optimistix.ImplicitAdjoint`` with a
-            dense SVD solve of the Hessian (which has the 7-dimensional gauge null space) up to 3000
-            parameters, conjugate gradients beyond.
-        throw: raise (at run time, through ``eqx.error_if``) when the result is not successful; use
-            ``throw=False`` under ``jax.vmap`` and inspect ``result``.
-
-    Returns:
-        A ``Reconstruction`` with ``model="perspective"``, in the gauge of section 5.2, its ``stats`` a
-        :class:`RefineStats`, ``M`` and ``T`` the paraperspective linearisation of the refined cameras
-        (eqs. 20, 21), ``singular_values`` and ``Q`` carried over from ``init``, and ``mirror`` the refined
-        mirror solution (or None). ``result`` is ``RESULTS.successful``, ``not_converged`` (step limit),
-        ``insufficient_data`` (a frame with 1 or 2 or a point with a single
-        observation: those parameters are set by the damping alone; frames and points with no
-        observation at all are ignored and stay where ``init`` put them, as after
-        :func:`reject_outliers`), ``behind_camera`` (an observed point at or behind its
-        camera at the start or the end) or ``nonfinite`` (NaN / inf in ``init`` or during the solve).
-
-    Raises:
-        ValueError: for bad shapes or options (at trace time).
-    """
-    from ._checks import check_option, check_tracks
-
-    check_option("refine", "method", method, METHODS)
-    check_option("refine", "loss", loss, LOSSES)
-    check_option("refine", "linear_solver", linear_solver, LINEAR_SOLVERS)
-    check_option("refine", "preconditioner", preconditioner, PRECONDITIONERS)
-    tracks = check_tracks("refine", tracks, min_frames=2, min_points=3, check_values=False)  # NaN: missing
-    F, P = tracks.shape[:2]
-    _check_init(init, F, P)
-    if max_steps is None:
-        max_steps = 100 if method == "joint" else 500
-    if linear_solver == "auto":
-        linear_solver = "cholesky" if F <= AUTO_CHOLESKY_MAX_FRAMES else "pcg"
-    if adjoint is None:
-        n = 6 * F + 3 * P
-        adjoint = optx.ImplicitAdjoint(
-            linear_solver=lx.SVD() if n <= 3000 else lx.CG(rtol=1e-10, atol=1e-14, max_steps=10 * n)
-        )
-    _auto_limit_blas()
-    dtype = tracks.dtype
-    if mask is not None:
-        mask = jnp.asarray(mask)
-        if mask.shape != (F, P):
-            raise ValueError(f"`refine(mask=...)` must have shape ({F}, {P}); got {tuple(mask.shape)}")
-    if loss_scale is not None:
-        loss_scale = jnp.asarray(loss_scale, dtype)
-    opts = dict(
-        method=method,
-        loss=loss,
-        linear_solver=linear_solver,
-        preconditioner=preconditioner,
-        max_steps=int(max_steps),
-        rtol=float(rtol),
-        atol=float(atol),
-        xtol=float(xtol),
-        adjoint=adjoint,
-    )
-
-    def one(rec):
-        arrays = (rec.rotations, rec.positions, rec.points)
-        return _refine_one(
-            tracks,
-            mask,
-            *(jnp.asarray(a, dtype) for a in arrays),
-            jnp.asarray(init.singular_values),
-            jnp.asarray(init.Q),
-            loss_scale,
-            **opts,
-        )
-
-    main = one(init)
-    if try_mirror and init.mirror is not None:
-        _check_init(init.mirror, F, P)
-        main = _pick(main, one(init.mirror))
-    return raise_if_failed(main, main.result, throw)
-
-
-# ----------------------------------------------------------------------------------------------------
-# Feature rejection (section 7.1)
-
-
-def reject_outliers(tracks, reconstruction: Reconstruction, factor: float = 2.0, *, mask=None):
-    """Flag features whose mean reprojection error exceeds ``factor`` times the average (section 7.1).
-
-    The reconstructed measurements come from ``sfm_jax.project`` with the reconstruction's own model. The
-    error of a feature is the mean absolute difference between its observed and reconstructed coordinates
-    (the elements of W and W^recon); the threshold is ``factor`` times the mean over all observed
-    coordinates. Re-solve with the returned mask (the paper re-ran the whole recovery on the kept
-    features)::
-
-        out = sj.reject_outliers(tracks, rec)
-        rec = sj.refine(tracks, rec, mask=out.mask)   # or factorize(tracks[:, out.keep]) ...
-
-    Args:
-        tracks: ``(F, P, 2)`` normalized image coordinates; NaN entries count as missing.
-        reconstruction: a ``Reconstruction`` of these tracks.
-        factor: the rejection factor (the paper used 2).
-        mask: optional ``(F, P)`` bool of observed entries.
-
-    Returns:
-        An :class:`OutlierRejection`.
-    """
-    from .camera import project
-
-    tracks = jnp.asarray(tracks)
-    if tracks.ndim != 3 or tracks.shape[-1] != 2:
-        raise ValueError(
-            f"`reject_outliers(tracks=...)` must have shape (F, P, 2); got {tuple(tracks.shape)}"
-        )
-    F, P = tracks.shape[:2]
-    observed = jnp.all(jnp.isfinite(tracks), axis=-1)
-    if mask is not None:
-        mask = jnp.asarray(mask)
-        if mask.shape != (F, P):
-            raise ValueError(
-                f"`reject_outliers(mask=...)` must have shape ({F}, {P}); got {tuple(mask.shape)}"
-            )
-        observed = observed & mask.astype(bool)
-    recon = project(
-        reconstruction.points, reconstruction.rotations, reconstruction.positions, reconstruction.model
-    )
-    err = jnp.where(observed[..., None], jnp.abs(jnp.where(observed[..., None], tracks, 0.0) - recon), 0.0)
-    counts = 2.0 * jnp.sum(observed, axis=0)
-    per_feature = jnp.sum(err, axis=(0, 2)) / jnp.maximum(counts, 1.0)
-    threshold = factor * jnp.sum(err) / jnp.maximum(jnp.sum(counts), 1.0)
-    keep = per_feature <= threshold
-    return OutlierRejection(keep=keep, mask=observed & keep[None, :], errors=per_feature, threshold=threshold)
-
-
-# ----------------------------------------------------------------------------------------------------
-# `sfm_jax.refine` is both this module and the package's main entry point `sj.refine(tracks, init, ...)`:
-# the package attribute is this module, made callable (it forwards to the function `refine`), so that
-# `sj.refine(...)`, `sj.refine.reject_outliers`, `import sfm_jax.refine as m` and `from sfm_jax.refine
-# import refine` all work and name the same objects.
-
-
-class _CallableModule(types.ModuleType):
-    def __call__(self, *args, **kwargs):
-        return refine(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule
+_attach_to_function()

@@ -566,7 +566,7 @@ def trial_pipeline(
     needs_refine = any(m.endswith("+refine") for m in methods)
     refine = None
     if needs_refine:
-        from .refine import refine
+        from .refinement import refine
     options = dict(refine_options)
 
     def make_scene(o):

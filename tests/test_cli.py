@@ -250,10 +250,10 @@ def test_reconstruct_options(capsys, tmp_path):
 
 
 def test_compilation_cache_switch(monkeypatch, tmp_path, capsys):
-    import sfm_jax.refine as refine_mod
+    from sfm_jax import runtime
 
     calls = []
-    monkeypatch.setattr(refine_mod, "enable_compilation_cache", lambda path=None: calls.append(path) or path)
+    monkeypatch.setattr(runtime, "enable_compilation_cache", lambda path=None: calls.append(path) or path)
     argv = ["analyze", str(sj.data.example_path())]
     assert cli.main(argv) == 0 and calls == []  # SFM_JAX_NO_CACHE=1 (fixture)
     monkeypatch.delenv("SFM_JAX_NO_CACHE")

@@ -16,7 +16,7 @@ import sfm_jax as sj
 from sfm_jax import metrics, synthetic
 from sfm_jax._results import RESULTS
 from sfm_jax.reconstruction import Reconstruction
-from sfm_jax.refine import canonical_gauge
+from sfm_jax.refinement import canonical_gauge
 from sfm_jax.rotations import rotation_from_axis_angle
 
 F, P = 10, 16
@@ -283,7 +283,7 @@ def test_reject_outliers_flags_badly_tracked_features():
     init = _perturbed(scene, seed=14)
     rec = sj.refine(tracks, init, throw=False)
     out = sj.reject_outliers(tracks, rec, factor=2.0)
-    assert isinstance(out, sj.refine.OutlierRejection)
+    assert isinstance(out, sj.OutlierRejection)
     assert not np.any(np.asarray(out.keep)[bad])
     assert np.sum(~np.asarray(out.keep)) <= 4
     again = sj.refine(tracks, rec, mask=out.mask)
@@ -374,19 +374,73 @@ def test_implicit_gradient_matches_finite_differences():
 
 
 def test_public_names():
-    assert callable(sj.refine)
-    assert sj.reject_outliers is sj.refine.reject_outliers
-    assert sj.RefineStats is sj.refine.RefineStats
-    # the module is callable too, whichever the package attribute holds
+    import inspect
+
+    from sfm_jax import outliers, refinement, runtime
+
+    assert inspect.isfunction(sj.refine) and sj.refine is refinement.refine
+    params = inspect.signature(sj.refine).parameters
+    assert list(params)[:2] == ["tracks", "init"] and "throw" in params and "force" in params
+    assert "Poelman & Kanade 1997 section 5" in sj.refine.__doc__
+    assert sj.reject_outliers is outliers.reject_outliers and sj.RefineStats is refinement.RefineStats
+    # deprecated spellings keep working: attributes of the function, and the module's names with a warning
+    assert sj.refine.reject_outliers is outliers.reject_outliers
+    assert sj.refine.enable_compilation_cache is runtime.enable_compilation_cache
+    with pytest.warns(DeprecationWarning, match="sfm_jax.refinement.canonical_gauge"):
+        from sfm_jax.refine import canonical_gauge as old
+    assert old is refinement.canonical_gauge
     import sfm_jax.refine as module
 
-    assert callable(module)
+    assert module is sj.refine  # `import a.b as m` reads the package attribute: still the function
+    assert sj.refine is refinement.refine
+
+
+_IMPORT_ORDERS = {
+    "package first": "import sfm_jax as sj\nimport sfm_jax.refine\nfrom sfm_jax.refine import RefineStats\n",
+    "module first": "import sfm_jax.refine\nfrom sfm_jax.refine import RefineStats\nimport sfm_jax as sj\n",
+    "from-import first": "from sfm_jax.refine import reject_outliers\nimport sfm_jax as sj\n",
+    "importlib": "import importlib\nimportlib.import_module('sfm_jax.refine')\nimport sfm_jax as sj\n",
+}
+
+
+@pytest.mark.parametrize("order", list(_IMPORT_ORDERS))
+def test_refine_stays_the_function_whatever_the_import_order(order):
+    """In a fresh process, every way of importing the old module leaves ``sj.refine`` the function."""
+    import subprocess
+    import sys
+
+    code = _IMPORT_ORDERS[order] + (
+        "import inspect, warnings, jax\n"
+        "jax.config.update('jax_enable_x64', True)\n"
+        "assert inspect.isfunction(sj.refine), type(sj.refine)\n"
+        "import sfm_jax.refine\n"
+        "assert inspect.isfunction(sj.refine)\n"
+        "assert 'tracks' in inspect.signature(sj.refine).parameters\n"
+        "from sfm_jax import refine\n"
+        "assert refine is sj.refine\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-W", "ignore::DeprecationWarning", "-c", code], capture_output=True, text=True
+    )
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_refine_does_not_touch_blas_threads(monkeypatch):
+    """The OpenBLAS thread limit is opt-in (sfm_jax.runtime), never a side effect of solving."""
+    from sfm_jax import runtime
+
+    calls = []
+    monkeypatch.setattr(runtime, "limit_blas_threads", lambda n=None: calls.append(n) or 0)
+    scene = synthetic.poelman_kanade_scene(jax.random.PRNGKey(0), 5.0, num_frames=6, num_points=10)
+    sj.refine(scene.tracks, sj.factorize(scene.tracks, throw=False), throw=False, max_steps=2)
+    assert calls == []
 
 
 def test_enable_compilation_cache(tmp_path):
     prev = jax.config.jax_compilation_cache_dir
     try:
-        path = sj.refine.enable_compilation_cache(str(tmp_path / "cache"))
+        path = sj.runtime.enable_compilation_cache(str(tmp_path / "cache"))
         assert jax.config.jax_compilation_cache_dir == path
     finally:
         jax.config.update("jax_compilation_cache_dir", prev)

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import functools
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from .._checks import is_concrete
-from .._results import RESULTS, raise_if_failed
+from .._results import RESULTS, jit_throw, raise_if_failed
 from ._safe import real_dtype, safe_div, safe_sqrt
 from ._types import FlowParameters
 
@@ -72,7 +70,7 @@ def solve_normal(N: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
     return theta, bad
 
 
-@functools.partial(jax.jit, static_argnames=("throw",))
+@jit_throw()
 def fit(xy, uv, weights=None, *, throw: bool = False) -> FlowFit:
     """Fit the flow parameters of eq. (2.2) to observed velocities by least squares (eq. 2.6).
 

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import functools
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._results import RESULTS, raise_if_failed
+from .._results import RESULTS, jit_throw, raise_if_failed
 from ._forward import eq23_from_ratios
 from ._invariants import invariants
 from ._safe import abs2, real_dtype, safe_csqrt, safe_div, safe_sqrt
@@ -136,7 +134,7 @@ def _finite_params(params: FlowParameters):
     return jnp.all(jnp.isfinite(params.as_array()), axis=-1)
 
 
-@functools.partial(jax.jit, static_argnames=("throw",))
+@jit_throw()
 def pseudo_orthographic(params: FlowParameters, focal, *, rtol=None, throw: bool = False) -> PlanarMotion:
     """The unique pseudo-orthographic solution (Kanatani 1987, Theorem 1, eqs. 4.6-4.7).
 
@@ -186,7 +184,7 @@ def pseudo_orthographic(params: FlowParameters, focal, *, rtol=None, throw: bool
     return raise_if_failed(out, result, throw)
 
 
-@functools.partial(jax.jit, static_argnames=("throw",))
+@jit_throw(result_of=lambda out: _worst(out.result))
 def recover(
     params: FlowParameters, focal, *, lemma1_rtol=None, rtol=None, throw: bool = False
 ) -> PlanarMotion:
@@ -310,8 +308,14 @@ def recover(
         result=jax.tree.map(stack, res0, res1),
     )
     if throw:
-        first_bad = res0 != RESULTS.successful
-        other = RESULTS.where(res1 == RESULTS.no_second_solution, RESULTS.successful, res1)
-        worst = RESULTS.where(first_bad, res0, other)
-        out = raise_if_failed(out, worst, True)
+        out = raise_if_failed(out, _worst(out.result), True)
     return out
+
+
+def _worst(result):
+    """The code ``recover(throw=True)`` raises on: the first solution's, else a harmful second one's."""
+    res0 = jax.tree.map(lambda x: x[0], result)
+    res1 = jax.tree.map(lambda x: x[1], result)
+    first_bad = res0 != RESULTS.successful
+    other = RESULTS.where(res1 == RESULTS.no_second_solution, RESULTS.successful, res1)
+    return RESULTS.where(first_bad, res0, other)

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import functools
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._results import RESULTS, raise_if_failed
+from .._results import RESULTS, jit_throw, raise_if_failed
 from ._adjacency import adjacency, relative_depth
 from ._recover import recover
 from ._safe import real_dtype, safe_div, safe_sqrt
@@ -64,7 +62,7 @@ class RigidInterpretation(eqx.Module):
         return self.translation_ratio * s[:, None]
 
 
-@functools.partial(jax.jit, static_argnames=("throw",))
+@jit_throw()
 def rigid_interpretation(
     params: FlowParameters,
     focal,

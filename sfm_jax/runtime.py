@@ -1,0 +1,72 @@
+"""Process-wide settings: the persistent compilation cache and the OpenBLAS thread count.
+
+Nothing here runs on import or as a side effect of solving: these change the whole process (JAX
+configuration, a shared library's thread pool), so the caller opts in. The command line and the
+benchmarks call both.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import glob
+import os
+
+__all__ = ["enable_compilation_cache", "limit_blas_threads"]
+
+
+def enable_compilation_cache(path: str | None = None, min_compile_time_secs: float = 0.0) -> str:
+    """Turn on JAX's persistent compilation cache so that a second process does not recompile.
+
+    Args:
+        path: cache directory; default ``$SFM_JAX_CACHE`` or ``~/.cache/sfm_jax/jax``.
+        min_compile_time_secs: cache only programs that took at least this long to compile.
+
+    Returns:
+        The cache directory used.
+    """
+    import jax
+
+    if path is None:
+        path = os.environ.get(
+            "SFM_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "sfm_jax", "jax")
+        )
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_secs)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    return path
+
+
+def limit_blas_threads(n: int | None = None) -> int:
+    """Set the thread count of the OpenBLAS that JAX's CPU LAPACK calls use (scipy's bundled OpenBLAS).
+
+    XLA:CPU runs Cholesky and LU through scipy's LAPACK; on a loaded machine its OpenBLAS threads
+    collapse (a 360 x 360 Cholesky took 0.5 s with 2 threads under load, 1 ms with one). Opt-in: the
+    ``sfm-jax`` command line and the benchmarks call it; :func:`sfm_jax.refine` does not.
+
+    Args:
+        n: the thread count; default ``$SFM_JAX_BLAS_THREADS``, else 1.
+
+    Returns:
+        The number of libraries whose thread count was set (0 without scipy).
+    """
+    if n is None:
+        n = int(os.environ.get("SFM_JAX_BLAS_THREADS", "1"))
+    count = 0
+    try:
+        import scipy
+    except ImportError:  # pragma: no cover
+        return 0
+    base = os.path.dirname(scipy.__file__)
+    for lib in glob.glob(base + ".libs/libscipy_openblas*.so*"):
+        try:
+            handle = ctypes.CDLL(lib)
+        except OSError:  # pragma: no cover
+            continue
+        for name in ("scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_"):
+            fn = getattr(handle, name, None)
+            if fn is not None:
+                fn(int(n))
+                count += 1
+                break
+    return count

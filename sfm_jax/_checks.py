@@ -56,3 +56,36 @@ def check_tracks(
 def is_concrete(x) -> bool:
     """True when ``x`` holds concrete values (not a tracer inside jit/vmap/grad)."""
     return not isinstance(x, jax.core.Tracer)
+
+
+PIXEL_LIKE = 10.0
+"""Normalized image coordinates (unit focal length) above this in magnitude (84 degrees off axis) are taken
+for pixels: :func:`warn_if_pixels` warns."""
+
+
+class PixelCoordinatesWarning(UserWarning):
+    """Tracks look like pixels where normalized image coordinates are expected."""
+
+
+def warn_if_pixels(fn: str, tracks, mask=None) -> None:
+    """Warn when concrete ``tracks`` hold values like pixels (``|u|``, ``|v|`` > :data:`PIXEL_LIKE`).
+
+    Nothing happens under tracing (``jit``, ``vmap``, ``grad``): only concrete values can be looked at.
+    """
+    if not (is_concrete(tracks) and (mask is None or is_concrete(mask))):
+        return
+    ok = jnp.isfinite(tracks)
+    if mask is not None:
+        ok = ok & jnp.asarray(mask, bool)[..., None]
+    largest = float(jnp.max(jnp.where(ok, jnp.abs(tracks), 0.0), initial=0.0))
+    if largest > PIXEL_LIKE:
+        import warnings
+
+        warnings.warn(
+            f"`{fn}(tracks=...)` looks like pixels (|u|, |v| up to {largest:.4g}): it takes normalized "
+            "image coordinates (unit focal length, principal point at 0). Convert with "
+            "sj.normalize_tracks(tracks_px, focal, principal_point) or sj.io.Tracks.normalized(); "
+            "factorizing pixels typically gives RESULTS.not_positive_definite.",
+            PixelCoordinatesWarning,
+            stacklevel=3,
+        )

@@ -45,7 +45,8 @@ class RESULTS(eqx.Enumeration, metaclass=_ResultsMeta):
     not_positive_definite = (
         "The metric matrix Q was not positive definite; the nearest positive semi-definite matrix was "
         "used. Noise, unmodelled perspective distortion, too little rotation or a planar object has "
-        "overwhelmed the third singular value of W* (Poelman & Kanade 1997, section 4.3)."
+        "overwhelmed the third singular value of W* (Poelman & Kanade 1997, section 4.3), or the tracks are "
+        "in pixels instead of normalized coordinates (sj.normalize_tracks)."
     )
     rank_deficient = (
         "The registered measurement matrix W* has numerical rank below 3: the points are planar or "

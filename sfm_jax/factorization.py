@@ -38,13 +38,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metric
-from ._checks import MODELS_AFFINE, check_option, check_tracks, is_concrete
+from ._checks import MODELS_AFFINE, check_option, check_tracks, is_concrete, warn_if_pixels
 from ._results import RESULTS, raise_if_failed
 from .camera import measurement_matrix
 from .lowrank import low_rank as low_rank
 from .reconstruction import Reconstruction
 
-__all__ = ["factorize", "register", "affine_factors", "low_rank", "RANK_RTOL", "UNIQUE_RTOL"]
+__all__ = ["factorize", "register", "affine_factors", "low_rank", "RANK_RTOL", "UNIQUE_RTOL", "SPREAD_RTOL"]
 
 RANK_RTOL = 1e-6
 """W* counts as rank deficient (``RESULTS.rank_deficient``) when ``sigma_3 <= RANK_RTOL * sigma_1``.
@@ -60,6 +60,12 @@ called rank deficient here (pass a larger ``rank_rtol`` that matches the noise, 
 UNIQUE_RTOL = 1e-6
 """Hu & Ahuja's D matrix (of the orthonormal basis U_3 of W*'s column space) counts as rank deficient
 (``RESULTS.not_unique``) when its smallest singular value is at most ``UNIQUE_RTOL`` times its largest."""
+
+
+SPREAD_RTOL = 1e-8
+"""The points count as coincident (``RESULTS.degenerate``) when sigma_1 of W* is at most this times the norm
+of W itself, or of a W with entries 1 if that is larger (normalized coordinates are angles: a spread of
+1e-8 is none), and at least 100 machine epsilons: every point at the same image position in each frame."""
 
 
 def register(W: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -253,11 +259,17 @@ def _from_affine_factors(
     not_unique = dsv[-1] <= unique_rtol * jnp.maximum(dsv[0], jnp.finfo(dtype).tiny)
     sv = jax.lax.stop_gradient(singular_values)
     rank_def = sv[2] <= rank_rtol * sv[0]
+    # All points at one image position in every frame (W* ~ 0 against W itself): nothing to factorize.
+    obs2 = jnp.concatenate([obs, obs], axis=0)
+    w_norm = jnp.sqrt(jnp.sum(jnp.where(obs2, jax.lax.stop_gradient(W), 0.0) ** 2))
+    w_norm = jnp.maximum(w_norm, jnp.sqrt(jnp.sum(obs2).astype(dtype)))  # RMS floor 1: normalized units
+    no_spread = sv[0] <= max(SPREAD_RTOL, 100 * float(jnp.finfo(dtype).eps)) * w_norm
 
     result = result0
     result = RESULTS.where(result == RESULTS.successful, sol.result, result)
     result = RESULTS.where(not_unique, RESULTS.not_unique, result)
     result = RESULTS.where(rank_def, RESULTS.rank_deficient, result)
+    result = RESULTS.where(no_spread & (result != RESULTS.nonfinite), RESULTS.degenerate, result)
 
     J = jnp.diag(jnp.array([1.0, 1.0, -1.0], dtype))
 
@@ -369,6 +381,7 @@ def factorize(
         ``singular_values`` of W*, the metric matrix ``Q`` (``Q = A A^T``, ``M = M̂ A``) and ``mirror``,
         the mirror-conjugate solution (see the module docstring). ``result`` is ``successful``,
         ``rank_deficient`` (sigma_3 of W* negligible: planar or collinear points, or no rotation),
+        ``degenerate`` (all points at one image position: sigma_1 of W* negligible, :data:`SPREAD_RTOL`),
         ``not_unique`` (rank D < 6, e.g. only two distinct views), ``not_positive_definite`` (Q was
         corrected), ``nonfinite``, or a code of the low-rank fit. Degenerate data give a finite
         reconstruction with such a code, never NaN marked successful.
@@ -386,8 +399,9 @@ def factorize(
                 f"got {sorted(lowrank_kwargs)}"
             )
         tracks = check_tracks("factorize", tracks)
+        warn_if_pixels("factorize", tracks)
         rec = _factorize_full(tracks, model, float(rank_rtol), float(unique_rtol), float(psd_rtol))
-        return raise_if_failed(rec, rec.result, throw)
+        return raise_if_failed(rec, rec.result, throw, where="factorize")
 
     arr = check_tracks("factorize", tracks, check_values=False)  # NaN marks missing entries here
     F, P = arr.shape[:2]
@@ -404,6 +418,7 @@ def factorize(
                 f"`factorize(weights=...)` must have shape ({F}, {P}); got {tuple(weights.shape)}"
             )
         weights = weights.astype(arr.dtype)
+    warn_if_pixels("factorize", arr, mask)
     if is_concrete(arr) and is_concrete(mask):
         vals, m = np.asarray(arr), np.asarray(mask)
         bad = int(np.sum(~np.isfinite(vals[m])))
@@ -414,4 +429,4 @@ def factorize(
     rec = _factorize_missing(
         arr, mask, weights, model, float(rank_rtol), float(unique_rtol), float(psd_rtol), lowrank_kwargs
     )
-    return raise_if_failed(rec, rec.result, throw)
+    return raise_if_failed(rec, rec.result, throw, where="factorize")

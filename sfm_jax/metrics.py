@@ -17,6 +17,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .reconstruction import Reconstruction
 from .rotations import rotation_angle
@@ -42,6 +43,27 @@ class Errors(eqx.Module):
     orthographic reconstructions, which do not estimate translation along the optical axis."""
     used_mirror: jax.Array
     """Boolean: true when the scored member of the pair was ``reconstruction.mirror``."""
+
+    def summary(self) -> str:
+        """One line with units: rotation in degrees, the others in scene units (batches: means)."""
+        from ._format import batch_prefix, num
+
+        deg = np.degrees(np.asarray(self.rotation, dtype=np.float64))
+        used = np.asarray(self.used_mirror)
+        mirror = (
+            (" (scored the mirror solution)" if bool(used) else "")
+            if used.ndim == 0
+            else f" (mirror scored in {int(used.sum())} of {used.size})"
+        )
+        return batch_prefix(deg) + (
+            f"rotation {num(deg)} deg, shape {num(self.shape)}, x-y offset {num(self.xy_offset)}, "
+            f"z offset {num(self.z_offset)} (RMS; shape and offsets in scene units){mirror}"
+        )
+
+    def __repr__(self) -> str:
+        from ._format import module_repr
+
+        return module_repr(self, self.summary)
 
 
 def _best_scale_rms(true, est):

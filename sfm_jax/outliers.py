@@ -29,8 +29,9 @@ class OutlierRejection(eqx.Module):
     threshold: jax.Array
     """The rejection threshold: ``factor`` times the mean error over all observed coordinates."""
     applied: jax.Array
-    """Bool: False when the mean error was zero or not finite; then no feature is rejected (``keep`` is
-    all True), since a zero or undefined average is no scale to judge features by."""
+    """Bool: False when the mean error was zero (below sqrt(machine epsilon) times the coordinates' size,
+    at least 1: round-off) or not finite; then no feature is rejected (``keep`` is all True), since a zero
+    or undefined average is no scale to judge features by."""
 
     def summary(self) -> str:
         """One line: how many features were kept, and the threshold in normalized image units."""
@@ -99,8 +100,13 @@ def reject_outliers(tracks, reconstruction: Reconstruction, factor: float = 2.0,
     per_feature = jnp.sum(err, axis=(0, 2)) / jnp.maximum(counts, 1.0)
     mean = jnp.sum(err) / jnp.maximum(jnp.sum(counts), 1.0)
     threshold = factor * mean
-    # A zero mean (an exact or collapsed fit) or a non-finite one gives no scale to reject against.
-    applied = jnp.isfinite(mean) & (mean > jnp.finfo(err.dtype).tiny) & jnp.all(jnp.isfinite(per_feature))
+    # A zero mean (an exact or collapsed fit: round-off only) or a non-finite one gives no scale to reject
+    # against: below sqrt(eps) of the coordinates' size (at least 1, normalized units are angles).
+    size = jnp.maximum(
+        jnp.sum(jnp.where(observed[..., None], jnp.abs(tracks), 0.0)) / jnp.maximum(jnp.sum(counts), 1.0), 1.0
+    )
+    negligible = jnp.sqrt(jnp.finfo(err.dtype).eps) * size
+    applied = jnp.isfinite(mean) & (mean > negligible) & jnp.all(jnp.isfinite(per_feature))
     keep = jnp.where(applied, per_feature <= threshold, True)
     return OutlierRejection(
         keep=keep, mask=observed & keep[None, :], errors=per_feature, threshold=threshold, applied=applied

@@ -59,3 +59,34 @@ class Reconstruction(eqx.Module):
     ambiguity)."""
     stats: Any = None
     """Refinement statistics (a ``sfm_jax.refine.RefineStats``) on results of ``refine``, else None."""
+
+    def summary(self) -> str:
+        """A few lines: model, sizes, result, depths (first frame's = 1), mirror, refinement statistics."""
+        import numpy as np
+
+        from ._format import batch_prefix, num, result_name
+
+        pts = np.asarray(self.points)
+        F, P = np.asarray(self.rotations).shape[-3], pts.shape[-2]
+        depths = np.asarray(self.depths, dtype=np.float64)
+        extent = np.sqrt(np.mean(np.sum(pts**2, axis=-1), axis=-1))
+        lines = [
+            batch_prefix(extent)
+            + f"{self.model}, {F} frames x {P} points, result {result_name(self.result)}",
+            f"  depths {num(np.min(depths, axis=-1))} .. {num(np.max(depths, axis=-1))}, points RMS radius "
+            f"{num(extent)} (scene units: the first frame's depth is 1"
+            + (", orthographic: scale of the data)" if self.model == "orthographic" else ")"),
+        ]
+        sv = np.asarray(self.singular_values, dtype=np.float64)
+        if sv.shape[-1] >= 3:
+            ratio = sv[..., 2] / np.where(sv[..., 0] > 0, sv[..., 0], 1.0)
+            lines.append(f"  sigma_3 / sigma_1 of W* = {num(ratio)}")
+        lines.append("  mirror solution: " + ("none" if self.mirror is None else "on .mirror"))
+        if self.stats is not None and hasattr(self.stats, "summary"):
+            lines.append(f"  refinement: {self.stats.summary()}")
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        from ._format import module_repr
+
+        return module_repr(self, self.summary)

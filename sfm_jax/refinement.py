@@ -45,13 +45,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
+import numpy as np
 import optimistix as optx
 
 from ._refine import _problem as pb
 from ._refine._alternating import AlternatingLevenbergMarquardt
 from ._refine._lm import SchurLevenbergMarquardt
 from ._refine._losses import LOSSES
-from ._results import RESULTS, raise_if_failed
+from ._results import RESULTS, is_hard_failure, raise_if_failed
 from .reconstruction import Reconstruction
 from .rotations import nearest_orthonormal_pair
 
@@ -100,11 +101,46 @@ class RefineStats(eqx.Module):
     """Observed (frame, point) entries that entered the cost."""
     result: RESULTS
     """The solver's outcome (also on ``Reconstruction.result``)."""
+    init_result: RESULTS | None = None
+    """``init.result``, the code refinement started from (e.g. ``not_positive_definite`` after a corrected
+    Q): compare with :attr:`result` to see whether refinement recovered."""
     method: str = eqx.field(static=True, default="joint")
     """``"joint"`` or ``"alternating"``."""
     linear_solver: str = eqx.field(static=True, default="cholesky")
     """The reduced camera solver used by ``joint``: ``"cholesky"`` or ``"pcg"`` (``"none"`` for
     ``alternating``)."""
+
+    def summary(self, focal: float | None = None) -> str:
+        """One line: RMS error before and after, steps, observations, result (and whether it recovered).
+
+        Args:
+            focal: the focal length in pixels; when given, RMS errors are also shown in pixels.
+        """
+        from ._format import batch_prefix, num, result_name
+
+        def rms(x):
+            text = f"{num(x)}"
+            if focal is not None:
+                text += f" ({num(np.asarray(x) * focal)} px)"
+            return text
+
+        solver = self.method + ("" if self.method != "joint" else f"/{self.linear_solver}")
+        line = batch_prefix(self.rms) + (
+            f"{solver}: RMS reprojection error {rms(self.initial_rms)} -> {rms(self.rms)} (normalized "
+            f"units per coordinate), {num(self.num_steps, '.0f')} steps ({num(self.num_accepted, '.0f')} "
+            f"accepted), {num(self.num_observations, '.0f')} observations, result {result_name(self.result)}"
+        )
+        if self.init_result is not None:
+            start = result_name(self.init_result)
+            if start != "successful":
+                done = result_name(self.result)
+                line += f" (started from {start}: {'recovered' if done == 'successful' else 'not recovered'})"
+        return line
+
+    def __repr__(self) -> str:
+        from ._format import module_repr
+
+        return module_repr(self, self.summary)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -195,6 +231,7 @@ def _solve(
     t_init,
     S_init,
     loss_scale,
+    init_result,
     *,
     method,
     loss,
@@ -263,6 +300,7 @@ def _solve(
         cg_iterations=state.cg_iterations,
         num_observations=jnp.sum(w > 0),
         result=result,
+        init_result=init_result,
         method=method,
         linear_solver=linear_solver if method == "joint" else "none",
     )
@@ -270,7 +308,9 @@ def _solve(
 
 
 @eqx.filter_jit
-def _refine_one(tracks, mask, R_init, t_init, S_init, sv, Q, loss_scale, **opts) -> Reconstruction:
+def _refine_one(
+    tracks, mask, R_init, t_init, S_init, sv, Q, loss_scale, init_result, force, **opts
+) -> Reconstruction:
     """Prepare the observations, solve, fix the gauge and build the result (one compiled program)."""
     observed = jnp.all(jnp.isfinite(tracks), axis=-1)
     if mask is not None:
@@ -278,9 +318,43 @@ def _refine_one(tracks, mask, R_init, t_init, S_init, sv, Q, loss_scale, **opts)
     w = observed.astype(tracks.dtype)
     u = jnp.where(observed, tracks[..., 0], 0.0)
     v = jnp.where(observed, tracks[..., 1], 0.0)
-    R, T, S, stats = _solve(u, v, w, R_init, t_init, S_init, loss_scale, **opts)
+    R, T, S, stats = _solve(u, v, w, R_init, t_init, S_init, loss_scale, init_result, **opts)
     R, T, S = canonical_gauge(R, T, S)
-    return _reconstruction_from(R, T, S, sv, Q, stats.result, stats)
+    result = stats.result
+    usable = (result == RESULTS.successful) | (result == RESULTS.not_converged)
+    result = RESULTS.where(usable & _degenerate(R, T, S, w), RESULTS.collapsed, result)
+    if not force:
+        result = RESULTS.where(is_hard_failure(init_result), RESULTS.bad_init, result)
+    stats = eqx.tree_at(lambda s: s.result, stats, result)
+    return _reconstruction_from(R, T, S, sv, Q, result, stats)
+
+
+#: Below this (normalized image units for the points' images; the gauge of section 5.2, first frame's depth =
+#: 1, for the cameras' motion) the solution counts as collapsed: ``RESULTS.collapsed``.
+COLLAPSE_TOL = 1e-9
+#: Cameras whose rotations and translations (gauge units) all differ from the first frame's by less than this
+#: do not move.
+STATIC_TOL = 1e-7
+
+
+def _degenerate(R, T, S, w):
+    """True when the points' images collapse onto one point in every frame, or no camera moves (F > 1).
+
+    Images, not the points themselves: all points on one ray (spread in depth, one image point) is as
+    degenerate as all points at one place, and both give a zero cost on tracks where every point sits at
+    the same pixel.
+    """
+    cam = jnp.einsum("fij,pj->fpi", R, S) + T[:, None, :]
+    z = cam[..., 2]
+    zs = jnp.where(jnp.abs(z) > 0, z, 1.0)
+    proj = cam[..., :2] / zs[..., None]
+    obs = w > 0
+    n = jnp.maximum(jnp.sum(obs, axis=1), 1)
+    centre = jnp.sum(jnp.where(obs[..., None], proj, 0.0), axis=1) / n[:, None]
+    dev = jnp.where(obs[..., None], proj - centre[:, None, :], 0.0)
+    spread = jnp.sqrt(jnp.sum(dev * dev) / jnp.maximum(jnp.sum(obs), 1))
+    motion = jnp.max(jnp.sqrt(jnp.sum((R - R[:1]) ** 2, axis=(1, 2)) + jnp.sum((T - T[:1]) ** 2, axis=1)))
+    return (spread <= COLLAPSE_TOL) | ((R.shape[0] > 1) & (motion <= STATIC_TOL))
 
 
 @eqx.filter_jit
@@ -329,6 +403,7 @@ def refine(
     preconditioner: str = "jacobi",
     try_mirror: bool = True,
     adjoint: optx.AbstractAdjoint | None = None,
+    force: bool = False,
     throw: bool = True,
 ) -> Reconstruction:
     """Refine shape and motion under full perspective (Poelman & Kanade 1997 section 5).
@@ -361,8 +436,14 @@ def refine(
         adjoint: how to differentiate through the solve; default ``optimistix.ImplicitAdjoint`` with a
             dense SVD solve of the Hessian (which has the 7-dimensional gauge null space) up to 3000
             parameters, conjugate gradients beyond.
-        throw: raise (at run time, through ``eqx.error_if``) when the result is not successful; use
-            ``throw=False`` under ``jax.vmap`` and inspect ``result``.
+        force: refine even when ``init.result`` is a hard failure (``sfm_jax._results.is_hard_failure``:
+            rank deficient, non-finite, insufficient data, degenerate, ...); without it such a start gives
+            ``RESULTS.bad_init``. A soft code of ``init`` (a corrected, not positive definite Q; the mirror
+            ambiguity; a step limit) never stops refinement; ``stats.init_result`` keeps it, so a caller
+            can tell whether refinement recovered.
+        throw: raise when the result is not successful: a plain ``ResultError`` when called eagerly, at
+            run time through ``eqx.error_if`` under a user's ``jit``; use ``throw=False`` under
+            ``jax.vmap`` and inspect ``result``.
 
     Returns:
         A ``Reconstruction`` with ``model="perspective"``, in the gauge of section 5.2, its ``stats`` a
@@ -373,12 +454,14 @@ def refine(
         observation: those parameters are set by the damping alone; frames and points with no
         observation at all are ignored and stay where ``init`` put them, as after
         :func:`reject_outliers`), ``behind_camera`` (an observed point at or behind its
-        camera at the start or the end) or ``nonfinite`` (NaN / inf in ``init`` or during the solve).
+        camera at the start or the end), ``nonfinite`` (NaN / inf in ``init`` or during the solve),
+        ``collapsed`` (the points collapsed onto one or no camera moves: a zero cost there proves nothing)
+        or ``bad_init`` (``init`` had failed hard and ``force`` was not given).
 
     Raises:
         ValueError: for bad shapes or options (at trace time).
     """
-    from ._checks import check_option, check_tracks
+    from ._checks import check_option, check_tracks, warn_if_pixels
 
     check_option("refine", "method", method, METHODS)
     check_option("refine", "loss", loss, LOSSES)
@@ -401,6 +484,7 @@ def refine(
         mask = jnp.asarray(mask)
         if mask.shape != (F, P):
             raise ValueError(f"`refine(mask=...)` must have shape ({F}, {P}); got {tuple(mask.shape)}")
+    warn_if_pixels("refine", tracks, mask)
     if loss_scale is not None:
         loss_scale = jnp.asarray(loss_scale, dtype)
     opts = dict(
@@ -424,6 +508,8 @@ def refine(
             jnp.asarray(init.singular_values),
             jnp.asarray(init.Q),
             loss_scale,
+            init.result,
+            bool(force),
             **opts,
         )
 
@@ -431,4 +517,4 @@ def refine(
     if try_mirror and init.mirror is not None:
         _check_init(init.mirror, F, P)
         main = _pick(main, one(init.mirror))
-    return raise_if_failed(main, main.result, throw)
+    return raise_if_failed(main, main.result, throw, where="refine")

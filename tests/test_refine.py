@@ -5,6 +5,8 @@ Most tests share one small shape (F, P) = (10, 16) so that the solver compiles o
 
 from __future__ import annotations
 
+import re
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -444,3 +446,100 @@ def test_enable_compilation_cache(tmp_path):
         assert jax.config.jax_compilation_cache_dir == path
     finally:
         jax.config.update("jax_compilation_cache_dir", prev)
+
+
+# ------------------------------------------------------------------------------ hard and soft failures
+
+
+def _with_result(rec, name):
+    return eqx.tree_at(lambda r: r.result, rec, getattr(RESULTS, name))
+
+
+@pytest.mark.parametrize("code", ["rank_deficient", "nonfinite", "insufficient_data", "degenerate"])
+def test_refine_from_a_hard_failure_is_bad_init_unless_forced(code):
+    from sfm_jax._results import ResultError
+
+    scene = _scene()
+    init = _with_result(_perturbed(scene), code)
+    rec = sj.refine(scene.tracks, init, throw=False)
+    assert rec.result == RESULTS.bad_init and rec.stats.init_result == getattr(RESULTS, code)
+    forced = sj.refine(scene.tracks, init, throw=False, force=True)
+    assert forced.result == RESULTS.successful
+    with pytest.raises(ResultError) as info:  # eager: a plain exception whose first line is the message
+        sj.refine(scene.tracks, init)
+    assert str(info.value).startswith("refine was started from a reconstruction that had failed hard")
+    assert "RESULTS.bad_init" in str(info.value)
+
+
+def test_refine_from_a_soft_failure_goes_on_and_says_it_recovered():
+    scene = _scene(noise=1e-3)
+    rec = sj.refine(scene.tracks, _with_result(_perturbed(scene), "not_positive_definite"))
+    assert rec.result == RESULTS.successful
+    assert rec.stats.init_result == RESULTS.not_positive_definite
+    assert "started from not_positive_definite: recovered" in rec.stats.summary()
+
+
+def test_refine_never_succeeds_on_coincident_points():
+    """Every point at one pixel: zero cost by collapse is not a success (issue 16)."""
+    rng = np.random.default_rng(0)
+    tracks = jnp.asarray(0.1 + 1e-11 * rng.normal(size=(F, P, 2)))
+    rec = sj.refine(tracks, _perturbed(_scene()), throw=False)
+    assert rec.result == RESULTS.collapsed
+    fact = sj.factorize(tracks, throw=False)
+    assert fact.result == RESULTS.degenerate
+    assert sj.refine(tracks, fact, throw=False).result == RESULTS.bad_init
+
+
+def test_refine_never_succeeds_on_a_static_camera():
+    """The same frame F times: the cameras do not move; refine must not report success (issue 16)."""
+    scene = _scene(noise=1e-4)
+    tracks = jnp.broadcast_to(scene.tracks[:1], scene.tracks.shape)
+    fact = sj.factorize(tracks, throw=False)
+    assert fact.result == RESULTS.rank_deficient
+    assert sj.refine(tracks, fact, throw=False).result == RESULTS.bad_init
+    assert sj.refine(tracks, fact, throw=False, force=True).result == RESULTS.collapsed
+
+
+def test_reject_outliers_does_nothing_on_a_zero_or_nonfinite_mean():
+    scene = _scene()
+    exact = _perturbed(scene, sigma=0.0)
+    out = sj.reject_outliers(scene.tracks, exact)  # round-off only: mean error ~1e-17
+    assert not bool(out.applied) and bool(jnp.all(out.keep))
+    bad = eqx.tree_at(lambda r: r.points, exact, exact.points.at[0].set(jnp.nan))
+    out = sj.reject_outliers(scene.tracks, bad)
+    assert not bool(out.applied) and bool(jnp.all(out.keep))
+    noisy = sj.reject_outliers(_scene(noise=1e-3).tracks, exact)
+    assert bool(noisy.applied)
+
+
+def test_readable_summaries():
+    scene = _scene(noise=1e-3)
+    rec = sj.refine(scene.tracks, _perturbed(scene))
+    text = repr(rec.stats)
+    assert text.startswith("RefineStats(joint/cholesky: RMS reprojection error")
+    assert "result successful" in text
+    assert "px" in rec.stats.summary(focal=1000.0)
+    assert "perspective, 10 frames x 16 points, result successful" in repr(rec)
+    assert "first frame's depth is 1" in rec.summary()
+    assert repr(RESULTS.successful).endswith("RESULTS<successful>")
+    assert "RESULTS<rank_deficient: The registered" in repr(RESULTS.rank_deficient)
+    err = _errors(rec, scene)
+    assert re.match(r"Errors\(rotation [0-9.e-]+ deg, shape [0-9.e-]+, x-y offset", repr(err))
+    batched = jax.vmap(lambda r: r)(jax.tree.map(lambda x: jnp.stack([x, x]), err))
+    assert repr(batched).startswith("Errors(mean of 2: rotation")
+    # under tracing, the default field-by-field repr (no error)
+    jax.jit(lambda r: (repr(r), r)[1])(rec.stats)
+
+
+def test_pixels_are_named():
+    scene = _scene(noise=1e-3)
+    px = sj.denormalize_tracks(scene.tracks, 800.0, (320.0, 240.0))
+    from sfm_jax._checks import PixelCoordinatesWarning
+
+    with pytest.warns(PixelCoordinatesWarning, match="sj.normalize_tracks"):
+        sj.factorize(px, throw=False)
+    with pytest.warns(PixelCoordinatesWarning, match="looks like pixels"):
+        sj.refine(px, _perturbed(scene), throw=False, max_steps=1)
+    # jit and vmap are untouched (nothing concrete to look at)
+    jax.jit(lambda t: sj.factorize(t, throw=False))(px)
+    jax.vmap(lambda t: sj.factorize(t, throw=False).result._value)(px[None])

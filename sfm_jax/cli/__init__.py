@@ -13,8 +13,12 @@ Subcommands:
 Tracks files: see :mod:`sfm_jax.io` (CSV ``frame,point,u,v[,weight]``, NPZ, measurement-matrix text), in
 pixels; the intrinsics come from the options or a JSON sidecar next to the file.
 
-Errors are one line on stderr (``sfm-jax <command>: error: ...``) and exit code 2. The command line runs
-JAX in float64 (``jax_enable_x64``).
+Errors are one line on stderr (``sfm-jax <command>: error: ...``): exit code 2 for bad input (arguments,
+files, an unusable ``--out``, checked before any compute), exit code 1 when a step fails hard (a
+``RESULTS`` code that is not one of ``sfm_jax._results.SOFT_FAILURES``: rank deficient, degenerate,
+non-finite, ...); then no reconstruction file is written. Soft codes (a corrected Q, ...) are warnings.
+The command line runs JAX in float64 (``jax_enable_x64``) and limits OpenBLAS to one thread
+(``sfm_jax.runtime.limit_blas_threads``; ``SFM_JAX_BLAS_THREADS`` to change).
 """
 
 from __future__ import annotations
@@ -31,6 +35,10 @@ MODELS = ("orthographic", "scaled_orthographic", "paraperspective")
 
 class _CLIError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
+
+
+class _StepFailed(Exception):
+    """A pipeline step failed hard: printed as one line, exit code 1."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -105,7 +113,8 @@ def _add_tracks_options(p):
         "--focal",
         type=_positive_float,
         metavar="F",
-        help="focal length in pixels (overrides the JSON sidecar <TRACKS stem>.json)",
+        help="focal length in pixels; required unless a JSON sidecar <TRACKS stem>.json (or the NPZ) gives "
+        "it, which this overrides",
     )
     p.add_argument(
         "--cx", type=_finite_float, metavar="X", help="principal point x in pixels (default: sidecar, else 0)"
@@ -130,7 +139,7 @@ def _add_tracks_options(p):
     p.add_argument(
         "--noise-px",
         type=_nonneg_float,
-        default=1.0,
+        default=None,
         metavar="S",
         help="image noise level in pixels, for the numerical-rank decisions of the uniqueness analysis "
         "(default 1.0)",
@@ -261,11 +270,20 @@ def main(argv=None) -> int:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     import jax
 
+    from ..runtime import limit_blas_threads
+    from ._outputs import OutDirError
+
     jax.config.update("jax_enable_x64", True)
+    limit_blas_threads()
     try:
         _compilation_cache(args)
         return int(args.func(args) or 0)
-    except (_CLIError, ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as err:
+    except _StepFailed as err:
+        print(f"sfm-jax {args.command}: error: {' '.join(str(err).split())}", file=sys.stderr)
+        return 1
+    except (
+        _CLIError, OutDirError, ValueError, FileNotFoundError, IsADirectoryError, PermissionError
+    ) as err:
         message = " ".join(str(err).split()) or type(err).__name__
         print(f"sfm-jax {args.command}: error: {message}", file=sys.stderr)
         return 2
@@ -275,12 +293,12 @@ def main(argv=None) -> int:
 
 
 def _compilation_cache(args):
-    """Turn on the persistent compilation cache (sfm_jax.refine.enable_compilation_cache) unless disabled."""
+    """Turn on the persistent compilation cache (sfm_jax.runtime.enable_compilation_cache) unless disabled."""
     import os
 
     if args.no_cache or os.environ.get("SFM_JAX_NO_CACHE", "") not in ("", "0"):
         return None
-    from ..refine import enable_compilation_cache
+    from ..runtime import enable_compilation_cache
 
     try:
         return enable_compilation_cache(args.cache_dir)
@@ -296,10 +314,11 @@ def _compilation_cache(args):
 
 def _cmd_demo(args) -> int:
     from .. import studies
+    from ._outputs import check_out_dir
 
     kwargs = {} if args.trials is None else {"trials": args.trials}
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_out_dir(out)
     text = studies.demo(out, **kwargs)
     print(text)
     return 0
@@ -307,10 +326,11 @@ def _cmd_demo(args) -> int:
 
 def _cmd_study(args) -> int:
     from .. import plotting, studies
+    from ._outputs import check_out_dir
 
     kwargs = {} if args.trials is None else {"trials": args.trials}
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_out_dir(out)
     table = getattr(studies, args.figure)(**kwargs)
     png = out / f"{args.figure}.png"
     csv = out / f"{args.figure}.csv"
@@ -334,14 +354,17 @@ def _load(args):
         if args.cx is None or args.cy is None:
             raise _CLIError("give both --cx and --cy (the principal point), or neither")
         pp = (args.cx, args.cy)
-    tracks = load_tracks(
-        args.tracks,
-        focal=args.focal,
-        principal_point=pp,
-        aspect=args.aspect,
-        format=args.format,
-        missing=args.missing,
-    )
+    try:
+        tracks = load_tracks(
+            args.tracks,
+            focal=args.focal,
+            principal_point=pp,
+            aspect=args.aspect,
+            format=args.format,
+            missing=args.missing,
+        )
+    except ValueError as err:  # the API's wording of the format option, in the CLI's
+        raise _CLIError(str(err).replace("pass format= one of", "pass --format, one of")) from None
     if tracks.focal is None:
         raise _CLIError(
             f"{args.tracks}: the focal length is not known: pass --focal F (pixels) and --cx/--cy, or write "
@@ -359,17 +382,32 @@ def _complete_block(tracks):
     return tracks.select(points=full).normalized(), int(full.sum())
 
 
+DEFAULT_NOISE_PX = 1.0
+
+
 def _uniqueness(tracks, noise_px):
     """Run sfm_jax.uniqueness.analyze on the complete block; returns (report or None, note)."""
     from .. import uniqueness
 
     sub, count = _complete_block(tracks)
-    if count < 4:
-        return None, f"not checked: only {count} points are seen in every frame (4 needed)"
-    noise = noise_px / tracks.focal
+    if count < 4 or tracks.num_frames < 2:
+        return None, (
+            f"not checked: only {count} points are seen in every one of the {tracks.num_frames} frames "
+            "(at least 4 points in at least 2 frames are needed)"
+        )
+    noise = (DEFAULT_NOISE_PX if noise_px is None else noise_px) / tracks.focal
     report = uniqueness.analyze(sub, noise=noise)
     note = "" if count == tracks.num_points else f" (on the {count} points seen in every frame)"
     return report, note
+
+
+def _solutions(report) -> str:
+    n = getattr(report, "num_solutions", None)
+    if n is None:
+        return "? solutions"
+    if n == float("inf"):
+        return "infinitely many solutions"
+    return f"{int(n)} solution" + ("" if int(n) == 1 else "s")
 
 
 def _cmd_analyze(args) -> int:
@@ -380,11 +418,15 @@ def _cmd_analyze(args) -> int:
         f"{100 * tracks.missing_fraction:.1f}% missing"
     )
     if report is None:
-        print(f"uniqueness: {note}")
-        return 0
+        raise _CLIError(f"{args.tracks}: cannot analyze: {note.removeprefix('not checked: ')}")
     if note:
         print(f"uniqueness analysis{note}:")
-    print(report.summary())
+    text = report.summary()
+    if args.noise_px is None:  # the report says "given": it was the command line's default
+        text = text.replace(
+            "(normalized units, given)", f"(normalized units: the default --noise-px {DEFAULT_NOISE_PX:g})"
+        )
+    print(text)
     return 0
 
 
@@ -446,8 +488,34 @@ def _result_name(result) -> str:
     return list(RESULTS._name_to_item)[int(result._value)]
 
 
+_HINTS = {
+    ("factorize", "degenerate"): "every point is at (nearly) the same image position in each frame",
+    ("refine", "collapsed"): "the refined points project onto one image point, or the cameras do not move",
+}
+
+
+def _check_step(step: str, recon, suffix: str = "") -> None:
+    """Stop on a hard failure (exit code 1); warn on a soft one."""
+    from .._results import RESULTS, is_hard_failure
+
+    name = _result_name(recon.result)
+    if name == "successful":
+        return
+    message = " ".join(RESULTS._index_to_message[int(recon.result._value)].split())
+    if (step, name) in _HINTS:
+        message = f"{_HINTS[step, name]}. {message}"
+    if bool(is_hard_failure(recon.result)):
+        raise _StepFailed(f"{step}{suffix} failed ({name}): {message}")
+    print(f"sfm-jax reconstruct: warning: {step}{suffix}: {name}: {message}", file=sys.stderr)
+
+
 def _solve(tracks, args, progress, suffix=""):
-    """Factorize (and refine) ``tracks``; returns [(stage, Reconstruction), ...]."""
+    """Factorize (and refine) ``tracks``; returns [(stage, Reconstruction), ...].
+
+    Raises:
+        _StepFailed: when a step fails hard (checked after each step, so refine never starts from a hard
+            failure).
+    """
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -462,25 +530,48 @@ def _solve(tracks, args, progress, suffix=""):
     again = "re-" if suffix else ""
     with progress(f"factorize ({args.model}){suffix}", key=f"{again}factorize"):
         recon = jax.block_until_ready(factorization.factorize(tn, args.model, throw=False, **kw))
+    _check_step("factorize", recon, suffix)
     stages = [("factorize", recon)]
     if args.refine:
-        from .. import refine as refine_mod
+        from ..refinement import refine
 
         scale = None if args.loss_scale is None else args.loss_scale / tracks.focal
         with progress(f"refine ({args.method}, {args.loss} loss){suffix}", key=f"{again}refine"):
-            refined = refine_mod.refine(
+            refined = refine(
                 tn, recon, mask=mask, method=args.method, loss=args.loss, loss_scale=scale, throw=False
             )
             refined = jax.block_until_ready(refined)
+        _check_step("refine", refined, suffix)
         stages.append(("refine", refined))
     return stages
 
 
+def _check_size(tracks, command: str):
+    if tracks.num_frames < 3 or tracks.num_points < 4:
+        raise _CLIError(
+            f"{tracks.source}: {tracks.num_frames} frames x {tracks.num_points} points: {command} needs at "
+            "least 3 frames and 4 points"
+        )
+
+
 def _cmd_reconstruct(args) -> int:
+    from ._outputs import check_out_dir, remove_created
+
+    out = Path(args.out) if args.out else Path("out") / Path(args.tracks).stem
+    created = check_out_dir(out)  # before any compute
+    try:
+        return _reconstruct(args, out)
+    except BaseException:
+        remove_created(created)  # only the directories this run made, if still empty
+        raise
+
+
+def _reconstruct(args, out: Path) -> int:
     import jax.numpy as jnp
     import numpy as np
 
     from .. import io as sio
+    from ._outputs import remove_stale
 
     n_stages = (
         2
@@ -490,10 +581,10 @@ def _cmd_reconstruct(args) -> int:
     )
     progress = _Progress(n_stages, args.quiet)
     lines = []
-    out = Path(args.out) if args.out else Path("out") / Path(args.tracks).stem
 
     with progress("load", announce=False):  # a load error is the only line on stderr
         tracks = _load(args)
+        _check_size(tracks, "reconstruct")
     lines.append(
         f"tracks      {args.tracks}: {tracks.num_frames} frames x {tracks.num_points} points, "
         f"{int(tracks.mask.sum())} observations, {100 * tracks.missing_fraction:.1f}% missing"
@@ -514,8 +605,7 @@ def _cmd_reconstruct(args) -> int:
         if report is None:
             lines.append(f"uniqueness  {note}")
         else:
-            count = getattr(report, "num_solutions", "?")
-            lines.append(f"uniqueness  case {report.case!r}, {count} solution(s){note}")
+            lines.append(f"uniqueness  case {report.case!r}, {_solutions(report)}{note}")
             if report.case != "general":
                 print(
                     f"sfm-jax reconstruct: warning: the data do not determine shape and motion (case "
@@ -524,45 +614,55 @@ def _cmd_reconstruct(args) -> int:
                 )
 
     def describe(stages, used, label=""):
+        previous = None
         for name, r in stages:
+            code = _result_name(r.result)
+            status = code if code == "successful" else f"{code}, a warning"
+            if name == "refine" and previous not in (None, "successful"):
+                status += f"; {'recovered' if code == 'successful' else 'not recovered'} from {previous}"
             lines.append(
                 f"{name:<11} {r.model}{label}: RMS reprojection error {_rms_px(used, r):.3f} px per "
-                f"coordinate (result: {_result_name(r.result)})"
+                f"coordinate (result: {status})"
             )
+            previous = code
 
     stages = _solve(tracks, args, progress)
     describe(stages, tracks)
     final, used, keep = stages[-1][1], tracks, np.ones(tracks.num_points, dtype=bool)
     if not args.no_reject:
-        from .. import refine as refine_mod
+        from ..outliers import reject_outliers
 
         with progress(f"reject outliers (factor {args.reject_factor:g})", key="reject"):
             mask = None if bool(tracks.mask.all()) else jnp.asarray(tracks.mask)
-            rejection = refine_mod.reject_outliers(
-                tracks.normalized(fill=0.0), final, factor=args.reject_factor, mask=mask
-            )
+            tn = tracks.normalized(fill=0.0)
+            rejection = reject_outliers(tn, final, factor=args.reject_factor, mask=mask)
             keep = np.asarray(rejection.keep, dtype=bool)
         dropped = np.nonzero(~keep)[0]
         ids = ", ".join(str(int(tracks.point_ids[i])) for i in dropped[:12])
         more = "" if dropped.size <= 12 else f", ... ({dropped.size} in all)"
-        lines.append(
-            f"rejection   {dropped.size} of {tracks.num_points} features over {args.reject_factor:g}x the "
-            f"average error (section 7.1)" + (f": points {ids}{more}" if dropped.size else "")
-        )
+        if not bool(np.asarray(rejection.applied)):
+            lines.append("rejection   skipped: the mean reprojection error is zero or not finite (7.1)")
+        else:
+            lines.append(
+                f"rejection   {dropped.size} of {tracks.num_points} features over {args.reject_factor:g}x "
+                f"the average error (section 7.1)" + (f": points {ids}{more}" if dropped.size else "")
+            )
         if not dropped.size:  # nothing to re-solve
             progress.total -= 2 if args.refine else 1
         else:
             used = tracks.select(points=keep)
             if int(used.mask.sum(axis=0).min()) < 2 or used.num_points < 4:
-                raise _CLIError("outlier rejection left too few features to re-solve; try --no-reject")
+                raise _StepFailed(
+                    "outlier rejection failed (insufficient_data): it left too few features to re-solve; "
+                    "try --no-reject"
+                )
             stages = _solve(used, args, progress, " on the kept features")
             describe(stages, used, " on the kept features")
             final = stages[-1][1]
     if not np.all(np.isfinite(np.asarray(final.points))):
-        raise _CLIError(f"the reconstruction is not finite (result: {_result_name(final.result)})")
+        raise _StepFailed(f"{stages[-1][0]} failed (nonfinite): the reconstruction is not finite")
 
     with progress("save"):
-        out.mkdir(parents=True, exist_ok=True)
         written = [
             sio.save_reconstruction(out / "reconstruction.npz", final),
             sio.save_reconstruction(out / "reconstruction.json", final),
@@ -582,9 +682,13 @@ def _cmd_reconstruct(args) -> int:
             plots.plot_views(final, out / "views.png", title=title)
             plots.plot_rotation_angles({final.model: final}, out / "rotations.png", title=title)
             written += [out / "views.png", out / "rotations.png"]
+        written.append(out / "report.txt")
+        removed = remove_stale(out, written)
     times = ", ".join(f"{k} {v:.2f}" for k, v in progress.times.items())
     lines.append(f"time (s)    {times} (first calls include JIT compilation)")
     lines.append(f"wrote       {', '.join(str(p) for p in written)}")
+    if removed:
+        lines.append(f"removed     {', '.join(removed)}: stale, from an earlier run into {out}")
     text = "\n".join(lines)
     (out / "report.txt").write_text(text + "\n")
     print(text)

@@ -52,6 +52,7 @@ import numpy as np
 from .._results import RESULTS
 from ..camera import denormalize_tracks, normalize_tracks
 from ..reconstruction import Reconstruction
+from ._files import file_errors, read_text, require_file, umask_mode, warn_float32_once
 
 __all__ = [
     "Tracks",
@@ -144,6 +145,7 @@ class Tracks(eqx.Module):
                 f"the focal length{where} is not known: pass focal=... (CLI: --focal) or write a sidecar "
                 '{"focal": ..., "principal_point": [cx, cy]} next to the file'
             )
+        warn_float32_once("Tracks.normalized()")
         pixels = jnp.asarray(np.nan_to_num(self.pixels))
         out = normalize_tracks(pixels, self.focal, self.principal_point, self.aspect)
         mask = jnp.asarray(self.mask)[..., None]
@@ -274,6 +276,7 @@ def sidecar_path(path) -> Path:
     return path.with_suffix(".json")
 
 
+@file_errors
 def load_intrinsics(path) -> dict:
     """Read a JSON intrinsics sidecar: ``{"focal": l, "principal_point": [cx, cy], "aspect": a}``.
 
@@ -284,8 +287,9 @@ def load_intrinsics(path) -> dict:
         ValueError: naming the file for invalid JSON, an unknown key or a bad value.
     """
     path = Path(path)
+    require_file(path)
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(read_text(path))
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: line {err.lineno}: not valid JSON ({err.msg})") from None
     if not isinstance(data, dict):
@@ -322,6 +326,7 @@ def save_intrinsics(path, focal=None, principal_point=None, aspect=None, note=No
     return path
 
 
+@file_errors
 def load_tracks(
     path,
     *,
@@ -353,8 +358,7 @@ def load_tracks(
     """
     path = Path(path)
     fmt = _detect_format(path, format, "load_tracks")
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
+    require_file(path)
     intr = {"focal": None, "principal_point": (0.0, 0.0), "aspect": 1.0}
     first_line = None
     if fmt == "csv":
@@ -408,35 +412,35 @@ def _parse_float(path, lineno, text, name):
 def _read_csv(path: Path):
     header = None
     frames, points, us, vs, ws, lines = [], [], [], [], [], []
-    with open(path, newline="") as fh:
-        for lineno, raw in enumerate(fh, start=1):
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            cells = [c.strip() for c in line.split(",")]
-            if header is None:
-                header = [c.lower() for c in cells]
-                if header not in (["frame", "point", "u", "v"], ["frame", "point", "u", "v", "weight"]):
-                    raise ValueError(
-                        f"{path}: line {lineno}: header must be 'frame,point,u,v' or "
-                        f"'frame,point,u,v,weight'; got {line!r}"
-                    )
-                continue
-            if len(cells) != len(header):
+    text_lines = read_text(path).splitlines()
+    for lineno, raw in enumerate(text_lines, start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        if header is None:
+            header = [c.lower() for c in cells]
+            if header not in (["frame", "point", "u", "v"], ["frame", "point", "u", "v", "weight"]):
                 raise ValueError(
-                    f"{path}: line {lineno}: expected {len(header)} comma-separated values "
-                    f"({','.join(header)}); got {len(cells)}"
+                    f"{path}: line {lineno}: header must be 'frame,point,u,v' or "
+                    f"'frame,point,u,v,weight'; got {line!r}"
                 )
-            frames.append(_parse_int(path, lineno, cells[0], "frame"))
-            points.append(_parse_int(path, lineno, cells[1], "point"))
-            us.append(_parse_float(path, lineno, cells[2], "u"))
-            vs.append(_parse_float(path, lineno, cells[3], "v"))
-            if len(header) == 5:
-                w = _parse_float(path, lineno, cells[4], "weight")
-                if w < 0:
-                    raise ValueError(f"{path}: line {lineno}: weight must be >= 0; got {cells[4]!r}")
-                ws.append(w)
-            lines.append(lineno)
+            continue
+        if len(cells) != len(header):
+            raise ValueError(
+                f"{path}: line {lineno}: expected {len(header)} comma-separated values "
+                f"({','.join(header)}); got {len(cells)}"
+            )
+        frames.append(_parse_int(path, lineno, cells[0], "frame"))
+        points.append(_parse_int(path, lineno, cells[1], "point"))
+        us.append(_parse_float(path, lineno, cells[2], "u"))
+        vs.append(_parse_float(path, lineno, cells[3], "v"))
+        if len(header) == 5:
+            w = _parse_float(path, lineno, cells[4], "weight")
+            if w < 0:
+                raise ValueError(f"{path}: line {lineno}: weight must be >= 0; got {cells[4]!r}")
+            ws.append(w)
+        lines.append(lineno)
     if header is None:
         raise ValueError(f"{path}: empty file: expected a header 'frame,point,u,v' and observations")
     if not frames:
@@ -543,25 +547,25 @@ def _read_npz(path: Path):
 
 def _read_matrix(path: Path, missing):
     rows, linenos = [], []
-    with open(path) as fh:
-        for lineno, raw in enumerate(fh, start=1):
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            cells = line.replace(",", " ").split()
-            values = []
-            for c in cells:
-                try:
-                    values.append(float(c))
-                except ValueError:
-                    raise ValueError(f"{path}: line {lineno}: bad number {c!r}") from None
-            if rows and len(values) != len(rows[0]):
-                raise ValueError(
-                    f"{path}: line {lineno}: ragged row: {len(values)} values where the first row "
-                    f"(line {linenos[0]}) has {len(rows[0])}"
-                )
-            rows.append(values)
-            linenos.append(lineno)
+    text_lines = read_text(path).splitlines()
+    for lineno, raw in enumerate(text_lines, start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        cells = line.replace(",", " ").split()
+        values = []
+        for c in cells:
+            try:
+                values.append(float(c))
+            except ValueError:
+                raise ValueError(f"{path}: line {lineno}: bad number {c!r}") from None
+        if rows and len(values) != len(rows[0]):
+            raise ValueError(
+                f"{path}: line {lineno}: ragged row: {len(values)} values where the first row "
+                f"(line {linenos[0]}) has {len(rows[0])}"
+            )
+        rows.append(values)
+        linenos.append(lineno)
     if not rows:
         raise ValueError(f"{path}: empty file: expected a measurement matrix W (2F rows, P columns)")
     W = np.asarray(rows, dtype=np.float64)
@@ -853,6 +857,7 @@ def save_reconstruction(path, recon: Reconstruction, *, format: str | None = Non
     return path
 
 
+@file_errors
 def load_reconstruction(path, *, format: str | None = None) -> Reconstruction:
     """Load a reconstruction written by :func:`save_reconstruction` (NPZ or JSON).
 
@@ -865,21 +870,22 @@ def load_reconstruction(path, *, format: str | None = None) -> Reconstruction:
         raise ValueError(
             f"`load_reconstruction(path=...)` must end in .npz or .json (or pass format=); got {path}"
         )
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
+    require_file(path)
     try:
         if fmt == "npz":
             with np.load(path, allow_pickle=False) as npz:
                 arrays = {k: npz[k] for k in npz.files}
             meta = json.loads(str(arrays.pop("__meta__")))
         else:
-            doc = json.loads(path.read_text())
+            doc = json.loads(read_text(path))
             meta = doc["meta"]
             arrays = {k: np.asarray(v["data"], dtype=v["dtype"]) for k, v in doc["arrays"].items()}
     except (KeyError, ValueError, OSError, TypeError) as err:
         raise ValueError(f"{path}: not a saved sfm_jax reconstruction ({err})") from None
     if meta.get("format") != _FORMAT_TAG:
         raise ValueError(f"{path}: not a saved sfm_jax reconstruction (format tag {meta.get('format')!r})")
+    if any(np.asarray(a).dtype == np.float64 for a in arrays.values()):
+        warn_float32_once("load_reconstruction")
     try:
         return _recon_from_arrays("", arrays, meta)
     except ValueError as err:
@@ -934,10 +940,12 @@ def save_ply(path, recon: Reconstruction, *, cameras: bool = True, path_edges: b
     return path
 
 
+@file_errors
 def load_ply(path) -> tuple[np.ndarray, np.ndarray]:
     """Read an ASCII PLY written by :func:`save_ply`: vertices ``(N, 3)`` and colours ``(N, 3)`` uint8."""
     path = Path(path)
-    text = path.read_text().splitlines()
+    require_file(path)
+    text = read_text(path).splitlines()
     if not text or text[0].strip() != "ply":
         raise ValueError(f"{path}: line 1: not a PLY file")
     n, end = None, None
@@ -973,6 +981,7 @@ def _atomic_write_text(path: Path, text: str) -> None:
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
+        os.chmod(tmp, umask_mode())  # mkstemp makes 0600; other outputs follow the umask
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -986,6 +995,7 @@ def _atomic_write_npz(path: Path, arrays: dict) -> None:
     os.close(fd)
     try:
         np.savez(tmp, **arrays)
+        os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -1,15 +1,55 @@
-"""Execute every notebook under notebooks/ with small trial counts (their default).
+"""The notebooks under notebooks/: stored executed with their figures, and they re-execute.
 
-Each notebook reads ``SFM_JAX_NOTEBOOK_SCALE`` (default 1) to scale its trial counts up; the test suite
-runs them at the default. Outputs are not committed; execution happens in a temporary directory.
+``test_stored_notebook_has_outputs_and_figures`` reads the stored files (no kernel): a reader on a code
+host sees every figure. ``test_notebook_runs`` re-executes each notebook in a Jupyter kernel with the
+kernel's own backend (the inline backend, as in Jupyter; ``MPLBACKEND`` is removed, not forced to Agg, which
+would hide figures that do not display) and checks that every figure cell produced an ``image/png``.
+Each notebook reads ``SFM_JAX_NOTEBOOK_SCALE`` (default 1) to scale its trial counts up. Re-store them with
+``jupyter nbconvert --to notebook --execute --inplace notebooks/*.ipynb`` (x64 is on in each first cell).
 """
 
 import os
+import re
 from pathlib import Path
 
 import pytest
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+
+#: A cell that makes a figure: an sj.plotting call or a pyplot figure.
+FIGURE_CALL = re.compile(r"sj\.plotting\.(fig5|fig6|plot_\w+)\(|plt\.(subplots|figure)\(")
+
+
+def _code_cells(nb):
+    return [cell for cell in nb.cells if cell.cell_type == "code"]
+
+
+def _figure_cells(nb):
+    return [cell for cell in _code_cells(nb) if FIGURE_CALL.search(cell.source)]
+
+
+def _has_png(cell) -> bool:
+    return any("image/png" in out.get("data", {}) for out in cell.get("outputs", ()))
+
+
+def _check_figures(nb, name):
+    cells = _figure_cells(nb)
+    assert cells, f"{name}: no figure cell found"
+    for cell in cells:
+        assert _has_png(cell), f"{name}: a figure cell has no image/png output:\n{cell.source[:300]}"
+    for cell in _code_cells(nb):
+        errors = [o for o in cell.get("outputs", ()) if o.get("output_type") == "error"]
+        assert not errors, f"{name}: a cell raised {errors[0].get('ename')}"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_stored_notebook_has_outputs_and_figures(path):
+    nbformat = pytest.importorskip("nbformat")
+    nb = nbformat.read(path, as_version=4)
+    assert all(cell.get("execution_count") for cell in _code_cells(nb)), f"{path.name} is not executed"
+    first = _code_cells(nb)[0]
+    assert "jax_enable_x64" in first.source, f"{path.name}: the first code cell must enable x64"
+    _check_figures(nb, path.name)
 
 
 @pytest.mark.notebook
@@ -17,16 +57,15 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 def test_notebook_runs(path, tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
-    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel's inline backend, as a Jupyter user has
     monkeypatch.setenv("PYTHONWARNINGS", "ignore")
     os.environ.setdefault("SFM_JAX_NOTEBOOK_SCALE", "1")
     nb = nbformat.read(path, as_version=4)
-    assert not any(cell.get("outputs") for cell in nb.cells if cell.cell_type == "code"), (
-        f"{path.name} has committed outputs; clear them"
-    )
-    first = next(cell for cell in nb.cells if cell.cell_type == "code")
-    assert "jax_enable_x64" in first.source, f"{path.name}: the first code cell must enable x64"
+    for cell in _code_cells(nb):  # run from scratch
+        cell.outputs = []
+        cell.execution_count = None
     client = nbclient.NotebookClient(
-        nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
+        nb, timeout=1800, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
     )
     client.execute()
+    _check_figures(nb, path.name)

@@ -69,3 +69,48 @@ def test_bad_table():
         plotting.fig5({"depth": [1.0]})
     with pytest.raises(ValueError, match="missing"):
         plotting.fig6(studies.Table({"x": [1.0]}))
+
+
+def _distant_reconstruction():
+    """A hand-made distant scene: points of radius 0.01 around the origin, cameras 1 away on a path."""
+    import jax.numpy as jnp
+
+    import sfm_jax as sj
+
+    rng = np.random.default_rng(0)
+    F, P = 8, 20
+    pts = 0.01 * rng.normal(size=(P, 3))
+    ang = np.linspace(0, 0.5, F)
+    R = np.stack([[[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]] for a in ang])
+    pos = -R[:, 2] * 1.0  # t_f = -z_f k_f with depth 1
+    return sj.Reconstruction(
+        rotations=jnp.asarray(R), positions=jnp.asarray(pos), points=jnp.asarray(pts), depths=jnp.ones(F),
+        M=jnp.zeros((2 * F, 3)), T=jnp.zeros(2 * F), singular_values=jnp.ones(3), Q=jnp.eye(3),
+        result=sj.RESULTS.successful, model="paraperspective",
+    )
+
+
+def test_figures_display_in_ipython_without_pyplot():
+    """A returned figure renders as PNG in IPython even before any pyplot call (issue 16)."""
+    IPython = pytest.importorskip("IPython")
+    from IPython.core.formatters import PNGFormatter
+
+    fig = plotting.fig5(_fake_fig5())
+    png = PNGFormatter()(fig)  # what Jupyter's display machinery calls for image/png
+    assert isinstance(png, bytes) and png.startswith(b"\x89PNG")
+    assert IPython is not None
+    views = plotting.plot_views(_distant_reconstruction())
+    assert PNGFormatter()(views).startswith(b"\x89PNG")
+
+
+def test_views_frame_a_distant_scene_and_state_units(tmp_path):
+    fig = plotting.plot_views(_distant_reconstruction(), tmp_path / "v.png")
+    top, side = fig.axes[0], fig.axes[1]
+    insets = [a for ax in (top, side) for a in ax.child_axes if a.get_title() == "points"]
+    assert len(insets) == 2  # the two scene panels each frame the points in an inset
+    for inset in insets:
+        x0, x1 = inset.get_xlim()
+        assert x1 - x0 < 0.2  # zoomed on the points (radius 0.01), not the camera path (size ~1)
+    assert "first frame's depth is 1" in fig._suptitle.get_text()
+    labels = top.get_legend_handles_labels()[1]
+    assert "camera centres" in labels and "first frame" in labels and "viewing direction k_f" in labels

@@ -5,8 +5,8 @@ right, y down, z along the optical axis, away from the camera), origin at the po
 view* looks down on the x-z plane (x to the right, depth z up the page, camera path below the object);
 the *side view* shows depth z to the right against height -y (up).
 
-The figures are built with :class:`matplotlib.figure.Figure` (no pyplot state), returned, and written to
-``path`` when one is given; Jupyter displays a returned figure.
+The figures are built without pyplot (no global state), returned, and written to ``path`` when one is given;
+Jupyter displays a returned figure (``sfm_jax.plotting._figure``: a ``Figure`` with ``_repr_png_``).
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ __all__ = ["plot_views", "plot_top_views", "plot_rotation_angles", "rotation_ang
 
 
 def _figure(nrows, ncols, size):
-    from matplotlib.figure import Figure
+    from ._figure import new_figure
 
-    fig = Figure(figsize=size, layout="constrained")
+    fig = new_figure(figsize=size, layout="constrained")
     axes = fig.subplots(nrows, ncols, squeeze=False)
     return fig, axes
 
@@ -48,7 +48,7 @@ def _draw(ax, points, positions, rotations, a, b, sign_b, keep, arrow, cameras=T
         pts = pts[keep]
     ax.scatter(pts[:, a], sign_b * pts[:, b], s=6, c="0.3", label="points")
     if cameras:
-        ax.plot(cams[:, a], sign_b * cams[:, b], "-", c="tab:red", lw=1.2, label="camera path")
+        ax.plot(cams[:, a], sign_b * cams[:, b], ".-", c="tab:red", lw=1.2, ms=3, label="camera centres")
         ax.plot(cams[:1, a], sign_b * cams[:1, b], "o", c="tab:red", ms=5, label="first frame")
     if cameras and arrow and rotations is not None:  # viewing directions k_f, every few frames
         R = np.asarray(rotations)
@@ -65,8 +65,10 @@ def _draw(ax, points, positions, rotations, a, b, sign_b, keep, arrow, cameras=T
             scale=1.0,
             color="tab:red",
             width=0.004,
+            label="viewing direction k_f",
         )
     ax.set_aspect("equal", adjustable="datalim")
+    ax.locator_params(nbins=5)
     ax.grid(True, lw=0.3)
 
 
@@ -89,6 +91,7 @@ def plot_views(recon, path=None, *, title=None, keep=None, arrows=True):
     """
     fig, axes = _figure(2, 2, (10, 9))
     keep = None if keep is None else np.asarray(keep, dtype=bool)
+    pts, cams = np.asarray(recon.points), np.asarray(recon.positions)
     for row, cameras in ((0, True), (1, False)):
         top, side = axes[row]
         _draw(top, recon.points, recon.positions, recon.rotations, 0, 2, 1.0, keep, arrows, cameras)
@@ -100,9 +103,36 @@ def plot_views(recon, path=None, *, title=None, keep=None, arrows=True):
         what = "scene" if cameras else "points"
         top.set_title(f"top view ({what})")
         side.set_title(f"side view ({what})")
+        if cameras:  # a distant scene: the points are a dot beside the camera path; frame them in an inset
+            for ax, (a, b, sign) in ((top, (0, 2, 1.0)), (side, (2, 1, -1.0))):
+                _inset_if_small(ax, pts, cams, a, b, sign, keep)
     axes[0, 0].legend(loc="best", fontsize=7)
-    fig.suptitle(title if title is not None else f"{recon.model} reconstruction")
+    units = (
+        "units: those of the data (orthographic: no depth)"
+        if recon.model == "orthographic"
+        else "units: the first frame's depth is 1"
+    )
+    fig.suptitle((title if title is not None else f"{recon.model} reconstruction") + f"\n({units})")
     return _save(fig, path)
+
+
+#: The scene panels of :func:`plot_views` get an inset on the points when these span less than this fraction
+#: of the panel.
+INSET_BELOW = 0.1
+
+
+def _inset_if_small(ax, pts, cams, a, b, sign, keep):
+    both = np.concatenate([pts[:, [a, b]], cams[:, [a, b]]])
+    scene = max(np.ptp(both[:, 0]), np.ptp(both[:, 1]), 1e-300)
+    own = max(np.ptp(pts[:, a]), np.ptp(pts[:, b]))
+    if own >= INSET_BELOW * scene or own == 0:
+        return None
+    inset = ax.inset_axes((0.58, 0.58, 0.4, 0.4))
+    _draw(inset, pts, cams, None, a, b, sign, keep, False, cameras=False)
+    inset.set_title("points", fontsize=7)
+    inset.tick_params(labelsize=6)
+    ax.indicate_inset_zoom(inset, edgecolor="0.4")
+    return inset
 
 
 def plot_top_views(recons, path=None, *, title=None, cameras=False, arrows=True):

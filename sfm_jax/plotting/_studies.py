@@ -36,7 +36,6 @@ def _as_table(table):
 
 def _figure(table, series: str, label, title: str, path):
     """A 2 x 2 figure of the four errors against depth (log-log), one line per value of ``series``."""
-    from matplotlib.figure import Figure
     from matplotlib.ticker import FixedFormatter, FixedLocator, NullFormatter
 
     from ..studies import ERRORS, summarize
@@ -46,7 +45,9 @@ def _figure(table, series: str, label, title: str, path):
     if missing:
         raise ValueError(f"`table` must have columns 'depth' and {series!r}; missing {missing}")
     summary = table if "trials" in table and "trial" not in table else summarize(table, (series, "depth"))
-    fig = Figure(figsize=(10, 7.5), layout="constrained")
+    from ._figure import new_figure
+
+    fig = new_figure(figsize=(10, 7.5), layout="constrained")
     axes = fig.subplots(2, 2).ravel()
     values = summary.unique(series)
     for ax, err in zip(axes, ERRORS, strict=True):

@@ -36,21 +36,21 @@ def check_out_dir(out: Path, option: str = "--out") -> list[Path]:
         OutDirError: naming ``option`` and the reason.
     """
     out = Path(out)
+    limit = _name_max(out)
     for part in out.parts:
-        limit = _name_max(out)
         if len(os.fsencode(part)) > limit:
             raise OutDirError(
                 f"{option} {_short(out)}: the name {_short(Path(part))} is longer than {limit} bytes"
             )
     probe = out
-    while not probe.exists() and probe != probe.parent:
+    while not _exists(probe) and probe != probe.parent:
         probe = probe.parent
-    if probe.exists() and not probe.is_dir():
+    if _exists(probe) and not probe.is_dir():
         what = "is" if probe == out else f"goes through {probe}, which is"
         raise OutDirError(f"{option} {_short(out)}: {what} a file, not a directory")
     missing = []
     p = out
-    while not p.exists() and p != p.parent:
+    while not _exists(p) and p != p.parent:
         missing.append(p)
         p = p.parent
     created = []
@@ -89,9 +89,17 @@ def remove_stale(out: Path, written: list[Path], candidates=RECONSTRUCT_OUTPUTS)
     return removed
 
 
+def _exists(path: Path) -> bool:
+    try:
+        os.stat(path)
+    except OSError:  # missing, through a file, a name too long, ...
+        return False
+    return True
+
+
 def _name_max(path: Path) -> int:
     probe = Path(path)
-    while not probe.exists() and probe != probe.parent:
+    while not _exists(probe) and probe != probe.parent:
         probe = probe.parent
     try:
         return int(os.pathconf(probe if probe.is_dir() else probe.parent, "PC_NAME_MAX"))

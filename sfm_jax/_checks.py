@@ -74,10 +74,12 @@ def warn_if_pixels(fn: str, tracks, mask=None) -> None:
     """
     if not (is_concrete(tracks) and (mask is None or is_concrete(mask))):
         return
-    ok = jnp.isfinite(tracks)
+    # numpy on the host: inside a trace (a concrete constant under jit) jnp would make tracers
+    values = np.abs(np.asarray(tracks))
+    ok = np.isfinite(values)
     if mask is not None:
-        ok = ok & jnp.asarray(mask, bool)[..., None]
-    largest = float(jnp.max(jnp.where(ok, jnp.abs(tracks), 0.0), initial=0.0))
+        ok = ok & np.asarray(mask, bool)[..., None]
+    largest = float(np.max(np.where(ok, values, 0.0), initial=0.0))
     if largest > PIXEL_LIKE:
         import warnings
 

@@ -43,6 +43,7 @@ import json
 import math
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import equinox as eqx
@@ -492,7 +493,7 @@ def _check_observations(path, mask, pids, first_line=None):
 
 def _read_npz(path: Path):
     try:
-        with np.load(path, allow_pickle=False) as npz:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as npz:  # fh: closed on errors too
             data = {k: npz[k] for k in npz.files}
     except Exception as err:  # zipfile / pickle / format errors
         raise ValueError(f"{path}: not a readable NPZ file ({err})") from None
@@ -873,17 +874,18 @@ def load_reconstruction(path, *, format: str | None = None) -> Reconstruction:
     require_file(path)
     try:
         if fmt == "npz":
-            with np.load(path, allow_pickle=False) as npz:
+            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as npz:
                 arrays = {k: npz[k] for k in npz.files}
             meta = json.loads(str(arrays.pop("__meta__")))
         else:
             doc = json.loads(read_text(path))
             meta = doc["meta"]
             arrays = {k: np.asarray(v["data"], dtype=v["dtype"]) for k, v in doc["arrays"].items()}
-    except (KeyError, ValueError, OSError, TypeError) as err:
+    except (KeyError, ValueError, OSError, TypeError, AttributeError, EOFError, zipfile.BadZipFile) as err:
         raise ValueError(f"{path}: not a saved sfm_jax reconstruction ({err})") from None
-    if meta.get("format") != _FORMAT_TAG:
-        raise ValueError(f"{path}: not a saved sfm_jax reconstruction (format tag {meta.get('format')!r})")
+    if not isinstance(meta, dict) or meta.get("format") != _FORMAT_TAG:
+        tag = meta.get("format") if isinstance(meta, dict) else None
+        raise ValueError(f"{path}: not a saved sfm_jax reconstruction (format tag {tag!r})")
     if any(np.asarray(a).dtype == np.float64 for a in arrays.values()):
         warn_float32_once("load_reconstruction")
     try:
@@ -960,14 +962,24 @@ def load_ply(path) -> tuple[np.ndarray, np.ndarray]:
             break
     if n is None or end is None:
         raise ValueError(f"{path}: no vertex element or no end_header")
+    if n < 0 or len(text) < end + 1 + n:
+        have = len(text) - end - 1
+        raise ValueError(f"{path}: the header announces {n} vertices; the file has {have} lines after it")
     rows = []
     for i in range(end + 1, end + 1 + n):
         parts = text[i].split()
         if len(parts) != 6:
             raise ValueError(f"{path}: line {i + 1}: expected 6 values (x y z r g b); got {len(parts)}")
         rows.append(parts)
-    arr = np.asarray(rows, dtype=object)
-    return arr[:, :3].astype(np.float64), arr[:, 3:].astype(np.uint8)
+    arr = np.asarray(rows, dtype=object).reshape(-1, 6)
+    try:
+        xyz = arr[:, :3].astype(np.float64)
+        rgb = arr[:, 3:].astype(np.int64)
+    except (ValueError, OverflowError) as err:
+        raise ValueError(f"{path}: a vertex line has a bad number ({err})") from None
+    if np.any((rgb < 0) | (rgb > 255)):
+        raise ValueError(f"{path}: colours must be integers 0..255")
+    return xyz, rgb.astype(np.uint8)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -649,3 +649,21 @@ def test_covariance_matches_monte_carlo():
     assert po.covariance.shape == (8, 8) and np.all(np.isfinite(po.covariance))
     with pytest.raises(ValueError, match="noise"):
         fl.covariance(xy, uv, np.ones(7), f)
+
+
+def test_throw_outside_jit_is_one_plain_exception():
+    """Eager throw=True raises a ResultError whose message is the result's text (not JAX's CpuCallback)."""
+    import jax
+
+    from sfm_jax._results import ResultError
+
+    xy = np.array([[0.1, 0.2], [0.3, -0.1], [-0.2, 0.05], [0.4, 0.4]])
+    w = np.array([1.0, 1.0, 1.0, 0.0])  # 3 weighted points: fewer than the 4 needed
+    with pytest.raises(ResultError) as info:
+        fl.fit(xy, np.zeros_like(xy), w, throw=True)
+    assert str(info.value).startswith("Too few observations")
+    assert "RESULTS.insufficient_data, from fit" in str(info.value)
+    with pytest.raises(ResultError, match="uninformative"):
+        fl.recover(fl.FlowParameters(*([0.0] * 8)), 2.0, throw=True)
+    with pytest.raises(Exception, match="Too few observations"):  # under a user's jit: at run time
+        jax.block_until_ready(jax.jit(lambda a: fl.fit(a, jnp.zeros_like(a), w, throw=True).rms)(xy))

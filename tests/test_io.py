@@ -367,3 +367,68 @@ def test_load_tracks_labels_and_comments(tmp_path):
     np.testing.assert_array_equal(t.point_ids, [10, 30])
     np.testing.assert_array_equal(t.pixels[0, 1], [3, 4])  # frame 3, point 30
     np.testing.assert_array_equal(t.pixels[1, 0], [5, 6])  # frame 7, point 10
+
+
+# ------------------------------------------------------------------ issue 16: readable failures, modes
+
+
+def test_float64_files_without_x64_warn_once(tmp_path):
+    """Without x64, loading float64 data would silently round to float32: it warns, once per kind."""
+    import subprocess
+    import sys
+
+    rec_path = tmp_path / "r.npz"
+    tracks_path = tmp_path / "t.csv"
+    code = f"""
+import warnings
+import numpy as np
+import jax.numpy as jnp
+import sfm_jax as sj
+rec = sj.Reconstruction(rotations=jnp.zeros((2, 3, 3)), positions=jnp.zeros((2, 3)), points=jnp.zeros((4, 3)),
+    depths=jnp.ones(2), M=jnp.zeros((4, 3)), T=jnp.zeros(4), singular_values=jnp.ones(4), Q=jnp.eye(3),
+    result=sj.RESULTS.successful)
+sj.io.save_reconstruction({str(rec_path)!r}, rec)
+t = sj.io.tracks_from_normalized(np.random.default_rng(0).uniform(size=(3, 4, 2)), 500.0)
+sj.io.save_tracks({str(tracks_path)!r}, t)
+with warnings.catch_warnings(record=True) as w:
+    warnings.simplefilter("always")
+    sj.io.load_reconstruction({str(rec_path)!r}); sj.io.load_reconstruction({str(rec_path)!r})
+    tr = sj.io.load_tracks({str(tracks_path)!r}); tr.normalized(); tr.normalized()
+msgs = [str(x.message) for x in w if "x64" in str(x.message)]
+assert len(msgs) == 2, msgs
+assert msgs[0].startswith("load_reconstruction: the float64 values become float32"), msgs
+assert msgs[1].startswith("Tracks.normalized()"), msgs
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_not_text_and_directories_are_named(tmp_path):
+    png = tmp_path / "t.csv"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x01")
+    with pytest.raises(ValueError, match=r"t\.csv: not a text file \(it looks like a PNG image\)"):
+        sj.io.load_tracks(png, focal=1.0)
+    binary = tmp_path / "w.txt"
+    binary.write_bytes(b"1 2\n\xff\xfe")
+    with pytest.raises(ValueError, match=r"w\.txt: not a text file \(byte 0xff at offset 4"):
+        sj.io.load_tracks(binary)
+    (tmp_path / "d.csv").mkdir()
+    with pytest.raises(IsADirectoryError, match=r"d\.csv: is a directory"):
+        sj.io.load_tracks(tmp_path / "d.csv")
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        sj.io.load_reconstruction(tmp_path / "missing.npz")
+
+
+def test_saved_files_follow_the_umask(tmp_path):
+    import os
+    import stat
+
+    t = sj.io.tracks_from_normalized(np.zeros((3, 4, 2)) + np.arange(4)[None, :, None] * 0.1, 500.0)
+    old = os.umask(0o002)
+    try:
+        paths = [sj.io.save_tracks(tmp_path / "t.csv", t), sj.io.save_tracks(tmp_path / "t.npz", t)]
+    finally:
+        os.umask(old)
+    for p in [*paths, tmp_path / "t.json"]:
+        assert stat.S_IMODE(p.stat().st_mode) == 0o664, p

@@ -382,11 +382,10 @@ def test_float64_files_without_x64_warn_once(tmp_path):
     code = f"""
 import warnings
 import numpy as np
-import jax.numpy as jnp
 import sfm_jax as sj
-rec = sj.Reconstruction(rotations=jnp.zeros((2, 3, 3)), positions=jnp.zeros((2, 3)), points=jnp.zeros((4, 3)),
-    depths=jnp.ones(2), M=jnp.zeros((4, 3)), T=jnp.zeros(4), singular_values=jnp.ones(4), Q=jnp.eye(3),
-    result=sj.RESULTS.successful)
+rec = sj.Reconstruction(rotations=np.zeros((2, 3, 3)), positions=np.zeros((2, 3)), points=np.zeros((4, 3)),
+    depths=np.ones(2), M=np.zeros((4, 3)), T=np.zeros(4), singular_values=np.ones(4), Q=np.eye(3),
+    result=sj.RESULTS.successful)  # float64 host arrays, as a file written with x64 holds
 sj.io.save_reconstruction({str(rec_path)!r}, rec)
 t = sj.io.tracks_from_normalized(np.random.default_rng(0).uniform(size=(3, 4, 2)), 500.0)
 sj.io.save_tracks({str(tracks_path)!r}, t)

@@ -413,35 +413,35 @@ def _parse_float(path, lineno, text, name):
 def _read_csv(path: Path):
     header = None
     frames, points, us, vs, ws, lines = [], [], [], [], [], []
-    text_lines = read_text(path).splitlines()
-    for lineno, raw in enumerate(text_lines, start=1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        cells = [c.strip() for c in line.split(",")]
-        if header is None:
-            header = [c.lower() for c in cells]
-            if header not in (["frame", "point", "u", "v"], ["frame", "point", "u", "v", "weight"]):
+    with _io.StringIO(read_text(path)) as fh:  # decoded first: a binary file is named
+        for lineno, raw in enumerate(fh, start=1):
+            line = raw.strip()
+            if not line or line.startswith("#"):
+                continue
+            cells = [c.strip() for c in line.split(",")]
+            if header is None:
+                header = [c.lower() for c in cells]
+                if header not in (["frame", "point", "u", "v"], ["frame", "point", "u", "v", "weight"]):
+                    raise ValueError(
+                        f"{path}: line {lineno}: header must be 'frame,point,u,v' or "
+                        f"'frame,point,u,v,weight'; got {line!r}"
+                    )
+                continue
+            if len(cells) != len(header):
                 raise ValueError(
-                    f"{path}: line {lineno}: header must be 'frame,point,u,v' or "
-                    f"'frame,point,u,v,weight'; got {line!r}"
+                    f"{path}: line {lineno}: expected {len(header)} comma-separated values "
+                    f"({','.join(header)}); got {len(cells)}"
                 )
-            continue
-        if len(cells) != len(header):
-            raise ValueError(
-                f"{path}: line {lineno}: expected {len(header)} comma-separated values "
-                f"({','.join(header)}); got {len(cells)}"
-            )
-        frames.append(_parse_int(path, lineno, cells[0], "frame"))
-        points.append(_parse_int(path, lineno, cells[1], "point"))
-        us.append(_parse_float(path, lineno, cells[2], "u"))
-        vs.append(_parse_float(path, lineno, cells[3], "v"))
-        if len(header) == 5:
-            w = _parse_float(path, lineno, cells[4], "weight")
-            if w < 0:
-                raise ValueError(f"{path}: line {lineno}: weight must be >= 0; got {cells[4]!r}")
-            ws.append(w)
-        lines.append(lineno)
+            frames.append(_parse_int(path, lineno, cells[0], "frame"))
+            points.append(_parse_int(path, lineno, cells[1], "point"))
+            us.append(_parse_float(path, lineno, cells[2], "u"))
+            vs.append(_parse_float(path, lineno, cells[3], "v"))
+            if len(header) == 5:
+                w = _parse_float(path, lineno, cells[4], "weight")
+                if w < 0:
+                    raise ValueError(f"{path}: line {lineno}: weight must be >= 0; got {cells[4]!r}")
+                ws.append(w)
+            lines.append(lineno)
     if header is None:
         raise ValueError(f"{path}: empty file: expected a header 'frame,point,u,v' and observations")
     if not frames:
@@ -548,25 +548,25 @@ def _read_npz(path: Path):
 
 def _read_matrix(path: Path, missing):
     rows, linenos = [], []
-    text_lines = read_text(path).splitlines()
-    for lineno, raw in enumerate(text_lines, start=1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        cells = line.replace(",", " ").split()
-        values = []
-        for c in cells:
-            try:
-                values.append(float(c))
-            except ValueError:
-                raise ValueError(f"{path}: line {lineno}: bad number {c!r}") from None
-        if rows and len(values) != len(rows[0]):
-            raise ValueError(
-                f"{path}: line {lineno}: ragged row: {len(values)} values where the first row "
-                f"(line {linenos[0]}) has {len(rows[0])}"
-            )
-        rows.append(values)
-        linenos.append(lineno)
+    with _io.StringIO(read_text(path)) as fh:  # decoded first: a binary file is named
+        for lineno, raw in enumerate(fh, start=1):
+            line = raw.strip()
+            if not line or line.startswith("#"):
+                continue
+            cells = line.replace(",", " ").split()
+            values = []
+            for c in cells:
+                try:
+                    values.append(float(c))
+                except ValueError:
+                    raise ValueError(f"{path}: line {lineno}: bad number {c!r}") from None
+            if rows and len(values) != len(rows[0]):
+                raise ValueError(
+                    f"{path}: line {lineno}: ragged row: {len(values)} values where the first row "
+                    f"(line {linenos[0]}) has {len(rows[0])}"
+                )
+            rows.append(values)
+            linenos.append(lineno)
     if not rows:
         raise ValueError(f"{path}: empty file: expected a measurement matrix W (2F rows, P columns)")
     W = np.asarray(rows, dtype=np.float64)

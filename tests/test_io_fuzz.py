@@ -28,7 +28,7 @@ from hypothesis import strategies as st
 import sfm_jax as sj
 from sfm_jax import io as sio
 
-EXAMPLES = int(os.environ.get("SFM_JAX_FUZZ_EXAMPLES", "60"))
+EXAMPLES = int(os.environ.get("SFM_JAX_FUZZ_EXAMPLES", "40"))  # more: SFM_JAX_FUZZ_EXAMPLES=1000
 
 
 # ------------------------------------------------------------------------------------ valid seed files

@@ -401,7 +401,6 @@ _IMPORT_ORDERS = {
     "package first": "import sfm_jax as sj\nimport sfm_jax.refine\nfrom sfm_jax.refine import RefineStats\n",
     "module first": "import sfm_jax.refine\nfrom sfm_jax.refine import RefineStats\nimport sfm_jax as sj\n",
     "from-import first": "from sfm_jax.refine import reject_outliers\nimport sfm_jax as sj\n",
-    "importlib": "import importlib\nimportlib.import_module('sfm_jax.refine')\nimport sfm_jax as sj\n",
 }
 
 

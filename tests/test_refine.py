@@ -501,13 +501,17 @@ def test_refine_never_succeeds_on_a_static_camera():
 
 def test_reject_outliers_does_nothing_on_a_zero_or_nonfinite_mean():
     scene = _scene()
-    exact = _perturbed(scene, sigma=0.0)
-    out = sj.reject_outliers(scene.tracks, exact)  # round-off only: mean error ~1e-17
+    import dataclasses
+
+    exact = dataclasses.replace(_perturbed(scene, sigma=0.0), model="perspective")  # the truth
+    with _allow():
+        out = sj.reject_outliers(scene.tracks, exact)  # round-off only: mean error ~1e-17
     assert not bool(out.applied) and bool(jnp.all(out.keep))
     bad = eqx.tree_at(lambda r: r.points, exact, exact.points.at[0].set(jnp.nan))
-    out = sj.reject_outliers(scene.tracks, bad)
+    with _allow():
+        out = sj.reject_outliers(scene.tracks, bad)
+        noisy = sj.reject_outliers(_scene(noise=1e-3).tracks, exact)
     assert not bool(out.applied) and bool(jnp.all(out.keep))
-    noisy = sj.reject_outliers(_scene(noise=1e-3).tracks, exact)
     assert bool(noisy.applied)
 
 

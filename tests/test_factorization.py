@@ -265,7 +265,7 @@ def test_nonfinite_under_jit_is_a_result_code():
     rec = jax.jit(lambda t: factorize(t, "orthographic", throw=False))(s.tracks.at[0, 0, 0].set(jnp.nan))
     assert rec.result == sj.RESULTS.nonfinite
     zeros = jax.jit(lambda t: factorize(t, "orthographic", throw=False))(jnp.zeros((F, P, 2)))
-    assert zeros.result == sj.RESULTS.rank_deficient
+    assert zeros.result == sj.RESULTS.degenerate  # every point at one image position (issue 16)
     assert_finite(zeros)
 
 

@@ -1,10 +1,10 @@
 """sfm_jax: differentiable structure from motion in JAX.
 
-Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (``sj.refine(tracks, init)``
-calls the function ``sfm_jax.refine.refine``; the callable module also holds ``RefineStats``, ...),
-``sj.project``,
+Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the function
+:func:`sfm_jax.refinement.refine`), ``sj.reject_outliers``, ``sj.project``,
 ``sj.measurement_matrix``, ``sj.normalize_tracks``; topic modules ``sj.synthetic``, ``sj.metrics``,
-``sj.uniqueness``, ``sj.flow``, ``sj.sensitivity``, ``sj.studies``, ``sj.plotting``, ``sj.io``.
+``sj.uniqueness``, ``sj.flow``, ``sj.sensitivity``, ``sj.studies``, ``sj.plotting``, ``sj.io``,
+``sj.runtime`` (opt-in process settings: compilation cache, BLAS threads).
 """
 
 from importlib.metadata import PackageNotFoundError as _PackageNotFoundError
@@ -20,8 +20,13 @@ from . import lowrank as lowrank
 from . import metric as metric
 from . import metrics as metrics
 from . import plotting as plotting  # matplotlib is imported when a figure is first drawn
-from . import refine as refine  # the module, callable: sj.refine(tracks, init, ...) is refine.refine
+
+# The deprecated module sfm_jax.refine is imported first (binding the package attribute to it); the
+# attribute is rebound to the function below, and a later `import sfm_jax.refine` finds the module in
+# sys.modules and leaves the attribute alone.
+from . import refine as _refine_module  # noqa: F401, I001
 from . import rotations as rotations
+from . import runtime as runtime
 from . import sensitivity as sensitivity
 from . import studies as studies
 from . import synthetic as synthetic
@@ -37,10 +42,12 @@ from .camera import normalize_tracks as normalize_tracks
 from .camera import project as project
 from .camera import tracks_from_measurement_matrix as tracks_from_measurement_matrix
 from .factorization import factorize as factorize
+from .outliers import OutlierRejection as OutlierRejection
+from .outliers import reject_outliers as reject_outliers
 from .reconstruction import Reconstruction as Reconstruction
 from .reconstruction import SolverStats as SolverStats
-from .refine import RefineStats as RefineStats
-from .refine import reject_outliers as reject_outliers
+from .refinement import RefineStats as RefineStats
+from .refinement import refine as refine
 
 try:
     __version__ = _version("sfm-jax")

@@ -5,6 +5,8 @@ Most tests share one small shape (F, P) = (10, 16) so that the solver compiles o
 
 from __future__ import annotations
 
+import re
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -16,7 +18,7 @@ import sfm_jax as sj
 from sfm_jax import metrics, synthetic
 from sfm_jax._results import RESULTS
 from sfm_jax.reconstruction import Reconstruction
-from sfm_jax.refine import canonical_gauge
+from sfm_jax.refinement import canonical_gauge
 from sfm_jax.rotations import rotation_from_axis_angle
 
 F, P = 10, 16
@@ -283,7 +285,7 @@ def test_reject_outliers_flags_badly_tracked_features():
     init = _perturbed(scene, seed=14)
     rec = sj.refine(tracks, init, throw=False)
     out = sj.reject_outliers(tracks, rec, factor=2.0)
-    assert isinstance(out, sj.refine.OutlierRejection)
+    assert isinstance(out, sj.OutlierRejection)
     assert not np.any(np.asarray(out.keep)[bad])
     assert np.sum(~np.asarray(out.keep)) <= 4
     again = sj.refine(tracks, rec, mask=out.mask)
@@ -374,19 +376,173 @@ def test_implicit_gradient_matches_finite_differences():
 
 
 def test_public_names():
-    assert callable(sj.refine)
-    assert sj.reject_outliers is sj.refine.reject_outliers
-    assert sj.RefineStats is sj.refine.RefineStats
-    # the module is callable too, whichever the package attribute holds
+    import inspect
+
+    from sfm_jax import outliers, refinement, runtime
+
+    assert inspect.isfunction(sj.refine) and sj.refine is refinement.refine
+    params = inspect.signature(sj.refine).parameters
+    assert list(params)[:2] == ["tracks", "init"] and "throw" in params and "force" in params
+    assert "Poelman & Kanade 1997 section 5" in sj.refine.__doc__
+    assert sj.reject_outliers is outliers.reject_outliers and sj.RefineStats is refinement.RefineStats
+    # deprecated spellings keep working: attributes of the function, and the module's names with a warning
+    assert sj.refine.reject_outliers is outliers.reject_outliers
+    assert sj.refine.enable_compilation_cache is runtime.enable_compilation_cache
+    with pytest.warns(DeprecationWarning, match="sfm_jax.refinement.canonical_gauge"):
+        from sfm_jax.refine import canonical_gauge as old
+    assert old is refinement.canonical_gauge
     import sfm_jax.refine as module
 
-    assert callable(module)
+    assert module is sj.refine  # `import a.b as m` reads the package attribute: still the function
+    assert sj.refine is refinement.refine
+
+
+_IMPORT_ORDERS = {
+    "package first": "import sfm_jax as sj\nimport sfm_jax.refine\nfrom sfm_jax.refine import RefineStats\n",
+    "module first": "import sfm_jax.refine\nfrom sfm_jax.refine import RefineStats\nimport sfm_jax as sj\n",
+    "from-import first": "from sfm_jax.refine import reject_outliers\nimport sfm_jax as sj\n",
+}
+
+
+@pytest.mark.parametrize("order", list(_IMPORT_ORDERS))
+def test_refine_stays_the_function_whatever_the_import_order(order):
+    """In a fresh process, every way of importing the old module leaves ``sj.refine`` the function."""
+    import subprocess
+    import sys
+
+    code = _IMPORT_ORDERS[order] + (
+        "import inspect, warnings, jax\n"
+        "jax.config.update('jax_enable_x64', True)\n"
+        "assert inspect.isfunction(sj.refine), type(sj.refine)\n"
+        "import sfm_jax.refine\n"
+        "assert inspect.isfunction(sj.refine)\n"
+        "assert 'tracks' in inspect.signature(sj.refine).parameters\n"
+        "from sfm_jax import refine\n"
+        "assert refine is sj.refine\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-W", "ignore::DeprecationWarning", "-c", code], capture_output=True, text=True
+    )
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_refine_does_not_touch_blas_threads(monkeypatch):
+    """The OpenBLAS thread limit is opt-in (sfm_jax.runtime), never a side effect of solving."""
+    from sfm_jax import runtime
+
+    calls = []
+    monkeypatch.setattr(runtime, "limit_blas_threads", lambda n=None: calls.append(n) or 0)
+    scene = synthetic.poelman_kanade_scene(jax.random.PRNGKey(0), 5.0, num_frames=6, num_points=10)
+    sj.refine(scene.tracks, sj.factorize(scene.tracks, throw=False), throw=False, max_steps=2)
+    assert calls == []
 
 
 def test_enable_compilation_cache(tmp_path):
     prev = jax.config.jax_compilation_cache_dir
     try:
-        path = sj.refine.enable_compilation_cache(str(tmp_path / "cache"))
+        path = sj.runtime.enable_compilation_cache(str(tmp_path / "cache"))
         assert jax.config.jax_compilation_cache_dir == path
     finally:
         jax.config.update("jax_compilation_cache_dir", prev)
+
+
+# ------------------------------------------------------------------------------ hard and soft failures
+
+
+def _with_result(rec, name):
+    return eqx.tree_at(lambda r: r.result, rec, getattr(RESULTS, name))
+
+
+@pytest.mark.parametrize("code", ["rank_deficient", "nonfinite", "insufficient_data", "degenerate"])
+def test_refine_from_a_hard_failure_is_bad_init_unless_forced(code):
+    from sfm_jax._results import ResultError
+
+    scene = _scene()
+    init = _with_result(_perturbed(scene), code)
+    rec = sj.refine(scene.tracks, init, throw=False)
+    assert rec.result == RESULTS.bad_init and rec.stats.init_result == getattr(RESULTS, code)
+    forced = sj.refine(scene.tracks, init, throw=False, force=True)
+    assert forced.result == RESULTS.successful
+    with pytest.raises(ResultError) as info:  # eager: a plain exception whose first line is the message
+        sj.refine(scene.tracks, init)
+    assert str(info.value).startswith("refine was started from a reconstruction that had failed hard")
+    assert "RESULTS.bad_init" in str(info.value)
+
+
+def test_refine_from_a_soft_failure_goes_on_and_says_it_recovered():
+    scene = _scene(noise=1e-3)
+    rec = sj.refine(scene.tracks, _with_result(_perturbed(scene), "not_positive_definite"))
+    assert rec.result == RESULTS.successful
+    assert rec.stats.init_result == RESULTS.not_positive_definite
+    assert "started from not_positive_definite: recovered" in rec.stats.summary()
+
+
+def test_refine_never_succeeds_on_coincident_points():
+    """Every point at one pixel: zero cost by collapse is not a success (issue 16)."""
+    rng = np.random.default_rng(0)
+    tracks = jnp.asarray(0.1 + 1e-11 * rng.normal(size=(F, P, 2)))
+    rec = sj.refine(tracks, _perturbed(_scene()), throw=False)
+    assert rec.result == RESULTS.collapsed
+    fact = sj.factorize(tracks, throw=False)
+    assert fact.result == RESULTS.degenerate
+    assert sj.refine(tracks, fact, throw=False).result == RESULTS.bad_init
+
+
+def test_refine_never_succeeds_on_a_static_camera():
+    """The same frame F times: the cameras do not move; refine must not report success (issue 16)."""
+    scene = _scene(noise=1e-4)
+    tracks = jnp.broadcast_to(scene.tracks[:1], scene.tracks.shape)
+    fact = sj.factorize(tracks, throw=False)
+    assert fact.result == RESULTS.rank_deficient
+    assert sj.refine(tracks, fact, throw=False).result == RESULTS.bad_init
+    assert sj.refine(tracks, fact, throw=False, force=True).result == RESULTS.collapsed
+
+
+def test_reject_outliers_does_nothing_on_a_zero_or_nonfinite_mean():
+    scene = _scene()
+    import dataclasses
+
+    exact = dataclasses.replace(_perturbed(scene, sigma=0.0), model="perspective")  # the truth
+    with _allow():
+        out = sj.reject_outliers(scene.tracks, exact)  # round-off only: mean error ~1e-17
+    assert not bool(out.applied) and bool(jnp.all(out.keep))
+    bad = eqx.tree_at(lambda r: r.points, exact, exact.points.at[0].set(jnp.nan))
+    with _allow():
+        out = sj.reject_outliers(scene.tracks, bad)
+        noisy = sj.reject_outliers(_scene(noise=1e-3).tracks, exact)
+    assert not bool(out.applied) and bool(jnp.all(out.keep))
+    assert bool(noisy.applied)
+
+
+def test_readable_summaries():
+    scene = _scene(noise=1e-3)
+    rec = sj.refine(scene.tracks, _perturbed(scene))
+    text = repr(rec.stats)
+    assert text.startswith("RefineStats(joint/cholesky: RMS reprojection error")
+    assert "result successful" in text
+    assert "px" in rec.stats.summary(focal=1000.0)
+    assert "perspective, 10 frames x 16 points, result successful" in repr(rec)
+    assert "first frame's depth is 1" in rec.summary()
+    assert repr(RESULTS.successful).endswith("RESULTS<successful>")
+    assert "RESULTS<rank_deficient: The registered" in repr(RESULTS.rank_deficient)
+    err = _errors(rec, scene)
+    assert re.match(r"Errors\(rotation [0-9.e-]+ deg, shape [0-9.e-]+, x-y offset", repr(err))
+    batched = jax.vmap(lambda r: r)(jax.tree.map(lambda x: jnp.stack([x, x]), err))
+    assert repr(batched).startswith("Errors(mean of 2: rotation")
+    # under tracing, the default field-by-field repr (no error)
+    jax.jit(lambda r: (repr(r), r)[1])(rec.stats)
+
+
+def test_pixels_are_named():
+    scene = _scene(noise=1e-3)
+    px = sj.denormalize_tracks(scene.tracks, 800.0, (320.0, 240.0))
+    from sfm_jax._checks import PixelCoordinatesWarning
+
+    with pytest.warns(PixelCoordinatesWarning, match="sj.normalize_tracks"):
+        sj.factorize(px, throw=False)
+    with pytest.warns(PixelCoordinatesWarning, match="looks like pixels"):
+        sj.refine(px, _perturbed(scene), throw=False, max_steps=1)
+    # jit and vmap are untouched (nothing concrete to look at)
+    jax.jit(lambda t: sj.factorize(t, throw=False))(px)
+    jax.vmap(lambda t: sj.factorize(t, throw=False).result._value)(px[None])

@@ -43,6 +43,7 @@ import json
 import math
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import equinox as eqx
@@ -52,6 +53,7 @@ import numpy as np
 from .._results import RESULTS, result_from_code, result_from_name, result_name
 from ..camera import denormalize_tracks, measurement_matrix, normalize_tracks
 from ..reconstruction import Reconstruction
+from ._files import file_errors, read_text, require_file, umask_mode, warn_float32_once
 from ._images import load_images as load_images  # image sequences (issue 13)
 
 __all__ = [
@@ -146,6 +148,7 @@ class Tracks(eqx.Module):
                 f"the focal length{where} is not known: pass focal=... (CLI: --focal) or write a sidecar "
                 '{"focal": ..., "principal_point": [cx, cy]} next to the file'
             )
+        warn_float32_once("Tracks.normalized()")
         pixels = jnp.asarray(np.nan_to_num(self.pixels))
         out = normalize_tracks(pixels, self.focal, self.principal_point, self.aspect)
         mask = jnp.asarray(self.mask)[..., None]
@@ -276,6 +279,7 @@ def sidecar_path(path) -> Path:
     return path.with_suffix(".json")
 
 
+@file_errors
 def load_intrinsics(path) -> dict:
     """Read a JSON intrinsics sidecar: ``{"focal": l, "principal_point": [cx, cy], "aspect": a}``.
 
@@ -286,8 +290,9 @@ def load_intrinsics(path) -> dict:
         ValueError: naming the file for invalid JSON, an unknown key or a bad value.
     """
     path = Path(path)
+    require_file(path)
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(read_text(path))
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: line {err.lineno}: not valid JSON ({err.msg})") from None
     if not isinstance(data, dict):
@@ -324,6 +329,7 @@ def save_intrinsics(path, focal=None, principal_point=None, aspect=None, note=No
     return path
 
 
+@file_errors
 def load_tracks(
     path,
     *,
@@ -355,8 +361,7 @@ def load_tracks(
     """
     path = Path(path)
     fmt = _detect_format(path, format, "load_tracks")
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
+    require_file(path)
     intr = {"focal": None, "principal_point": (0.0, 0.0), "aspect": 1.0}
     first_line = None
     if fmt == "csv":
@@ -410,7 +415,7 @@ def _parse_float(path, lineno, text, name):
 def _read_csv(path: Path):
     header = None
     frames, points, us, vs, ws, lines = [], [], [], [], [], []
-    with open(path, newline="") as fh:
+    with _io.StringIO(read_text(path)) as fh:  # decoded first: a binary file is named
         for lineno, raw in enumerate(fh, start=1):
             line = raw.strip()
             if not line or line.startswith("#"):
@@ -490,7 +495,7 @@ def _check_observations(path, mask, pids, first_line=None):
 
 def _read_npz(path: Path):
     try:
-        with np.load(path, allow_pickle=False) as npz:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as npz:  # fh: closed on errors too
             data = {k: npz[k] for k in npz.files}
     except Exception as err:  # zipfile / pickle / format errors
         raise ValueError(f"{path}: not a readable NPZ file ({err})") from None
@@ -545,7 +550,7 @@ def _read_npz(path: Path):
 
 def _read_matrix(path: Path, missing):
     rows, linenos = [], []
-    with open(path) as fh:
+    with _io.StringIO(read_text(path)) as fh:  # decoded first: a binary file is named
         for lineno, raw in enumerate(fh, start=1):
             line = raw.strip()
             if not line or line.startswith("#"):
@@ -839,6 +844,7 @@ def save_reconstruction(path, recon: Reconstruction, *, format: str | None = Non
     return path
 
 
+@file_errors
 def load_reconstruction(path, *, format: str | None = None) -> Reconstruction:
     """Load a reconstruction written by :func:`save_reconstruction` (NPZ or JSON).
 
@@ -851,21 +857,23 @@ def load_reconstruction(path, *, format: str | None = None) -> Reconstruction:
         raise ValueError(
             f"`load_reconstruction(path=...)` must end in .npz or .json (or pass format=); got {path}"
         )
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
+    require_file(path)
     try:
         if fmt == "npz":
-            with np.load(path, allow_pickle=False) as npz:
+            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as npz:
                 arrays = {k: npz[k] for k in npz.files}
             meta = json.loads(str(arrays.pop("__meta__")))
         else:
-            doc = json.loads(path.read_text())
+            doc = json.loads(read_text(path))
             meta = doc["meta"]
             arrays = {k: np.asarray(v["data"], dtype=v["dtype"]) for k, v in doc["arrays"].items()}
-    except (KeyError, ValueError, OSError, TypeError) as err:
+    except (KeyError, ValueError, OSError, TypeError, AttributeError, EOFError, zipfile.BadZipFile) as err:
         raise ValueError(f"{path}: not a saved sfm_jax reconstruction ({err})") from None
-    if meta.get("format") != _FORMAT_TAG:
-        raise ValueError(f"{path}: not a saved sfm_jax reconstruction (format tag {meta.get('format')!r})")
+    if not isinstance(meta, dict) or meta.get("format") != _FORMAT_TAG:
+        tag = meta.get("format") if isinstance(meta, dict) else None
+        raise ValueError(f"{path}: not a saved sfm_jax reconstruction (format tag {tag!r})")
+    if any(np.asarray(a).dtype == np.float64 for a in arrays.values()):
+        warn_float32_once("load_reconstruction")
     try:
         return _recon_from_arrays("", arrays, meta)
     except ValueError as err:
@@ -920,10 +928,12 @@ def save_ply(path, recon: Reconstruction, *, cameras: bool = True, path_edges: b
     return path
 
 
+@file_errors
 def load_ply(path) -> tuple[np.ndarray, np.ndarray]:
     """Read an ASCII PLY written by :func:`save_ply`: vertices ``(N, 3)`` and colours ``(N, 3)`` uint8."""
     path = Path(path)
-    text = path.read_text().splitlines()
+    require_file(path)
+    text = read_text(path).splitlines()
     if not text or text[0].strip() != "ply":
         raise ValueError(f"{path}: line 1: not a PLY file")
     n, end = None, None
@@ -938,14 +948,24 @@ def load_ply(path) -> tuple[np.ndarray, np.ndarray]:
             break
     if n is None or end is None:
         raise ValueError(f"{path}: no vertex element or no end_header")
+    if n < 0 or len(text) < end + 1 + n:
+        have = len(text) - end - 1
+        raise ValueError(f"{path}: the header announces {n} vertices; the file has {have} lines after it")
     rows = []
     for i in range(end + 1, end + 1 + n):
         parts = text[i].split()
         if len(parts) != 6:
             raise ValueError(f"{path}: line {i + 1}: expected 6 values (x y z r g b); got {len(parts)}")
         rows.append(parts)
-    arr = np.asarray(rows, dtype=object)
-    return arr[:, :3].astype(np.float64), arr[:, 3:].astype(np.uint8)
+    arr = np.asarray(rows, dtype=object).reshape(-1, 6)
+    try:
+        xyz = arr[:, :3].astype(np.float64)
+        rgb = arr[:, 3:].astype(np.int64)
+    except (ValueError, OverflowError) as err:
+        raise ValueError(f"{path}: a vertex line has a bad number ({err})") from None
+    if np.any((rgb < 0) | (rgb > 255)):
+        raise ValueError(f"{path}: colours must be integers 0..255")
+    return xyz, rgb.astype(np.uint8)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -959,6 +979,7 @@ def _atomic_write_text(path: Path, text: str) -> None:
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
+        os.chmod(tmp, umask_mode())  # mkstemp makes 0600; other outputs follow the umask
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -972,6 +993,7 @@ def _atomic_write_npz(path: Path, arrays: dict) -> None:
     os.close(fd)
     try:
         np.savez(tmp, **arrays)
+        os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

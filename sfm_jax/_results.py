@@ -34,6 +34,10 @@ class RESULTS(eqx.Enumeration):
         "but rank D < 6, e.g. only two distinct views. See sfm_jax.uniqueness.analyze."
     )
     not_converged = "The iterative solver reached its step limit before its tolerance was met."
+    stagnated = (
+        "The damped iterative solver found no step that lowers the cost (damping at its cap): a stationary "
+        "point to rounding, a local minimum or a plateau, not certified by the relative-decrease test."
+    )
     nonfinite = "A non-finite value (NaN or inf) appeared in the input or during the solve."
     behind_camera = "A point lies behind (or at) a camera's focal point: the perspective model is invalid."
     insufficient_data = (

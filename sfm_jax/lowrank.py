@@ -49,7 +49,11 @@ import numpy as np
 from ._checks import is_concrete
 from ._results import RESULTS
 
-__all__ = ["LowRankResult", "AffineLowRankResult", "low_rank", "affine_low_rank"]
+__all__ = ["LowRankResult", "AffineLowRankResult", "low_rank", "affine_low_rank", "AGREE_RTOL", "NUM_STARTS"]
+
+NUM_STARTS = 5
+"""Default number of random starts of :func:`low_rank`, :func:`affine_low_rank` and
+``factorize(..., mask=)``."""
 
 
 class LowRankResult(eqx.Module):
@@ -73,13 +77,21 @@ class LowRankResult(eqx.Module):
     """``(num_starts,)`` weighted cost ``½ Σ mask·weight·(U Vᵀ − W)²`` reached by each start (the
     objective that was minimised; the best start is the one with the lowest finite cost)."""
     iterations: jax.Array
-    """``(num_starts,)`` number of Levenberg–Marquardt trial steps (accepted or rejected) of each start."""
+    """``(num_starts,)`` number of accepted Levenberg–Marquardt steps (linearisations) of each start."""
+    evaluations: jax.Array
+    """``(num_starts,)`` number of trial steps (accepted or rejected: cost evaluations) of each start."""
     best: jax.Array
     """Index of the best start (``()`` integer)."""
+    agree: jax.Array
+    """Number of starts (``()`` integer, the best included) whose cost is within :data:`AGREE_RTOL`
+    (1e-6 relative) of the best: a cheap confidence signal (1 of 5 means the others found worse minima
+    and more starts may find a better one)."""
     result: RESULTS
-    """``(num_starts,)`` status of each start: ``successful``; ``not_converged`` (``max_steps`` reached);
-    ``insufficient_data`` (a row or column has fewer observations than its unknowns, ``rank``: the
-    factors are then not determined); ``nonfinite`` (a NaN or inf appeared)."""
+    """``(num_starts,)`` what stopped each start: ``successful`` (an accepted step lowered the cost by
+    less than ``rtol`` relative, or the fit is exact); ``not_converged`` (``max_steps`` accepted steps);
+    ``stagnated`` (``max_trials`` rejected trials in a row: damping at its cap, a stationary point or a
+    plateau, not certified); ``insufficient_data`` (a row or column has fewer observations than its
+    unknowns: the factors are then not determined); ``nonfinite`` (a NaN or inf appeared)."""
 
 
 class AffineLowRankResult(eqx.Module):
@@ -106,13 +118,17 @@ class AffineLowRankResult(eqx.Module):
     cost: jax.Array
     """``(num_starts,)`` weighted cost ``½ Σ mask·weight·(M̂Ŝ + T1ᵀ − W)²`` reached by each start."""
     iterations: jax.Array
-    """``(num_starts,)`` number of Levenberg–Marquardt trial steps of each start."""
+    """``(num_starts,)`` number of accepted Levenberg–Marquardt steps of each start."""
+    evaluations: jax.Array
+    """``(num_starts,)`` number of trial steps (cost evaluations) of each start."""
     best: jax.Array
     """Index of the best start (``()`` integer)."""
+    agree: jax.Array
+    """Number of starts (``()`` integer) whose cost is within :data:`AGREE_RTOL` of the best."""
     result: RESULTS
-    """``(num_starts,)`` status of each start: ``successful``, ``not_converged``, ``insufficient_data``
-    (a point seen in fewer than 3 rows, i.e. in a single frame, or a row with fewer than 4 points) or
-    ``nonfinite``."""
+    """``(num_starts,)`` status of each start: ``successful``, ``not_converged``, ``stagnated`` (as in
+    :class:`LowRankResult`), ``insufficient_data`` (a point seen in fewer than 3 rows, i.e. in a single
+    frame, or a row with fewer than 4 points) or ``nonfinite``."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -130,144 +146,171 @@ class _Problem(eqx.Module):
     group: jax.Array  # (n,) int, pattern index of each column
 
 
-def _orthonormalize(Ua, Ub):
-    Q, _ = jnp.linalg.qr(Ua)
-    return Q, Ub - Q @ (Q.T @ Ub)
+def _retract(prob: _Problem, V):
+    """Grassmann retraction of the iterate: V off the span of the fixed columns C, then its QR factor."""
+    if prob.C.shape[1]:
+        Qc, _ = jnp.linalg.qr(prob.C)
+        V = V - Qc @ (Qc.T @ V)
+    Q, _ = jnp.linalg.qr(V)
+    return Q
 
 
-def _eliminate(prob: _Problem, Ua, Ub):
-    """Closed-form V for given U: returns V (n, r), the weighted cost and the group inverses."""
-    r = Ua.shape[1]
-    dtype = Ua.dtype
-    eye = jnp.eye(r, dtype=dtype)
-    Y = prob.Wc - Ub @ prob.C.T  # (m, n): targets for the free part
-    B = jnp.einsum("gi,ik,il->gkl", prob.Dg, Ua, Ua)  # (G, r, r)
-    scale = jnp.trace(B, axis1=1, axis2=2) / r
-    tiny = jnp.finfo(dtype).tiny
-    ridge = 100 * jnp.finfo(dtype).eps * scale + tiny
-    B = B + ridge[:, None, None] * eye[None]
-    L = jnp.linalg.cholesky(B)
-    Binv = jax.vmap(lambda Lg: jax.scipy.linalg.cho_solve((Lg, True), eye))(L)  # (G, r, r)
-    rhs = (prob.D * Y).T @ Ua  # (n, r)
-    V = jnp.einsum("jkl,jl->jk", Binv[prob.group], rhs)
-    R = Ua @ V.T - Y  # (m, n) residual U Vt^T - W
-    cost = 0.5 * jnp.sum(prob.D * R * R)
-    return V, R, cost, Binv
+def _ridge(B):
+    """A relative ridge (100 eps of the mean diagonal) that keeps batched r x r Gram matrices definite."""
+    r = B.shape[-1]
+    dtype = B.dtype
+    scale = jnp.trace(B, axis1=-2, axis2=-1) / r
+    ridge = 100 * jnp.finfo(dtype).eps * scale + jnp.finfo(dtype).tiny
+    return B + ridge[..., None, None] * jnp.eye(r, dtype=dtype)[(None,) * (B.ndim - 2)]
 
 
-def _linearize(prob: _Problem, Ua, V, R, Binv):
-    """Gradient (m, r') and RW2 Gauss-Newton matrix (m r', m r') of the projected cost at U."""
-    m = Ua.shape[0]
+def _eliminate(prob: _Problem, V):
+    """Closed-form U (m, r + q) for the iterate V (n, r): every row is an (r + q) weighted LS solve.
+
+    Returns U, the residual R = U [V C]^T - W (m, n), the weighted cost and the row Gram matrices
+    A_i = Ṽ^T D_i Ṽ (m, r + q, r + q).
+    """
     Vt = jnp.concatenate([V, prob.C], axis=1)  # (n, r')
-    rp = Vt.shape[1]
+    A = jnp.einsum("ij,jk,jl->ikl", prob.D, Vt, Vt)  # (m, r', r')
+    L = jnp.linalg.cholesky(_ridge(A))
+    rhs = (prob.D * prob.Wc) @ Vt  # (m, r')
+    U = jax.vmap(lambda Li, b: jax.scipy.linalg.cho_solve((Li, True), b))(L, rhs)
+    R = U @ Vt.T - prob.Wc
+    cost = 0.5 * jnp.sum(prob.D * R * R)
+    return U, R, cost, A
+
+
+def _linearize(prob: _Problem, V, U, R):
+    """What every trial step at V shares: the gradient (n, r) in V and the Gram pieces of the joint GN."""
+    r = V.shape[1]
     G = prob.Dg.shape[0]
-    grad = (prob.D * R) @ Vt  # (m, r'): exact gradient of the projected cost (envelope theorem)
-    Gg = prob.Dg[:, :, None] * Ua[None]  # (G, m, r)
-    A = -jnp.einsum("gak,gkl,gbl->gab", Gg, Binv, Gg)  # (G, m, m): -D U B^-1 U^T D per pattern
-    idx = jnp.arange(m)
-    A = A.at[:, idx, idx].add(prob.Dg)  # + diag(d_g): A_g = D^1/2 (I - P_g) D^1/2
+    a = U[:, :r]  # (m, r): the part of U that multiplies V
+    grad = (prob.D * R).T @ a  # (n, r): exact gradient of the projected cost (envelope theorem)
+    Cg = jnp.einsum("gi,ik,il->gkl", prob.Dg, a, a)  # (G, r, r): a^T D_g a, the column Gram matrices
+    Vt = jnp.concatenate([V, prob.C], axis=1)
     V2 = jax.ops.segment_sum(Vt[:, :, None] * Vt[:, None, :], prob.group, num_segments=G)  # (G, r', r')
-    H = jnp.einsum("gab,gkl->akbl", A, V2).reshape(m * rp, m * rp)
-    return grad, H
+    return grad, Cg, V2
+
+
+def _step(prob: _Problem, V, U, A, grad, Cg, V2, lam):
+    """The damped RW2 step in V, (S_V + lam I) delta = -grad, solved on the short side.
+
+    S_V = C - B^T A^-1 B is the Schur complement of the joint Gauss-Newton matrix [[A, B], [B^T, C]]
+    (A: rows of U, C: columns of V, B: their coupling), i.e. the RW2 Gauss-Newton matrix of the
+    variable-projection cost in V. Eliminating delta instead leaves the m (r + q) system
+    ``(A - B (C + lam I)^-1 B^T) x = B (C + lam I)^-1 grad`` and ``delta = -(C + lam I)^-1 (grad + B^T x)``.
+    """
+    m, rp = U.shape
+    r = V.shape[1]
+    dtype = V.dtype
+    a = U[:, :r]
+    Vt = jnp.concatenate([V, prob.C], axis=1)
+    eye_r = jnp.eye(r, dtype=dtype)
+    Lc = jnp.linalg.cholesky(Cg + lam * eye_r[None])  # (G, r, r)
+    Cinv = jax.vmap(lambda L: jax.scipy.linalg.cho_solve((L, True), eye_r))(Lc)  # (G, r, r)
+    Ag = prob.Dg[:, :, None] * a[None]  # (G, m, r)
+    low = jnp.einsum("gak,gkl,gbl->gab", Ag, Cinv, Ag)  # (G, m, m): D_g a (C_g + lam)^-1 a^T D_g
+    K = -jnp.einsum("gab,gkl->akbl", low, V2)  # (m, r', m, r')
+    idx = jnp.arange(m)
+    K = K.at[idx, :, idx, :].add(A)
+    K = K.reshape(m * rp, m * rp)
+    Cj = Cinv[prob.group]  # (n, r, r)
+    y = jnp.einsum("jkl,jl->jk", Cj, grad)  # (C + lam)^-1 grad, (n, r)
+    b = (prob.D * (a @ y.T)) @ Vt  # B y, (m, r')
+    Lk = jnp.linalg.cholesky(K)
+    x = jax.scipy.linalg.cho_solve((Lk, True), b.reshape(-1)).reshape(m, rp)
+    btx = (prob.D * (x @ Vt.T)).T @ a  # B^T x, (n, r)
+    return -jnp.einsum("jkl,jl->jk", Cj, grad + btx)
 
 
 class _State(eqx.Module):
-    Ua: jax.Array
-    Ub: jax.Array
     V: jax.Array
+    U: jax.Array
     R: jax.Array
+    A: jax.Array
     cost: jax.Array
     grad: jax.Array
-    H: jax.Array
+    Cg: jax.Array
+    V2: jax.Array
     lam: jax.Array
-    step: jax.Array
-    done: jax.Array
-    converged: jax.Array
+    iters: jax.Array
+    trials: jax.Array
+    fails: jax.Array
+    stop: jax.Array
 
 
-def _solve(prob: _Problem, U0: jax.Array, max_steps, rtol, lam0=1e-4):
-    """One start of damped RW2P from ``U0`` ``(m, r + q)``; returns (Ua, Ub, V, cost, steps, converged)."""
-    q = prob.C.shape[1]
-    r = U0.shape[1] - q
-    m = U0.shape[0]
-    rp = r + q
-    dtype = U0.dtype
+# Why a start stopped (the `stop` of the solver state): 0 still running, then these.
+_RUNNING, _CONVERGED, _STAGNATED = 0, 1, 2
+
+
+def _solve(prob: _Problem, V0, max_steps, rtol, lam0, max_trials):
+    """One start of damped RW2 variable projection from ``V0`` ``(n, r)``.
+
+    Returns (V, U, cost, iterations, trials, stop) with ``stop`` one of _RUNNING (the step cap was
+    hit), _CONVERGED, _STAGNATED.
+    """
+    dtype = V0.dtype
     eps = jnp.finfo(dtype).eps
     rtol = jnp.maximum(jnp.asarray(rtol, dtype), 10 * eps)
-    atol = (eps * jnp.sqrt(jnp.sum(prob.D * prob.Wc * prob.Wc))) ** 2  # exact fit to rounding
-    eye_rp = jnp.eye(rp, dtype=dtype)
-    eye = jnp.eye(m * rp, dtype=dtype)
-
-    Ua, Ub = _orthonormalize(U0[:, :r], U0[:, r:])
-    V, R, cost, Binv = _eliminate(prob, Ua, Ub)
-    grad, H = _linearize(prob, Ua, V, R, Binv)
-    hscale = jnp.maximum(jnp.mean(jnp.diagonal(H)), jnp.finfo(dtype).tiny)
-    lam0 = lam0 * hscale
-    lam_max = 1e12 * hscale
+    # An exact fit to rounding: RMS residual below 10 eps^(2/3) (4e-10 in float64) of the data's RMS.
+    atol = (10 * eps ** (2 / 3) * jnp.sqrt(jnp.sum(prob.D * prob.Wc * prob.Wc))) ** 2
+    V = _retract(prob, V0)
+    U, R, cost, A = _eliminate(prob, V)
+    grad, Cg, V2 = _linearize(prob, V, U, R)
+    # Damping is relative to the mean diagonal of the column Gram matrices at the start (a fixed
+    # scale, so that the x10 / /3 schedule means the same for data in pixels or in normalised units).
+    r = V.shape[1]
+    hscale = jnp.maximum(jnp.sum(jnp.trace(Cg, axis1=1, axis2=2)) / (Cg.shape[0] * r), jnp.finfo(dtype).tiny)
+    lam_min = 1e-14 * hscale
 
     def cond(s: _State):
-        return (~s.done) & (s.step < max_steps)
+        return (s.stop == _RUNNING) & (s.iters < max_steps)
 
     def body(s: _State):
-        # Gauge penalty (P_U ⊗ I): zero on the step space, makes the system definite.
-        P = s.Ua @ s.Ua.T
-        M = s.H + s.lam * eye + hscale * jnp.kron(P, eye_rp)
-        Lc = jnp.linalg.cholesky(M)
-        g = s.grad.reshape(-1)
-        delta = -jax.scipy.linalg.cho_solve((Lc, True), g)
-        dU = delta.reshape(m, rp)
-        Ua_t, Ub_t = _orthonormalize(s.Ua + dU[:, :r], s.Ub + dU[:, r:])
-        V_t, R_t, cost_t, Binv_t = _eliminate(prob, Ua_t, Ub_t)
-        ok = jnp.isfinite(cost_t) & jnp.all(jnp.isfinite(delta))
+        delta = _step(prob, s.V, s.U, s.A, s.grad, s.Cg, s.V2, s.lam)
+        V_t = _retract(prob, s.V + delta)
+        U_t, R_t, cost_t, A_t = _eliminate(prob, V_t)
+        ok = jnp.isfinite(cost_t) & jnp.all(jnp.isfinite(V_t))
         accept = ok & (cost_t < s.cost)
-        # Damping: divided by 10 on success, multiplied by 10 on failure (as in Hong & Fitzgibbon's RW2P).
-        # Measured on the benchmark's turntable matrix: 60% of random starts reach the best optimum with
-        # this rule against 40% with Nielsen's gain-ratio rule, at about twice the iterations.
-        lam = jnp.where(accept, jnp.maximum(0.1 * s.lam, 1e-15 * hscale), 10.0 * s.lam)
+        grad_t, Cg_t, V2_t = _linearize(prob, V_t, U_t, R_t)
+        lam = jnp.where(accept, jnp.maximum(s.lam / 3.0, lam_min), 10.0 * s.lam)
+        fails = jnp.where(accept, 0, s.fails + 1).astype(jnp.int32)
         small = (s.cost - cost_t) <= rtol * s.cost
-        exact = cost_t <= atol
-        converged = (accept & (small | exact)) | (~accept & (s.cost <= atol)) | (lam > lam_max)
+        converged = (accept & (small | (cost_t <= atol))) | (~accept & (s.cost <= atol))
+        stop = jnp.where(converged, _CONVERGED, jnp.where(fails >= max_trials, _STAGNATED, _RUNNING))
+        stop = stop.astype(jnp.int32)
 
-        def lin(_):
-            return _linearize(prob, Ua_t, V_t, R_t, Binv_t)
+        def pick(x, y):
+            return jnp.where(accept, x, y)
 
-        def keep(_):
-            return s.grad, s.H
-
-        grad_n, H_n = jax.lax.cond(accept & ~converged, lin, keep, None)
-        pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
         return _State(
-            Ua=pick(Ua_t, s.Ua),
-            Ub=pick(Ub_t, s.Ub),
             V=pick(V_t, s.V),
+            U=pick(U_t, s.U),
             R=pick(R_t, s.R),
+            A=pick(A_t, s.A),
             cost=pick(cost_t, s.cost),
-            grad=grad_n,
-            H=H_n,
+            grad=pick(grad_t, s.grad),
+            Cg=pick(Cg_t, s.Cg),
+            V2=pick(V2_t, s.V2),
             lam=lam,
-            step=s.step + 1,
-            done=converged,
-            converged=converged,
+            iters=s.iters + accept.astype(s.iters.dtype),
+            trials=s.trials + 1,
+            fails=fails,
+            stop=stop,
         )
 
+    zero = jnp.asarray(0, jnp.int32)
     s0 = _State(
-        Ua=Ua,
-        Ub=Ub,
-        V=V,
-        R=R,
-        cost=cost,
-        grad=grad,
-        H=H,
-        lam=lam0,
-        step=jnp.asarray(0),
-        done=cost <= atol,
-        converged=cost <= atol,
+        V=V, U=U, R=R, A=A, cost=cost, grad=grad, Cg=Cg, V2=V2,
+        lam=jnp.asarray(lam0, dtype) * hscale, iters=zero, trials=zero, fails=zero,
+        stop=jnp.where(cost <= atol, _CONVERGED, _RUNNING).astype(jnp.int32),
     )
     s = jax.lax.while_loop(cond, body, s0)
-    return s.Ua, s.Ub, s.V, s.cost, s.step, s.converged
+    return s.V, s.U, s.cost, s.iters, s.trials, s.stop
 
 
 _solve_jit = jax.jit(_solve)
+_solve_vmap = jax.jit(jax.vmap(_solve, in_axes=(None, 0, None, None, None, None)))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -347,8 +390,14 @@ def _check_int(fn: str, name: str, value, low: int, high: int | None = None):
         raise ValueError(f"`{fn}({name}=...)` must be an integer {bound}; got {value!r}")
 
 
-def _run_starts(fn, prob, obs, W, r, q, key, num_starts, max_steps, rtol, U_init_b):
-    """Run ``num_starts`` random starts in a Python loop; return per-start outputs and statuses."""
+AGREE_RTOL = 1e-6
+"""Starts whose cost is within ``AGREE_RTOL`` (relative) of the best start's count as agreeing with it
+(``LowRankResult.agree``): several independent starts that agree are a cheap sign that the best is the
+global optimum."""
+
+
+def _run_starts(fn, prob, obs, W, r, q, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts):
+    """Run ``num_starts`` random starts; return the best start's (V, U) and per-start outputs."""
     m, n = W.shape
     dtype = W.dtype
     if key is None:
@@ -356,28 +405,34 @@ def _run_starts(fn, prob, obs, W, r, q, key, num_starts, max_steps, rtol, U_init
     elif isinstance(key, int | np.integer):
         key = jax.random.key(int(key))
     keys = jax.random.split(key, num_starts)
+    V0 = jax.vmap(lambda k: jax.random.normal(k, (n, r), dtype))(keys)  # (S, n, r), V0 ~ N(0, 1)
+    args = (max_steps, rtol, damping, max_trials)
+    if vmap_starts:
+        V, U, cost, iters, trials, stop = _solve_vmap(prob, V0, *args)
+    else:
+        outs = [_solve_jit(prob, V0[i], *args) for i in range(num_starts)]
+        V, U, cost, iters, trials, stop = jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
     nobs = jnp.sum(obs)
     row_counts = jnp.sum(obs, axis=1)
     col_counts = jnp.sum(obs, axis=0)
     insufficient = (jnp.min(row_counts) < r + q) | (jnp.min(col_counts) < r)
-    outs = []
-    for k in keys:
-        Ua0 = jax.random.normal(k, (m, r), dtype)
-        U0 = jnp.concatenate([Ua0, U_init_b], axis=1)
-        Ua, Ub, V, cost, steps, conv = _solve_jit(prob, U0, max_steps, rtol)
-        fit = Ua @ V.T + Ub @ prob.C.T
-        res = jnp.where(obs, fit - W, 0)
-        rms = jnp.sqrt(jnp.sum(res * res) / jnp.maximum(nobs, 1))
-        finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(Ua)) & jnp.all(jnp.isfinite(V))
-        finite = finite & jnp.all(jnp.isfinite(Ub))
-        status = RESULTS.where(conv, RESULTS.successful, RESULTS.not_converged)
-        status = RESULTS.where(finite, status, RESULTS.nonfinite)
-        status = RESULTS.where(insufficient, RESULTS.insufficient_data, status)
-        outs.append((Ua, Ub, V, cost, rms, steps, status))
-    stack = jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
-    Ua, Ub, V, cost, rms, steps, status = stack
-    best = jnp.argmin(jnp.where(jnp.isfinite(cost), cost, jnp.inf))
-    return Ua[best], Ub[best], V[best], cost, rms, steps, status, best
+    Vt = jnp.concatenate([V, jnp.broadcast_to(prob.C, (num_starts, n, q))], axis=2)
+    fit = jnp.einsum("sik,sjk->sij", U, Vt)
+    res = jnp.where(obs[None], fit - W[None], 0)
+    rms = jnp.sqrt(jnp.sum(res * res, axis=(1, 2)) / jnp.maximum(nobs, 1))
+    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(U), axis=(1, 2)) & jnp.all(jnp.isfinite(V), axis=(1, 2))
+
+    def code(stop_s, finite_s):
+        status = RESULTS.where(stop_s == _CONVERGED, RESULTS.successful, RESULTS.not_converged)
+        status = RESULTS.where(stop_s == _STAGNATED, RESULTS.stagnated, status)
+        status = RESULTS.where(finite_s, status, RESULTS.nonfinite)
+        return RESULTS.where(insufficient, RESULTS.insufficient_data, status)
+
+    status = jax.vmap(code)(stop, finite)
+    cost_ok = jnp.where(finite, cost, jnp.inf)
+    best = jnp.argmin(cost_ok)
+    agree = jnp.sum(cost_ok <= cost_ok[best] * (1 + AGREE_RTOL) + jnp.finfo(dtype).tiny)
+    return V[best], U[best], cost, rms, iters, trials, status, best, agree
 
 
 def _balanced(Q, V):
@@ -387,6 +442,32 @@ def _balanced(Q, V):
     return (Q @ Zt.T) * root[None, :], Y * root[None, :], s
 
 
+def _check_options(fn, num_starts, max_steps, max_trials, damping, side=None):
+    _check_int(fn, "num_starts", num_starts, 1)
+    _check_int(fn, "max_steps", max_steps, 1)
+    _check_int(fn, "max_trials", max_trials, 1)
+    if isinstance(damping, bool) or not isinstance(damping, int | float) or not damping > 0:
+        raise ValueError(f"`{fn}(damping=...)` must be a number > 0; got {damping!r}")
+    if side is not None and side not in ("columns", "rows"):
+        raise ValueError(f"`{fn}(side=...)` must be 'columns' or 'rows'; got {side!r}")
+
+
+_OPTIONS_DOC = """
+        key: a ``jax.random`` key (or an integer seed) for the random starts (default
+            ``jax.random.key(0)``); each start draws the iterated factor from a standard normal.
+        num_starts: number of random starts (>= 1, default :data:`NUM_STARTS`). Starts are independent;
+            the one with the lowest cost is returned, every start's RMS and status are reported and
+            ``agree`` counts the starts that reached the best cost.
+        max_steps: cap on accepted Levenberg–Marquardt steps per start (status ``not_converged``).
+        rtol: stop when an accepted step lowers the cost by less than ``rtol`` times the cost (status
+            ``successful``). Keep it tight (1e-10): looser tolerances stop on plateaus.
+        damping: initial Levenberg–Marquardt damping, relative to the mean diagonal of the Gauss–Newton
+            matrix at the start (multiplied by 10 after a rejected trial, divided by 3 after an
+            accepted one, floor 1e-14).
+        max_trials: rejected trials in a row after which a start stops as ``stagnated``.
+        vmap_starts: run the starts as one vmapped solve (default) rather than one after another."""
+
+
 def low_rank(
     W,
     mask,
@@ -394,16 +475,20 @@ def low_rank(
     *,
     weights=None,
     key=None,
-    num_starts: int = 1,
-    max_steps: int = 1000,
+    num_starts: int = NUM_STARTS,
+    max_steps: int = 500,
     rtol: float = 1e-10,
+    damping: float = 1.0,
+    max_trials: int = 50,
+    vmap_starts: bool = True,
+    side: str = "columns",
 ) -> LowRankResult:
-    """Weighted rank-``rank`` factorization ``W ≈ U Vᵀ`` on the observed entries (damped Wiberg, RW2P).
+    """Weighted rank-``rank`` factorization ``W ≈ U Vᵀ`` on the observed entries (damped RW2 VarPro).
 
     Minimises ``½ Σ mask·weight·(U Vᵀ − W)²`` over U and V (no centring, no constraint) by variable
-    projection with Levenberg–Marquardt steps on U (see the module docstring), from ``num_starts`` random
-    starts run one after another, and returns the best. With complete data and unit weights the optimum
-    is the truncated SVD of W (Eckart–Young), which this reaches from any start.
+    projection with Levenberg–Marquardt steps on V, U eliminated row by row (see the module
+    docstring), from ``num_starts`` random starts, and returns the best. With complete data and unit
+    weights the optimum is the truncated SVD of W (Eckart–Young), which this reaches from any start.
 
     Args:
         W: ``(m, n)`` matrix; entries where ``mask`` is false may hold anything, NaN included.
@@ -412,42 +497,45 @@ def low_rank(
         rank: the rank r of the fit, ``1 <= r <= min(m, n)``.
         weights: optional ``(m, n)`` confidence weights, multiplying the squared residuals: use
             ``weight = 1 / sigma**2`` (inverse variance) for a measurement of standard deviation sigma.
-            Must be finite and >= 0 on the observed entries; 0 means missing.
-        key: a ``jax.random`` key (or an integer seed) for the random starts (default
-            ``jax.random.key(0)``).
-        num_starts: number of random starts (>= 1). Starts are independent; the one with the lowest cost
-            is returned and every start's RMS and status are reported.
-        max_steps: cap on Levenberg–Marquardt trial steps per start (a few hundred is typical for 70-80%
-            missing; plateaus need many).
-        rtol: stop when an accepted step lowers the cost by less than ``rtol`` times the cost. Keep it
-            tight (1e-10): looser tolerances stop on plateaus far from the optimum.
+            Must be finite and >= 0 on the observed entries; 0 means missing.{options}
+        side: which factor is iterated: ``"columns"`` (V, one row per column of W; U is eliminated,
+            and the linear system has ``m * rank`` unknowns) or ``"rows"`` (the transpose).
+            On the dinosaur (72 x 319) iterating the 319 columns reaches the optimum from far more
+            random starts (see the module docstring).
 
     Returns:
-        A :class:`LowRankResult`; ``result`` holds each start's status (``successful``,
-        ``not_converged``, ``insufficient_data`` when a row or column has fewer than ``rank``
-        observations, ``nonfinite``).
+        A :class:`LowRankResult`; ``result`` holds each start's status.
 
     Raises:
         ValueError: for a W that is not a matrix, a mask or weights of another shape, negative or
-            non-finite weights (concrete input), a bad ``rank``, ``num_starts`` or ``max_steps``.
+            non-finite weights (concrete input), a bad ``rank``, ``num_starts``, ``max_steps``,
+            ``max_trials``, ``damping`` or ``side``.
     """
     fn = "low_rank"
     W0 = W if isinstance(W, jax.Array) else jnp.asarray(W)
     if W0.ndim != 2:
         raise ValueError(f"`{fn}(W=...)` must be a matrix of shape (m, n); got shape {tuple(W0.shape)}")
     _check_int(fn, "rank", rank, 1, min(W0.shape))
-    _check_int(fn, "num_starts", num_starts, 1)
-    _check_int(fn, "max_steps", max_steps, 1)
+    _check_options(fn, num_starts, max_steps, max_trials, damping, side)
+    if side == "rows":
+        tr = lambda x: None if x is None else jnp.asarray(x).T  # noqa: E731
+        res = low_rank(
+            W0.T, tr(mask), rank, weights=tr(weights), key=key, num_starts=num_starts,
+            max_steps=max_steps, rtol=rtol, damping=damping, max_trials=max_trials,
+            vmap_starts=vmap_starts,
+        )
+        return eqx.tree_at(lambda t: (t.U, t.V), res, (res.V, res.U))
     W, D, Wc, obs = _prepare(fn, W0, mask, weights, 1, 1)
     m, n = W.shape
     Dg, group = _groups(D)
     prob = _Problem(Wc=Wc, D=D, C=jnp.zeros((n, 0), W.dtype), Dg=Dg, group=group)
-    Ua, _, V, cost, rms, steps, status, best = _run_starts(
-        fn, prob, obs, W, rank, 0, key, num_starts, max_steps, rtol, jnp.zeros((m, 0), W.dtype)
+    V, U, cost, rms, iters, trials, status, best, agree = _run_starts(
+        fn, prob, obs, W, rank, 0, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts
     )
-    U, V, s = _balanced(Ua, V)
+    Vb, Ub, s = _balanced(V, U)
     return LowRankResult(
-        U=U, V=V, singular_values=s, rms=rms, cost=cost, iterations=steps, best=best, result=status
+        U=Ub, V=Vb, singular_values=s, rms=rms, cost=cost, iterations=iters, evaluations=trials,
+        best=best, agree=agree, result=status,
     )
 
 
@@ -457,30 +545,29 @@ def affine_low_rank(
     weights=None,
     *,
     key=None,
-    num_starts: int = 1,
-    max_steps: int = 1000,
+    num_starts: int = NUM_STARTS,
+    max_steps: int = 500,
     rtol: float = 1e-10,
+    damping: float = 1.0,
+    max_trials: int = 50,
+    vmap_starts: bool = True,
 ) -> AffineLowRankResult:
     """Affine factorization ``W ≈ M̂ Ŝ + T 1ᵀ`` with missing and weighted entries, T estimated jointly.
 
     This is :func:`low_rank` with rank 4 whose last column of V is held fixed to ones, ``U = [M̂, T]``,
-    ``V = [Ŝᵀ, 1]``: the constraint is built into the variable projection (only Ŝ is eliminated per
-    point; M̂ and T are the Levenberg–Marquardt unknowns), not applied by centring afterwards. The gauge
-    is then fixed so that Ŝ's rows have zero mean over the points, which with complete, unit-weight data
-    makes T the row means of W (eq. 25) and ``M̂ Ŝ`` the rank-3 SVD of W* = W − T1ᵀ (eqs. 26-27,
-    Poelman & Kanade 1997); section 7.2 uses this confidence-weighted decomposition for its aerial
-    sequence.
+    ``V = [Ŝᵀ, 1]``: the constraint is built into the variable projection (each row ``[m̂_i, t_i]`` of U
+    is eliminated in closed form; Ŝ is the Levenberg–Marquardt unknown, kept orthogonal to the ones
+    column), not applied by centring afterwards. The gauge is then fixed so that Ŝ's rows have zero
+    mean over the points, which with complete, unit-weight data makes T the row means of W (eq. 25)
+    and ``M̂ Ŝ`` the rank-3 SVD of W* = W − T1ᵀ (eqs. 26-27, Poelman & Kanade 1997); section 7.2 uses
+    this confidence-weighted decomposition for its aerial sequence.
 
     Args:
         W: ``(2F, P)`` measurement matrix (eq. 5 layout; any ``(m, n)`` with m >= 4, n >= 4 works).
         mask: ``(2F, P)`` boolean, true where observed (a point missing in frame f is false in both its u
             and v rows), or ``None`` for "where W is finite".
         weights: optional ``(2F, P)`` confidence weights multiplying the squared residuals,
-            ``weight = 1 / sigma**2``.
-        key: ``jax.random`` key for the random starts (default ``jax.random.key(0)``).
-        num_starts: number of random starts; the best is returned.
-        max_steps: cap on trial steps per start.
-        rtol: relative-decrease stopping tolerance (see :func:`low_rank`).
+            ``weight = 1 / sigma**2``.{options}
 
     Returns:
         An :class:`AffineLowRankResult`; ``result`` is ``insufficient_data`` for every start when a point
@@ -488,26 +575,23 @@ def affine_low_rank(
 
     Raises:
         ValueError: for a W that is not an ``(m, n)`` matrix with m, n >= 4, a mask or weights of another
-            shape, bad weights, or a bad ``num_starts`` / ``max_steps``.
+            shape, bad weights, or a bad ``num_starts`` / ``max_steps`` / ``max_trials`` / ``damping``.
     """
     fn = "affine_low_rank"
-    _check_int(fn, "num_starts", num_starts, 1)
-    _check_int(fn, "max_steps", max_steps, 1)
+    _check_options(fn, num_starts, max_steps, max_trials, damping)
     W, D, Wc, obs = _prepare(fn, W, mask, weights, 4, 4)
     m, n = W.shape
     dtype = W.dtype
     Dg, group = _groups(D)
     prob = _Problem(Wc=Wc, D=D, C=jnp.ones((n, 1), dtype), Dg=Dg, group=group)
-    # Start T at the weighted row means (the gauge part along M̂ is projected out by the solver).
-    T0 = jnp.sum(D * Wc, axis=1) / jnp.maximum(jnp.sum(D, axis=1), jnp.finfo(dtype).tiny)
-    Ua, Ub, V, cost, rms, steps, status, best = _run_starts(
-        fn, prob, obs, W, 3, 1, key, num_starts, max_steps, rtol, T0[:, None]
+    V, U, cost, rms, iters, trials, status, best, agree = _run_starts(
+        fn, prob, obs, W, 3, 1, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts
     )
-    # Gauge: centroid of the points at the origin.
+    # Gauge: centroid of the points at the origin (V is kept orthogonal to the ones column already).
     sbar = jnp.mean(V, axis=0)
     Vc = V - sbar[None, :]
-    T = Ub[:, 0] + Ua @ sbar
-    Mhat, Shat_t, s = _balanced(Ua, Vc)
+    T = U[:, 3] + U[:, :3] @ sbar
+    Shat_t, Mhat, s = _balanced(Vc, U[:, :3])
     return AffineLowRankResult(
         Mhat=Mhat,
         Shat=Shat_t.T,
@@ -515,7 +599,13 @@ def affine_low_rank(
         singular_values=s,
         rms=rms,
         cost=cost,
-        iterations=steps,
+        iterations=iters,
+        evaluations=trials,
         best=best,
+        agree=agree,
         result=status,
     )
+
+
+low_rank.__doc__ = low_rank.__doc__.format(options=_OPTIONS_DOC)
+affine_low_rank.__doc__ = affine_low_rank.__doc__.format(options=_OPTIONS_DOC)

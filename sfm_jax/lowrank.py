@@ -147,7 +147,11 @@ class _Problem(eqx.Module):
 
 
 def _retract(prob: _Problem, V):
-    """Grassmann retraction of the iterate: V off the span of the fixed columns C, then its QR factor."""
+    """Grassmann retraction of the iterate: V off the span of the fixed columns C, then its QR factor.
+
+    Rows of V for columns of W without any observation are set to zero (they do not enter the cost).
+    """
+    V = jnp.where(jnp.any(prob.D != 0, axis=0)[:, None], V, 0)
     if prob.C.shape[1]:
         Qc, _ = jnp.linalg.qr(prob.C)
         V = V - Qc @ (Qc.T @ V)
@@ -301,8 +305,18 @@ def _solve(prob: _Problem, V0, max_steps, rtol, lam0, max_trials):
 
     zero = jnp.asarray(0, jnp.int32)
     s0 = _State(
-        V=V, U=U, R=R, A=A, cost=cost, grad=grad, Cg=Cg, V2=V2,
-        lam=jnp.asarray(lam0, dtype) * hscale, iters=zero, trials=zero, fails=zero,
+        V=V,
+        U=U,
+        R=R,
+        A=A,
+        cost=cost,
+        grad=grad,
+        Cg=Cg,
+        V2=V2,
+        lam=jnp.asarray(lam0, dtype) * hscale,
+        iters=zero,
+        trials=zero,
+        fails=zero,
         stop=jnp.where(cost <= atol, _CONVERGED, _RUNNING).astype(jnp.int32),
     )
     s = jax.lax.while_loop(cond, body, s0)
@@ -363,17 +377,27 @@ def _prepare(fn: str, W, mask, weights, min_rows: int, min_cols: int):
     return W, D, Wc, obs
 
 
+_PATTERN_BUCKETS: dict = {}
+"""Per problem shape ``(m, n, dtype)``, the largest padded number of column patterns used so far."""
+
+
 def _groups(D):
-    """Distinct column patterns of D: (Dg (G, m), group (n,)); identity grouping when D is traced."""
+    """Distinct column patterns of D: (Dg (G, m), group (n,)); identity grouping when D is traced.
+
+    The number of patterns G is padded (with unused all-ones patterns, which no column refers to and
+    which therefore contribute nothing) to a power of two, at most n, and never below the padding used
+    before for a problem of the same shape. A reject-and-re-solve loop, which masks entries out and so
+    only merges patterns or adds the all-zero one, therefore reuses one compiled solver.
+    """
     n = D.shape[1]
     if is_concrete(D):
         Dn = np.asarray(D)
         patterns, inverse = np.unique(Dn.T, axis=0, return_inverse=True)
-        # Pad the number of patterns to a power of two (at most n) with unused all-ones patterns, so that
-        # problems of one size with different masks share a compiled solver; unused patterns contribute
-        # nothing (no column refers to them).
         G = patterns.shape[0]
-        G_pad = max(G, min(n, 1 << (G - 1).bit_length()))
+        key = (Dn.shape[0], n, str(Dn.dtype))
+        G_pad = max(G, min(n, 1 << G.bit_length()), _PATTERN_BUCKETS.get(key, 0))
+        G_pad = min(G_pad, max(n, G))
+        _PATTERN_BUCKETS[key] = G_pad
         patterns = np.concatenate([patterns, np.ones((G_pad - G, Dn.shape[0]), Dn.dtype)], axis=0)
         return jnp.asarray(patterns, D.dtype), jnp.asarray(inverse.reshape(-1), jnp.int32)
     return D.T, jnp.arange(n, dtype=jnp.int32)
@@ -415,12 +439,16 @@ def _run_starts(fn, prob, obs, W, r, q, key, num_starts, max_steps, rtol, dampin
     nobs = jnp.sum(obs)
     row_counts = jnp.sum(obs, axis=1)
     col_counts = jnp.sum(obs, axis=0)
-    insufficient = (jnp.min(row_counts) < r + q) | (jnp.min(col_counts) < r)
+    # Rows or columns with no observation at all (e.g. tracks masked out by a rejection) are ignored
+    # (their factor rows come out as zeros); any other with too few observations leaves the fit undetermined.
+    insufficient = jnp.any((row_counts > 0) & (row_counts < r + q))
+    insufficient = insufficient | jnp.any((col_counts > 0) & (col_counts < r))
     Vt = jnp.concatenate([V, jnp.broadcast_to(prob.C, (num_starts, n, q))], axis=2)
     fit = jnp.einsum("sik,sjk->sij", U, Vt)
     res = jnp.where(obs[None], fit - W[None], 0)
     rms = jnp.sqrt(jnp.sum(res * res, axis=(1, 2)) / jnp.maximum(nobs, 1))
-    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(U), axis=(1, 2)) & jnp.all(jnp.isfinite(V), axis=(1, 2))
+    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(U), axis=(1, 2))
+    finite = finite & jnp.all(jnp.isfinite(V), axis=(1, 2))
 
     def code(stop_s, finite_s):
         status = RESULTS.where(stop_s == _CONVERGED, RESULTS.successful, RESULTS.not_converged)
@@ -452,22 +480,6 @@ def _check_options(fn, num_starts, max_steps, max_trials, damping, side=None):
         raise ValueError(f"`{fn}(side=...)` must be 'columns' or 'rows'; got {side!r}")
 
 
-_OPTIONS_DOC = """
-        key: a ``jax.random`` key (or an integer seed) for the random starts (default
-            ``jax.random.key(0)``); each start draws the iterated factor from a standard normal.
-        num_starts: number of random starts (>= 1, default :data:`NUM_STARTS`). Starts are independent;
-            the one with the lowest cost is returned, every start's RMS and status are reported and
-            ``agree`` counts the starts that reached the best cost.
-        max_steps: cap on accepted Levenberg–Marquardt steps per start (status ``not_converged``).
-        rtol: stop when an accepted step lowers the cost by less than ``rtol`` times the cost (status
-            ``successful``). Keep it tight (1e-10): looser tolerances stop on plateaus.
-        damping: initial Levenberg–Marquardt damping, relative to the mean diagonal of the Gauss–Newton
-            matrix at the start (multiplied by 10 after a rejected trial, divided by 3 after an
-            accepted one, floor 1e-14).
-        max_trials: rejected trials in a row after which a start stops as ``stagnated``.
-        vmap_starts: run the starts as one vmapped solve (default) rather than one after another."""
-
-
 def low_rank(
     W,
     mask,
@@ -497,7 +509,20 @@ def low_rank(
         rank: the rank r of the fit, ``1 <= r <= min(m, n)``.
         weights: optional ``(m, n)`` confidence weights, multiplying the squared residuals: use
             ``weight = 1 / sigma**2`` (inverse variance) for a measurement of standard deviation sigma.
-            Must be finite and >= 0 on the observed entries; 0 means missing.{options}
+            Must be finite and >= 0 on the observed entries; 0 means missing.
+        key: a ``jax.random`` key (or an integer seed) for the random starts (default
+            ``jax.random.key(0)``); each start draws the iterated factor from a standard normal.
+        num_starts: number of random starts (>= 1, default :data:`NUM_STARTS`). Starts are independent;
+            the one with the lowest cost is returned, every start's RMS and status are reported and
+            ``agree`` counts the starts that reached the best cost.
+        max_steps: cap on accepted Levenberg–Marquardt steps per start (status ``not_converged``).
+        rtol: stop when an accepted step lowers the cost by less than ``rtol`` times the cost (status
+            ``successful``). Keep it tight (1e-10): looser tolerances stop on plateaus.
+        damping: initial Levenberg–Marquardt damping, relative to the mean diagonal of the Gauss–Newton
+            matrix at the start (multiplied by 10 after a rejected trial, divided by 3 after an
+            accepted one, floor 1e-14).
+        max_trials: rejected trials in a row after which a start stops as ``stagnated``.
+        vmap_starts: run the starts as one vmapped solve (default) rather than one after another.
         side: which factor is iterated: ``"columns"`` (V, one row per column of W; U is eliminated,
             and the linear system has ``m * rank`` unknowns) or ``"rows"`` (the transpose).
             On the dinosaur (72 x 319) iterating the 319 columns reaches the optimum from far more
@@ -520,8 +545,16 @@ def low_rank(
     if side == "rows":
         tr = lambda x: None if x is None else jnp.asarray(x).T  # noqa: E731
         res = low_rank(
-            W0.T, tr(mask), rank, weights=tr(weights), key=key, num_starts=num_starts,
-            max_steps=max_steps, rtol=rtol, damping=damping, max_trials=max_trials,
+            W0.T,
+            tr(mask),
+            rank,
+            weights=tr(weights),
+            key=key,
+            num_starts=num_starts,
+            max_steps=max_steps,
+            rtol=rtol,
+            damping=damping,
+            max_trials=max_trials,
             vmap_starts=vmap_starts,
         )
         return eqx.tree_at(lambda t: (t.U, t.V), res, (res.V, res.U))
@@ -534,8 +567,16 @@ def low_rank(
     )
     Vb, Ub, s = _balanced(V, U)
     return LowRankResult(
-        U=Ub, V=Vb, singular_values=s, rms=rms, cost=cost, iterations=iters, evaluations=trials,
-        best=best, agree=agree, result=status,
+        U=Ub,
+        V=Vb,
+        singular_values=s,
+        rms=rms,
+        cost=cost,
+        iterations=iters,
+        evaluations=trials,
+        best=best,
+        agree=agree,
+        result=status,
     )
 
 
@@ -567,7 +608,20 @@ def affine_low_rank(
         mask: ``(2F, P)`` boolean, true where observed (a point missing in frame f is false in both its u
             and v rows), or ``None`` for "where W is finite".
         weights: optional ``(2F, P)`` confidence weights multiplying the squared residuals,
-            ``weight = 1 / sigma**2``.{options}
+            ``weight = 1 / sigma**2``.
+        key: a ``jax.random`` key (or an integer seed) for the random starts (default
+            ``jax.random.key(0)``); each start draws the iterated factor from a standard normal.
+        num_starts: number of random starts (>= 1, default :data:`NUM_STARTS`). Starts are independent;
+            the one with the lowest cost is returned, every start's RMS and status are reported and
+            ``agree`` counts the starts that reached the best cost.
+        max_steps: cap on accepted Levenberg–Marquardt steps per start (status ``not_converged``).
+        rtol: stop when an accepted step lowers the cost by less than ``rtol`` times the cost (status
+            ``successful``). Keep it tight (1e-10): looser tolerances stop on plateaus.
+        damping: initial Levenberg–Marquardt damping, relative to the mean diagonal of the Gauss–Newton
+            matrix at the start (multiplied by 10 after a rejected trial, divided by 3 after an
+            accepted one, floor 1e-14).
+        max_trials: rejected trials in a row after which a start stops as ``stagnated``.
+        vmap_starts: run the starts as one vmapped solve (default) rather than one after another.
 
     Returns:
         An :class:`AffineLowRankResult`; ``result`` is ``insufficient_data`` for every start when a point
@@ -605,7 +659,3 @@ def affine_low_rank(
         agree=agree,
         result=status,
     )
-
-
-low_rank.__doc__ = low_rank.__doc__.format(options=_OPTIONS_DOC)
-affine_low_rank.__doc__ = affine_low_rank.__doc__.format(options=_OPTIONS_DOC)

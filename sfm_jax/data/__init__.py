@@ -8,6 +8,10 @@
   data; see ``README.md`` in this directory for the source and credit). The camera is not calibrated:
   :func:`load_hotel` uses the principal point at the image centre and an **assumed** focal length
   :data:`HOTEL_FOCAL_ASSUMED` pixels (a telephoto-like, distant view); pass your own ``focal=``.
+* :func:`dino_path` / :func:`dino_matrix` / :func:`load_dino`: the Oxford dinosaur turntable (36 frames,
+  319 tracks, 23% observed; Buchanan & Fitzgibbon's trimmed measurement matrix), the missing-data
+  benchmark (best rank-4 RMS :data:`DINO_RANK4_RMS`). Intrinsics unknown: :func:`load_dino` assumes a
+  **nominal** focal length :data:`DINO_FOCAL_NOMINAL` and the principal point at the image centre.
 """
 
 from __future__ import annotations
@@ -24,6 +28,12 @@ __all__ = [
     "HOTEL_FOCAL_ASSUMED",
     "HOTEL_IMAGE_SIZE",
     "HOTEL_PRINCIPAL_POINT",
+    "dino_path",
+    "dino_matrix",
+    "load_dino",
+    "DINO_FOCAL_NOMINAL",
+    "DINO_PRINCIPAL_POINT",
+    "DINO_RANK4_RMS",
 ]
 
 HOTEL_IMAGE_SIZE = (512, 480)
@@ -84,3 +94,56 @@ def load_hotel(focal: float = HOTEL_FOCAL_ASSUMED, principal_point=HOTEL_PRINCIP
     from ..io import load_tracks
 
     return load_tracks(hotel_path(), focal=focal, principal_point=principal_point)
+
+
+DINO_RANK4_RMS = 1.084673
+"""Best known rank-4 RMS (pixels, over the 5,302 observed entries, no centring) of the dinosaur matrix
+(Hong & Fitzgibbon, ICCV 2015)."""
+DINO_PRINCIPAL_POINT = (360.0, 288.0)
+"""Assumed principal point of the dinosaur images (the centre of 720 x 576 frames)."""
+DINO_FOCAL_NOMINAL = 2000.0
+"""A **nominal** focal length in pixels for the dinosaur tracks: the sequence ships without intrinsics.
+It only sets the units of the normalised tracks (a weak-perspective reading: the affine and
+paraperspective fits do not depend on it beyond the paraperspective centroid terms); it is not a
+calibration, and a perspective refinement with it is not metric."""
+
+
+def dino_path() -> Path:
+    """Path of ``dino.txt``: the 72 x 319 measurement matrix (rows x_1, y_1, x_2, ...; 0 = missing)."""
+    return _data_file("dino.txt")
+
+
+def dino_matrix():
+    """The dinosaur measurement matrix as numpy ``(W (72, 319), mask (72, 319))``, rows x_1, y_1, ..."""
+    import numpy as np
+
+    W = np.loadtxt(dino_path())
+    return W, W != 0
+
+
+def load_dino(focal: float = DINO_FOCAL_NOMINAL, principal_point=DINO_PRINCIPAL_POINT):
+    """The dinosaur tracks as :class:`sfm_jax.io.Tracks` (frame f: rows 2f, 2f + 1 of the matrix).
+
+    Args:
+        focal: focal length in pixels (default the nominal :data:`DINO_FOCAL_NOMINAL`: unknown).
+        principal_point: ``(cx, cy)`` in pixels (default the image centre).
+    """
+    import numpy as np
+
+    from ..io import Tracks
+
+    W, mask = dino_matrix()
+    F, P = W.shape[0] // 2, W.shape[1]
+    vis = mask[0::2] & mask[1::2]
+    pixels = np.stack([W[0::2], W[1::2]], axis=-1)
+    pixels = np.where(vis[..., None], pixels, np.nan)
+    return Tracks(
+        pixels=pixels,
+        mask=vis,
+        weights=None,
+        frame_ids=np.arange(F),
+        point_ids=np.arange(P),
+        focal=float(focal),
+        principal_point=tuple(map(float, principal_point)),
+        source=str(dino_path()),
+    )

@@ -31,9 +31,9 @@ except _PackageNotFoundError:  # pragma: no cover - running from a source tree
 # `import sfm_jax` does not load matplotlib or modules a user does not touch.
 _LAZY_MODULES = {
     "rotations", "factorization", "lowrank", "metric", "uniqueness", "flow", "synthetic", "metrics",
-    "sensitivity", "studies", "plotting", "io", "cli", "data",
+    "sensitivity", "studies", "plotting", "io", "cli", "data", "pipeline",
 }
-_LAZY_ATTRS: dict[str, str] = {}
+_LAZY_ATTRS: dict[str, str] = {"reconstruct_robust": "pipeline"}
 
 
 def __getattr__(name):

@@ -9,27 +9,43 @@ is replaced by the minimisation, over the observed entries only, of::
 **Weights** multiply the squared residuals: a weight is an *inverse variance*, ``weight = 1 / sigma**2``
 (not its square root); weight 0 is the same as a missing entry. Only ratios matter to the fit.
 
-**Method** (variable projection with the Ruhe–Wedin-2 / "approximate Wiberg" Jacobian, damped by
-Levenberg–Marquardt, with a projection constraint and a QR retraction: RW2P of Hong & Fitzgibbon,
-"Secrets of matrix factorization", ICCV 2015; Okatani & Deguchi, IJCV 2007). For a given U, every column
-v_j of V is eliminated in closed form by a ``rank x rank`` weighted least-squares solve, so the cost is a
-function of U alone (in fact of its column span). Each step is a Levenberg–Marquardt step on U with the
-projected Jacobian ``J_j = (I - P_j) D_j^{1/2} (v_j^T ⊗ I)``, where ``P_j`` projects onto the weighted
-span of U restricted to column j's observed rows, and the exact gradient ``(D ∘ R) V``. The gauge
-directions ``δU = U A`` (which do not change the cost) are removed by a penalty that leaves the step
-unchanged, and U is re-orthonormalised by a QR decomposition after each step. Columns with the same
-pattern of weights share their ``rank x rank`` factorizations and their ``m x m`` projector blocks,
-which makes band-shaped visibility (a turntable, a flyover) cheap. The solver stops when an accepted step
-lowers the cost by less than ``rtol`` (default 1e-10) relative, after ``max_steps`` trial steps (status
-``not_converged``), or when no step can lower the cost any more (damping at its cap: a numerical
-stationary point). Random starts matter: the cost has local minima and long plateaus, so run several
-(``num_starts``) and keep the best; a loose tolerance such as 1e-6 stops on the plateaus.
+**Method** (damped variable projection with the Ruhe–Wedin-2 / "approximate Wiberg" Gauss–Newton matrix and
+a Grassmann QR retraction: RW2 of Hong & Fitzgibbon, "Secrets of matrix factorization", ICCV 2015; Okatani &
+Deguchi, IJCV 2007). The iterate is V, one row per **column** of W (per point of a measurement matrix), kept
+orthonormal (and, for the affine fit, orthogonal to the fixed ones column) by a QR retraction. For a given
+V every row u_i of U is eliminated in closed form by an ``(r + q) x (r + q)`` weighted least-squares solve,
+so the cost is a function of V's column span alone. Each trial is a Levenberg–Marquardt step
+``(S_V + lam I) delta = -g`` with the exact gradient ``g = (D ∘ R)ᵀ U`` and ``S_V = C − Bᵀ A⁻¹ B``, the
+Schur complement of the joint Gauss–Newton matrix ``[[A, B], [Bᵀ, C]]`` (A: per row of U, C: per column
+of V), which is the RW2 matrix. It is solved on the short side: eliminating delta instead leaves an
+``m (r + q)`` system ``(A − B (C + lam I)⁻¹ Bᵀ) x = B (C + lam I)⁻¹ g``, built from the ``r x r``
+column blocks, shared by columns with the same pattern of weights (band-shaped visibility is cheap), so a
+trial costs what a step on U would. The gauge directions (``delta = V E``, which leave the span alone) get
+no step for ``lam > 0`` and are removed by the retraction anyway. Damping: ``lam`` starts at ``damping``
+(default 1) times the mean diagonal of C at the start, is multiplied by 10 after a rejected trial and
+divided by 3 after an accepted one, with a floor of 1e-14 of that scale. A start stops, and its status
+says why, when an accepted step lowers the cost by less than ``rtol`` (1e-10) relative or the fit is exact
+(``successful``), after ``max_steps`` accepted steps (``not_converged``), or after ``max_trials`` (50)
+rejected trials in a row (``stagnated``: damping at its cap, a stationary point to rounding, a local
+minimum or a plateau; never reported as successful). The starts draw V from a standard normal and run as
+one vmapped solve (a trial has no data-dependent branch, so batched starts do the same work per trial);
+the one with the lowest cost is returned and ``agree`` counts the starts within 1e-6 of it.
 
-Measured (``benchmarks/lowrank.py``, float64, a shared 2-core CPU): on a synthetic 72 x 319 turntable
-matrix with 77% missing, 12 of 20 random rank-4 starts (17 of 20 for the affine fit) reach the best
-optimum, 0.7 s (affine 0.24 s) per start; on a 60 x 200 band with 80% missing, 20 of 20 in 0.06 s each.
-Running the starts in a Python loop was faster than vmapping them (the vmapped while loop runs every
-start to the slowest one's step count, with both branches of the linearisation taken).
+**What mattered** (measured on the Oxford dinosaur, 72 x 319, 23% observed, best rank-4 RMS 1.084673;
+``benchmarks/lowrank.py``). The previous implementation iterated U (one row per *row* of W, the 72 image
+coordinates) and eliminated V; with the issue's prototype settings (damping 1e-4, x10 / /3, floor 1e-14,
+50 trials, QR retraction, relative-decrease stop) it reached the optimum from 8 of 20 random starts (9 of
+20 with /10), the old code 10-12 of 20. Running those same starts without any tolerance ends at the same
+costs, stopped by the damping cap: the failures are genuine stationary points (local minima at RMS 1.15 to
+2.4), not stops on plateaus, so neither the stopping rule nor the rate schedule was the cause; the old
+code's "damping at its cap counts as converged" only hid them as ``successful``. Two changes mattered:
+
+1. **Which factor is iterated.** Iterating V (the 319 points) with U eliminated: 15 of 20 at the same
+   damping (1e-4), against 8 of 20 for U. Initialising V by eliminating it from a random U instead of
+   drawing it: 16-17 of 20, no gain.
+2. **The initial damping**, relative to the Gauss–Newton scale: 12/20 at 1e-7, 15/20 at 1e-4, 17/20 at
+   1e-2, 38/40 at 1, 36/40 at 10, 34/40 at 100. Larger early damping (gradient-like first steps) keeps
+   more starts out of the poor basins; it is 1 by default. The benchmark has the 100-start figures.
 
 Two entry points:
 

@@ -315,3 +315,100 @@ def test_turntable_hard_case_most_starts_reach_the_best():
     cost = np.asarray(res.cost)
     assert np.mean(cost <= cost.min() * (1 + 1e-6)) >= 0.6
     assert float(res.rms[int(res.best)]) < 2.0  # pixels (1 px noise plus perspective)
+
+
+# ---------------------------------------------------------------------------------------------
+# The real benchmark: the Oxford dinosaur (72 x 319, 23% observed), best rank-4 RMS 1.084673.
+# ---------------------------------------------------------------------------------------------
+
+
+def dino_success(res):
+    from sfm_jax.data import DINO_RANK4_RMS
+
+    return np.abs(np.asarray(res.rms) - DINO_RANK4_RMS) <= 1e-4 * DINO_RANK4_RMS
+
+
+def test_dino_default_starts_reach_the_optimum():
+    """Default run: 4 random starts on the real benchmark; the best is the known optimum, certified."""
+    from sfm_jax.data import dino_matrix
+
+    W, mask = dino_matrix()
+    assert W.shape == (72, 319) and mask.sum() == 5302
+    res = low_rank(W, mask, 4, num_starts=4, key=0)
+    ok = dino_success(res)
+    b = int(res.best)
+    assert ok[b] and is_ok(res.result)[b]
+    assert ok.sum() >= 3
+    # `agree` counts the starts at the best cost; each of them stopped on the relative-decrease test
+    cost = np.asarray(res.cost)
+    at_best = cost <= cost[b] * (1 + 1e-6)
+    assert int(res.agree) == at_best.sum() == ok.sum()
+    assert np.all(is_ok(res.result)[at_best])
+
+
+@pytest.mark.slow
+def test_dino_twenty_starts_nearly_all_reach_the_optimum():
+    from sfm_jax.data import dino_matrix
+
+    W, mask = dino_matrix()
+    res = low_rank(W, mask, 4, num_starts=20, key=1)
+    ok = dino_success(res)
+    assert ok.sum() >= 18
+    assert int(res.agree) == ok.sum()
+    # a start that did not reach the optimum is never reported as a certified stop at a worse cost
+    # unless its own relative decrease stalled; those are at a different (higher) cost
+    assert np.all(np.asarray(res.cost)[~ok] > np.asarray(res.cost)[int(res.best)] * (1 + 1e-6))
+
+
+def test_status_says_what_stopped_each_start():
+    W, _, mask = low_rank_problem(40, 80, 3, 0.01, 0.8, 5)
+    values = lambda r: np.asarray(r.result._value)  # noqa: E731
+    # one rejected trial ends a start: `stagnated`, never `successful`
+    res = low_rank(W, mask, 3, num_starts=6, max_trials=1, key=3)
+    codes = values(res)
+    stagnated = codes == sj.RESULTS.stagnated._value
+    assert stagnated.any()
+    assert np.all(stagnated | (codes == sj.RESULTS.successful._value))
+    full = low_rank(W, mask, 3, num_starts=6, key=3)
+    assert np.all(is_ok(full.result))
+    # a stagnated start has not reached the optimum of the full run, or it would have converged
+    assert np.all(np.asarray(res.cost)[stagnated] >= np.asarray(full.cost).min() * (1 - 1e-9))
+    # the step cap
+    capped = low_rank(W, mask, 3, num_starts=2, max_steps=2)
+    assert np.all(values(capped) == sj.RESULTS.not_converged._value)
+    np.testing.assert_array_equal(capped.iterations, 2)
+    assert np.all(np.asarray(capped.evaluations) >= 2)
+
+
+def test_separable_weights_reach_the_weighted_svd_optimum():
+    """Complete data, weights a_i b_j: the weighted optimum is the SVD of diag(√a) W diag(√b), rescaled."""
+    rng = np.random.default_rng(21)
+    m, n, r = 14, 25, 3
+    W = rng.normal(size=(m, r)) @ rng.normal(size=(n, r)).T + 0.3 * rng.normal(size=(m, n))
+    a = rng.uniform(0.2, 5.0, size=m)
+    b = rng.uniform(0.2, 5.0, size=n)
+    X = np.sqrt(a)[:, None] * W * np.sqrt(b)[None, :]
+    u, s, vt = np.linalg.svd(X)
+    best = ((u[:, :r] * s[:r]) @ vt[:r]) / np.sqrt(a)[:, None] / np.sqrt(b)[None, :]
+    res = low_rank(W, None, r, weights=np.outer(a, b), num_starts=3)
+    assert np.all(is_ok(res.result))
+    np.testing.assert_allclose(res.U @ res.V.T, best, atol=1e-8)
+    np.testing.assert_allclose(res.cost, 0.5 * np.sum(s[r:] ** 2), rtol=1e-9)
+    assert int(res.agree) == 3
+    # the unweighted fit is a different matrix: the weights matter
+    plain = low_rank(W, None, r, num_starts=1)
+    assert np.abs(plain.U @ plain.V.T - best).max() > 1e-3
+
+
+def test_side_rows_is_the_transpose():
+    W, _, mask = low_rank_problem(20, 30, 2, 0.01, 0.5, 6)
+    a = low_rank(W, mask, 2, num_starts=3, side="rows")
+    b = low_rank(W.T, mask.T, 2, num_starts=3)
+    assert a.U.shape == (20, 2) and a.V.shape == (30, 2)
+    np.testing.assert_allclose(a.U @ a.V.T, (b.U @ b.V.T).T, atol=1e-10)
+    with pytest.raises(ValueError, match=r"low_rank\(side=\.\.\.\)"):
+        low_rank(W, mask, 2, side="both")
+    with pytest.raises(ValueError, match=r"low_rank\(damping=\.\.\.\)"):
+        low_rank(W, mask, 2, damping=0.0)
+    with pytest.raises(ValueError, match=r"low_rank\(max_trials=\.\.\.\)"):
+        low_rank(W, mask, 2, max_trials=0)

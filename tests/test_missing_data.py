@@ -76,3 +76,47 @@ def test_factorize_point_seen_once_is_insufficient():
     assert rec.result == sj.RESULTS.insufficient_data
     with pytest.raises(Exception, match="Too few observations"):
         sj.factorize(sc.tracks, "orthographic", mask=vis)
+
+
+def test_reject_and_resolve_loop_compiles_the_solver_once():
+    """Rejected features are masked, not dropped: every round reuses the compiled low-rank solver."""
+    from sfm_jax import lowrank
+
+    ex = sj.data.load_example()
+    tracks = ex.normalized(fill=0.0)
+    mask = np.asarray(ex.mask)
+    rec = sj.factorize(tracks, "paraperspective", mask=mask, throw=False, num_starts=3)
+    size = lowrank._solve_vmap._cache_size()
+    masks = [mask]
+    for _ in range(3):
+        mask = np.asarray(sj.reject_outliers(tracks, rec, 2.0, mask=mask).mask)
+        masks.append(mask)
+        rec = sj.factorize(tracks, "paraperspective", mask=mask, throw=False, num_starts=3)
+    assert masks[1].sum() < masks[0].sum()  # the loop did reject (the example has two faulty tracks)
+    assert lowrank._solve_vmap._cache_size() == size
+
+
+def test_reconstruct_robust_rejects_the_faulty_tracks():
+    ex = sj.data.load_example()
+    truth = sj.data.example_truth()
+    out = sj.reconstruct_robust(ex.normalized(), "paraperspective", mask=ex.mask, num_starts=3)
+    keep = np.asarray(out.keep)
+    assert not keep[truth["outliers"]].any()
+    assert keep.sum() >= ex.num_points - 4
+    assert out.rejected.shape == (2,) and int(out.rejected.sum()) == ex.num_points - keep.sum()
+    assert out.reconstruction.model == "perspective"
+    assert is_success(out.reconstruction.result)
+    np.testing.assert_array_equal(np.asarray(out.mask), np.asarray(ex.mask) & keep[None])
+    e = sj.metrics.errors(out.reconstruction, truth_scene(truth))
+    assert float(e.rotation) < 0.05
+
+
+def truth_scene(truth):
+    """The example's true scene as an object with rotations, positions and points (for sj.metrics)."""
+
+    class Scene:
+        rotations = truth["rotations"]
+        positions = truth["positions"]
+        points = truth["points"]
+
+    return Scene()

@@ -7,7 +7,8 @@ Subcommands:
 * ``sfm-jax study fig5|fig6 [--trials N] [--out DIR]``: the paper's Fig. 5 / Fig. 6 studies (PNG + CSV).
 * ``sfm-jax analyze TRACKS [--focal F --cx X --cy Y] [--noise-px S]``: the Hu & Ahuja uniqueness report.
 * ``sfm-jax reconstruct TRACKS [--model M] [--refine] [--focal F --cx X --cy Y] [--out DIR]``: load ->
-  uniqueness check -> factorize -> (refine) -> outlier rejection (section 7.1) -> save (NPZ, JSON, PLY)
+  uniqueness check -> factorize -> (refine) -> [outlier rejection (section 7.1) -> re-factorize -> (refine)]
+  x --reject-rounds (default 2, the paper's loop) -> save (NPZ, JSON, PLY)
   and plots (top and side views with the camera path; rotation angles per frame, like Fig. 9).
 
 Tracks files: see :mod:`sfm_jax.io` (CSV ``frame,point,u,v[,weight]``, NPZ, measurement-matrix text), in
@@ -237,6 +238,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K",
         help="section 7.1: drop features whose mean reprojection error exceeds K times the average "
         "(default 2)",
+    )
+    p.add_argument(
+        "--reject-rounds",
+        type=int,
+        default=2,
+        metavar="N",
+        help="rounds of reject, re-factorize (and refine) on the kept features, as in the paper's loop "
+        "(default 2; see sfm_jax.pipeline.reconstruct_robust)",
     )
     p.add_argument("--no-reject", action="store_true", help="skip the outlier rejection and re-solve")
     p.add_argument("--no-uniqueness", action="store_true", help="skip the uniqueness analysis")
@@ -482,12 +491,8 @@ def _cmd_reconstruct(args) -> int:
 
     from .. import io as sio
 
-    n_stages = (
-        2
-        + (0 if args.no_uniqueness else 1)
-        + (2 if args.refine else 1) * (1 if args.no_reject else 2)
-        + (0 if args.no_reject else 1)
-    )
+    rounds = 0 if args.no_reject else max(args.reject_rounds, 0)
+    n_stages = 2 + (0 if args.no_uniqueness else 1) + (2 if args.refine else 1) * (1 + rounds) + rounds
     progress = _Progress(n_stages, args.quiet)
     lines = []
     out = Path(args.out) if args.out else Path("out") / Path(args.tracks).stem
@@ -533,30 +538,34 @@ def _cmd_reconstruct(args) -> int:
     stages = _solve(tracks, args, progress)
     describe(stages, tracks)
     final, used, keep = stages[-1][1], tracks, np.ones(tracks.num_points, dtype=bool)
-    if not args.no_reject:
-        from .. import refine as refine_mod
+    from .. import refine as refine_mod
 
-        with progress(f"reject outliers (factor {args.reject_factor:g})", key="reject"):
-            mask = None if bool(tracks.mask.all()) else jnp.asarray(tracks.mask)
+    for k in range(rounds):  # reject, re-factorize, refine: the paper's loop (section 7.1)
+        tag = f" {k + 1}" if rounds > 1 else ""
+
+        with progress(f"reject outliers (factor {args.reject_factor:g})", key=f"reject{tag}"):
+            mask = None if bool(used.mask.all()) else jnp.asarray(used.mask)
             rejection = refine_mod.reject_outliers(
-                tracks.normalized(fill=0.0), final, factor=args.reject_factor, mask=mask
+                used.normalized(fill=0.0), final, factor=args.reject_factor, mask=mask
             )
             keep = np.asarray(rejection.keep, dtype=bool)
         dropped = np.nonzero(~keep)[0]
-        ids = ", ".join(str(int(tracks.point_ids[i])) for i in dropped[:12])
+        ids = ", ".join(str(int(used.point_ids[i])) for i in dropped[:12])
         more = "" if dropped.size <= 12 else f", ... ({dropped.size} in all)"
         lines.append(
-            f"rejection   {dropped.size} of {tracks.num_points} features over {args.reject_factor:g}x the "
+            f"rejection{tag:<2} {dropped.size} of {used.num_points} features over "
+            f"{args.reject_factor:g}x the "
             f"average error (section 7.1)" + (f": points {ids}{more}" if dropped.size else "")
         )
         if not dropped.size:  # nothing to re-solve
-            progress.total -= 2 if args.refine else 1
+            progress.total -= (rounds - k) * (2 if args.refine else 1) + rounds - k - 1
+            break
         else:
-            used = tracks.select(points=keep)
+            used = used.select(points=keep)
             if int(used.mask.sum(axis=0).min()) < 2 or used.num_points < 4:
                 raise _CLIError("outlier rejection left too few features to re-solve; try --no-reject")
-            stages = _solve(used, args, progress, " on the kept features")
-            describe(stages, used, " on the kept features")
+            stages = _solve(used, args, progress, f" on the kept features{tag}")
+            describe(stages, used, f" on the kept features{tag}")
             final = stages[-1][1]
     if not np.all(np.isfinite(np.asarray(final.points))):
         raise _CLIError(f"the reconstruction is not finite (result: {_result_name(final.result)})")

@@ -1,0 +1,136 @@
+"""The paper's robust loop: factorize, then reject, re-factorize and refine, twice (section 7.1).
+
+Poelman & Kanade (1997, section 7.1) ran the whole recovery, flagged the features whose mean
+reprojection error exceeded twice the average, and re-ran the recovery on the others.
+:func:`reconstruct_robust` does that ``rounds`` times (default 2), with the refinement of section 5 after
+each re-factorization::
+
+    rec0 = factorize(tracks, mask=m)                        # section 7.2 when m has holes
+    for round in range(rounds):
+        m = reject_outliers(tracks, latest, factor, mask=m).mask
+        rec = factorize(tracks, mask=m)                       # re-factorize: a fresh affine fit
+        latest = refine(tracks, rec, mask=m)                  # perspective refinement (section 5)
+
+Re-factorizing matters on real tracks: a single rejection followed by refinement from the first,
+contaminated factorization was measured to leave 36% camera errors on a 36-frame KLT turntable with
+slipping features, against about 1 to 2% of the scene size with the loop run twice.
+
+**One compilation.** Rejected features are *masked* (their observations set to missing), not dropped, so
+every round solves a problem of the same shape: the low-rank solver's pattern padding is sticky per
+shape (:func:`sfm_jax.lowrank.low_rank`), and the refinement takes the mask, so the loop compiles its
+solvers once. A masked-out feature keeps its slot in ``points`` (its coordinates are not determined;
+``keep`` says which are).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._checks import check_tracks
+from .factorization import factorize
+from .reconstruction import Reconstruction
+from .refine import refine as _refine
+from .refine import reject_outliers
+
+__all__ = ["RobustReconstruction", "reconstruct_robust"]
+
+
+class RobustReconstruction(eqx.Module):
+    """Result of :func:`reconstruct_robust`."""
+
+    reconstruction: Reconstruction
+    """The final reconstruction: the last refinement (``refine=True``, model ``"perspective"``) or the last
+    factorization. Points of rejected features are in place but not determined by data."""
+    factorization: Reconstruction
+    """The last (re-)factorization, on the kept features."""
+    initial: Reconstruction
+    """The first factorization, on every feature."""
+    keep: jax.Array
+    """``(P,)`` bool: features kept after the last rejection."""
+    mask: jax.Array
+    """``(F, P)`` bool: observations used by the last round (the input mask less the rejected features)."""
+    rejected: jax.Array
+    """``(rounds,)`` int: number of features newly rejected in each round."""
+
+
+def reconstruct_robust(
+    tracks,
+    model: str = "paraperspective",
+    *,
+    mask=None,
+    weights=None,
+    rounds: int = 2,
+    factor: float = 2.0,
+    refine: bool = True,
+    refine_kwargs: dict | None = None,
+    **lowrank_kwargs,
+) -> RobustReconstruction:
+    """Factorize, then ``rounds`` times: reject outliers (section 7.1), re-factorize and refine.
+
+    Args:
+        tracks: ``(F, P, 2)`` normalized image coordinates (see :func:`sfm_jax.normalize_tracks`); NaN
+            marks missing entries.
+        model: the factorization model (``"orthographic"``, ``"scaled_orthographic"`` or
+            ``"paraperspective"``).
+        mask: optional ``(F, P)`` bool of observed entries (combined with the NaN test). The
+            factorization always takes the missing-data path (section 7.2), so that every round has the
+            same shape; with complete data it is the SVD solution all the same.
+        weights: optional ``(F, P)`` confidence weights for the factorization.
+        rounds: number of reject / re-factorize / refine rounds (the paper's loop: 2).
+        factor: the rejection factor of :func:`sfm_jax.reject_outliers` (the paper used 2).
+        refine: refine each re-factorization under full perspective (section 5); the rejection of the
+            next round then uses the refined reconstruction.
+        refine_kwargs: keyword arguments for :func:`sfm_jax.refine` (``method``, ``loss``, ...).
+        **lowrank_kwargs: passed to :func:`sfm_jax.factorize` (``num_starts``, ``key``, ...).
+
+    Returns:
+        A :class:`RobustReconstruction`. Nothing is raised on numerical outcomes: inspect
+        ``reconstruction.result``.
+
+    Raises:
+        ValueError: for tracks or a mask of the wrong shape, or ``rounds`` < 0.
+    """
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 0:
+        raise ValueError(f"`reconstruct_robust(rounds=...)` must be an integer >= 0; got {rounds!r}")
+    arr = check_tracks("reconstruct_robust", tracks, check_values=False)
+    F, P = arr.shape[:2]
+    observed = jnp.all(jnp.isfinite(arr), axis=-1)
+    if mask is not None:
+        mask = jnp.asarray(mask)
+        if mask.shape != (F, P):
+            raise ValueError(
+                f"`reconstruct_robust(mask=...)` must have shape ({F}, {P}); got {tuple(mask.shape)}"
+            )
+        observed = observed & mask.astype(bool)
+    filled = jnp.where(observed[..., None], arr, 0.0)
+    refine_kwargs = dict(refine_kwargs or {})
+    refine_kwargs.setdefault("throw", False)
+
+    def solve(m):
+        rec = factorize(filled, model, mask=m, weights=weights, throw=False, **lowrank_kwargs)
+        if not refine:
+            return rec, rec
+        return rec, _refine(filled, rec, mask=m, **refine_kwargs)
+
+    m = observed
+    initial = factorize(filled, model, mask=m, weights=weights, throw=False, **lowrank_kwargs)
+    fact, latest = initial, initial
+    keep = jnp.ones((P,), bool)
+    rejected = []
+    for _ in range(rounds):
+        out = reject_outliers(filled, latest, factor, mask=m)
+        new_keep = keep & out.keep
+        rejected.append(jnp.sum(keep & ~new_keep))
+        keep = new_keep
+        m = observed & keep[None, :]
+        fact, latest = solve(m)
+    return RobustReconstruction(
+        reconstruction=latest,
+        factorization=fact,
+        initial=initial,
+        keep=keep,
+        mask=m,
+        rejected=jnp.asarray(rejected, jnp.int32).reshape(rounds),
+    )

@@ -1,24 +1,25 @@
-"""Benchmark sfm_jax.factorization.low_rank / affine_low_rank on hard missing-data problems.
+"""Benchmark sfm_jax.lowrank.low_rank / affine_low_rank on hard missing-data problems.
 
-Problems (synthetic, generated here with a fixed seed):
+Problems:
 
-* ``turntable``: a 72 x 319 measurement matrix (36 frames, 319 points on a bumpy ellipsoid seen from a
-  camera circling it at 20 degrees elevation, perspective, 720 x 576 pixels, 1 px noise), each point seen
-  while it faces the camera: about 23% observed (77% missing), the size and pattern of the Oxford
-  dinosaur sequence. Rank-4 ``low_rank`` (the usual benchmark) and ``affine_low_rank``.
+* ``dino``: the Oxford dinosaur (``sfm_jax/data/dino.txt``, real data: 72 x 319, 23% observed, 77%
+  missing), rank 4 with no centring; best known RMS 1.084673 (Hong & Fitzgibbon 2015). "Success" is an
+  RMS within 1e-4 relative of it. Also ``affine_low_rank`` (the rank-3 affine fit under
+  ``factorize(..., mask=)``) and two ablations for "what mattered": the old orientation (iterate the
+  rows' factor U, ``side="rows"``) and the old initial damping (1e-4).
 * ``band80``: a 60 x 200 rank-3 matrix with 0.01 noise, 80% missing in a band (features entering and
   leaving, a flyover).
 * ``hotel_band75``: the real CMU hotel tracks (``sfm_jax/data/hotel_tracks.csv``, 102 x 491) with 75% of
-  the entries removed in a band; rank 4 and affine. (Its complete-data affine fit leaves 2.31 px RMS.)
+  the entries removed in a band (the hotel notebook's case); rank 4 and affine.
 
-For each: compile time, time per random start (steady state: the total of 20 starts, divided by 20),
-iterations, the RMS over the observed entries (pixels for the turntable) and the fraction of the 20
-random starts that reach the best optimum found (cost within 1e-6 relative of the best). Vmapping the
-20 starts (through the private core) is timed against the Python loop. Baselines a user would write,
-from the same starts, in the same run: alternating least squares in NumPy (batched normal equations,
-stopping at a relative decrease of 1e-10 or 2,000 sweeps) and ``scipy.optimize.least_squares`` (trf,
-sparse Jacobian, lsmr) on the joint (U, V) objective. Writes ``benchmarks/results/lowrank.json`` and
-``lowrank.md``.
+For each: compile time (first call minus a warm call), seconds per random start at steady state (batches
+of 20 vmapped starts, the default; one Python-loop batch for comparison), median accepted iterations,
+and how many of ``LOWRANK_STARTS`` (100) random starts reach the optimum: the known one for the dinosaur,
+else the best cost found by any method on that model (within 1e-6 relative). Baselines a user would
+write, in the same run, from random starts: alternating least squares in NumPy (batched normal
+equations, stopping at a relative decrease of 1e-10 or 2,000 sweeps) and ``scipy.optimize.least_squares``
+(trf, sparse Jacobian, lsmr) on the joint (U, V) objective. The machine load is recorded before and
+after. Writes ``benchmarks/results/lowrank.json`` and ``lowrank.md``.
 """
 
 import json
@@ -37,17 +38,17 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
 import scipy.optimize  # noqa: E402
 import scipy.sparse  # noqa: E402
 
-from sfm_jax.factorization import low_rank  # noqa: E402
-from sfm_jax.lowrank import affine_low_rank  # noqa: E402
+import sfm_jax as sj  # noqa: E402
+from sfm_jax.lowrank import affine_low_rank, low_rank  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
-NUM_STARTS = int(os.environ.get("LOWRANK_STARTS", 20))
+NUM_STARTS = int(os.environ.get("LOWRANK_STARTS", 100))
+BATCH = 20
 SCIPY_STARTS = int(os.environ.get("LOWRANK_SCIPY_STARTS", 3))
 ALS_STARTS = int(os.environ.get("LOWRANK_ALS_STARTS", 5))
 SAME = 1e-6  # relative cost tolerance for "reached the best optimum"
@@ -56,36 +57,6 @@ SAME = 1e-6  # relative cost tolerance for "reached the best optimum"
 # ----------------------------------------------------------------------------------------------
 # Problems.
 # ----------------------------------------------------------------------------------------------
-
-
-def turntable(seed=0, F=36, P=319, observed=0.23, noise_px=1.0, focal=2000.0, distance=8.0):
-    rng = np.random.default_rng(seed)
-    d = rng.normal(size=(P, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    axes = np.array([1.0, 0.7, 1.3])
-    pts = d * axes * (1 + 0.1 * rng.normal(size=(P, 1)))
-    nrm = d / axes
-    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    elev = np.deg2rad(20.0)
-    W = np.zeros((2 * F, P))
-    score = np.zeros((F, P))
-    for f, t in enumerate(2 * np.pi * np.arange(F) / F):
-        c = np.array([np.cos(t) * np.cos(elev), np.sin(t) * np.cos(elev), np.sin(elev)])
-        k = -c
-        i = np.cross(k, [0.0, 0.0, 1.0])
-        i /= np.linalg.norm(i)
-        j = np.cross(k, i)
-        X = pts - distance * c
-        x, y, z = X @ i, X @ j, X @ k
-        W[f] = focal * x / z + 360.0
-        W[F + f] = focal * y / z + 288.0
-        score[f] = nrm @ c
-    vis = score > np.quantile(score, 1 - observed)
-    for p in range(P):  # every point in at least two frames
-        if vis[:, p].sum() < 2:
-            vis[np.argsort(-score[:, p])[:2], p] = True
-    W = W + noise_px * rng.normal(size=W.shape)
-    return W, np.concatenate([vis, vis], axis=0)
 
 
 def band(seed=1, m=60, n=200, r=3, missing=0.8, noise=0.01):
@@ -199,62 +170,54 @@ def frac_at(costs, best):
     return float(np.mean(costs <= best * (1 + SAME) + 1e-300))
 
 
-def bench_sfm(name, W, mask, rank, affine=False):
-    fn = (
-        (lambda k, s: affine_low_rank(W, mask, key=k, num_starts=s))
-        if affine
-        else (lambda k, s: low_rank(W, mask, rank, key=k, num_starts=s))
-    )
-    key = jax.random.key(42)
+def bench_sfm(W, mask, rank, affine=False, label="", starts=NUM_STARTS, vmap=True, **kw):
+    def fn(k, s):
+        if affine:
+            return affine_low_rank(W, mask, key=k, num_starts=s, vmap_starts=vmap, **kw)
+        return low_rank(W, mask, rank, key=k, num_starts=s, vmap_starts=vmap, **kw)
+
+    batch = min(BATCH, starts)
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(jax.random.key(0), 1))
+    jax.block_until_ready(fn(999, batch))
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(jax.random.key(0), 1))
-    one = time.perf_counter() - t0
+    jax.block_until_ready(fn(999, batch))
+    warm = time.perf_counter() - t0
+    cost, rms, iters, evals, codes = [], [], [], [], []
     t0 = time.perf_counter()
-    res = jax.block_until_ready(fn(key, NUM_STARTS))
+    for b in range(starts // batch):
+        res = jax.block_until_ready(fn(b, batch))
+        cost += np.asarray(res.cost).tolist()
+        rms += np.asarray(res.rms).tolist()
+        iters += np.asarray(res.iterations).tolist()
+        evals += np.asarray(res.evaluations).tolist()
+        codes += np.asarray(res.result._value).tolist()
     total = time.perf_counter() - t0
-    cost = np.asarray(res.cost)
-    codes = np.asarray(res.result._value)
+    n = len(cost)
+    name = "sfm_jax " + ("affine_low_rank" if affine else "low_rank")
     return {
-        "method": "sfm_jax " + ("affine_low_rank" if affine else "low_rank") + " (RW2P, loop)",
-        "compile_s": first - one,
-        "per_start_s": total / NUM_STARTS,
-        "starts": NUM_STARTS,
-        "best_rms": float(np.min(np.asarray(res.rms))),
-        "best_cost": float(cost.min()),
-        "costs": cost.tolist(),
-        "rms": np.asarray(res.rms).tolist(),
-        "iterations": np.asarray(res.iterations).tolist(),
-        "median_iterations": float(np.median(np.asarray(res.iterations))),
-        "successful": int(np.sum(codes == 0)),
-    }
-
-
-def bench_vmap(W, mask, rank):
-    """The same starts vmapped through the private core (for the loop-versus-vmap decision)."""
-    from sfm_jax import lowrank as lr
-
-    Wj = jnp.asarray(W)
-    _, D, Wc, _ = lr._prepare("bench", Wj, jnp.asarray(mask), None, 1, 1)
-    Dg, group = lr._groups(D)
-    prob = lr._Problem(Wc=Wc, D=D, C=jnp.zeros((W.shape[1], 0), Wj.dtype), Dg=Dg, group=group)
-    keys = jax.random.split(jax.random.key(42), NUM_STARTS)
-    U0 = jax.vmap(lambda k: jax.random.normal(k, (W.shape[0], rank), Wj.dtype))(keys)
-    f = jax.jit(jax.vmap(lambda u: lr._solve(prob, u, 1000, 1e-10)))
-    t0 = time.perf_counter()
-    jax.block_until_ready(f(U0))
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(f(U0))
-    total = time.perf_counter() - t0
-    return {
-        "method": "sfm_jax core, vmapped starts",
-        "compile_s": first - total,
-        "per_start_s": total / NUM_STARTS,
-        "starts": NUM_STARTS,
-        "best_cost": float(np.min(out[3])),
+        "method": name + (f" ({label})" if label else ""),
+        "compile_s": first - warm,
+        "per_start_s": total / n,
+        "starts": n,
+        "vmapped": vmap,
+        "options": {k: v for k, v in kw.items()},
+        "best_rms": float(np.min(rms)),
+        "best_cost": float(np.min(cost)),
+        "costs": cost,
+        "rms": rms,
+        "iterations": iters,
+        "median_iterations": float(np.median(iters)),
+        "median_evaluations": float(np.median(evals)),
+        "status_counts": {
+            str(k): int(np.sum(np.asarray(codes) == v._value))
+            for k, v in [
+                ("successful", sj.RESULTS.successful),
+                ("not_converged", sj.RESULTS.not_converged),
+                ("stagnated", sj.RESULTS.stagnated),
+            ]
+        },
+        "successful": int(np.sum(np.asarray(codes) == sj.RESULTS.successful._value)),
     }
 
 
@@ -285,8 +248,14 @@ def bench_baseline(name, fn, W, mask, rank, starts):
     }
 
 
+def dino():
+    from sfm_jax.data import dino_matrix
+
+    return dino_matrix()
+
+
 def main():
-    problems = {"turntable": turntable(), "band80": band()}
+    problems = {"dino": dino(), "band80": band()}
     hotel = hotel_band()
     if hotel is not None and os.environ.get("LOWRANK_HOTEL", "1") == "1":
         problems["hotel_band75"] = hotel
@@ -294,6 +263,7 @@ def main():
         "machine": {
             "cpu_count": os.cpu_count(),
             "uptime": subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip(),
+            "loadavg_start": os.getloadavg(),
             "platform": platform.platform(),
             "python": sys.version.split()[0],
             "jax": jax.__version__,
@@ -307,62 +277,90 @@ def main():
         "same_optimum_rtol": SAME,
         "problems": {},
     }
+    from sfm_jax.data import DINO_RANK4_RMS
+
     for pname, (W, mask) in problems.items():
-        rank = {"turntable": 4, "band80": 3, "hotel_band75": 4}[pname]
+        rank = {"dino": 4, "band80": 3, "hotel_band75": 4}[pname]
         print(f"== {pname}: {W.shape}, {100 * (1 - mask.mean()):.1f}% missing, rank {rank}", flush=True)
-        rows = [bench_sfm(pname, W, mask, rank)]
-        print(rows[-1]["method"], rows[-1]["per_start_s"], flush=True)
-        if pname in ("turntable", "hotel_band75"):
-            rows.append(bench_sfm(pname, W, mask, 4, affine=True))
-            print(rows[-1]["method"], rows[-1]["per_start_s"], flush=True)
-        if pname != "hotel_band75":
-            rows.append(bench_vmap(W, mask, rank))
-            print(rows[-1]["method"], rows[-1]["per_start_s"], flush=True)
-        rows.append(bench_baseline("numpy ALS", als, W, mask, rank, ALS_STARTS))
-        print(rows[-1]["method"], rows[-1]["per_start_s"], flush=True)
-        rows.append(bench_baseline("scipy least_squares (trf, lsmr)", scipy_lsq, W, mask, rank, SCIPY_STARTS))
-        print(rows[-1]["method"], rows[-1]["per_start_s"], flush=True)
-        # "reached the best optimum": against the best cost found by any method with this model
-        best = min(r["best_cost"] for r in rows if r["method"] != "sfm_jax affine_low_rank (RW2P, loop)")
+        rows = []
+
+        def add(row, rows=rows):
+            rows.append(row)
+            print(row["method"], f"{row['per_start_s']:.3f} s/start", os.getloadavg(), flush=True)
+
+        add(bench_sfm(W, mask, rank, label="default: columns, damping 1, vmapped"))
+        add(bench_sfm(W, mask, rank, label="Python loop of starts", starts=BATCH, vmap=False))
+        if pname == "dino":
+            add(bench_sfm(W, mask, rank, label="old damping 1e-4", damping=1e-4))
+            add(
+                bench_sfm(
+                    W,
+                    mask,
+                    rank,
+                    label="old orientation: iterate U (rows), damping 1e-4",
+                    side="rows",
+                    damping=1e-4,
+                )
+            )
+        if pname in ("dino", "hotel_band75"):
+            add(bench_sfm(W, mask, 4, affine=True, label="default"))
+        add(bench_baseline("numpy ALS", als, W, mask, rank, ALS_STARTS))
+        add(bench_baseline("scipy least_squares (trf, lsmr)", scipy_lsq, W, mask, rank, SCIPY_STARTS))
+        best = min(r["best_cost"] for r in rows if "affine" not in r["method"])
+        best_affine = min((r["best_cost"] for r in rows if "affine" in r["method"]), default=np.nan)
         for r in rows:
-            ref = r["best_cost"] if "affine" in r["method"] else best
-            if "costs" in r:
-                r["frac_at_best"] = frac_at(r["costs"], ref)
+            if "affine" in r["method"]:
+                r["reached"] = int(np.sum(np.asarray(r["costs"]) <= best_affine * (1 + SAME)))
+            elif pname == "dino":
+                r["reached"] = int(
+                    np.sum(np.abs(np.asarray(r["rms"]) - DINO_RANK4_RMS) <= 1e-4 * DINO_RANK4_RMS)
+                )
+            else:
+                r["reached"] = int(np.sum(np.asarray(r["costs"]) <= best * (1 + SAME)))
         out["problems"][pname] = {
             "shape": list(W.shape),
             "missing": float(1 - mask.mean()),
             "rank": rank,
             "unique_column_patterns": int(len(np.unique(mask.T, axis=0))),
             "best_cost": best,
+            "best_rms": min(r["best_rms"] for r in rows if "affine" not in r["method"]),
+            "best_affine_rms": min((r["best_rms"] for r in rows if "affine" in r["method"]), default=None),
             "rows": rows,
         }
+    out["machine"]["loadavg_end"] = os.getloadavg()
     OUT.mkdir(exist_ok=True)
     (OUT / "lowrank.json").write_text(json.dumps(out, indent=1))
+    la, lb = out["machine"]["loadavg_start"], out["machine"]["loadavg_end"]
     lines = [
-        "# low_rank: missing-data factorization (damped Wiberg / RW2P) vs baselines",
+        "# low_rank: missing-data factorization (damped RW2 variable projection) vs baselines",
         "",
-        f"Machine: {out['machine']['cpu_count']} CPUs, load `{out['machine']['uptime']}`; jax "
-        f"{jax.__version__}, numpy {np.__version__}, scipy {scipy.__version__}; float64.",
+        f"Machine: {out['machine']['cpu_count']} CPUs shared with other jobs, load average (1, 5, 15 min) "
+        f"{la[0]:.1f}, {la[1]:.1f}, {la[2]:.1f} at the start and {lb[0]:.1f}, {lb[1]:.1f}, {lb[2]:.1f} "
+        f"at the end; jax {jax.__version__}, numpy {np.__version__}, scipy {scipy.__version__}; float64.",
         "",
-        '"at best": fraction of random starts whose cost is within 1e-6 relative of the best cost found '
-        "by any method on that model. Time per start excludes compilation.",
+        '"reached": starts that reach the optimum (dinosaur: RMS within 1e-4 of 1.084673; otherwise the '
+        "best cost found by any method on that model, within 1e-6 relative). Time per start excludes "
+        "compilation (reported separately); sfm_jax starts run in vmapped batches of 20 unless noted. "
+        '"status": successful / not_converged / stagnated counts.',
         "",
     ]
     for pname, p in out["problems"].items():
         lines += [
             f"## {pname}: {p['shape'][0]} x {p['shape'][1]}, {100 * p['missing']:.1f}% missing, rank "
-            f"{p['rank']} ({p['unique_column_patterns']} distinct column patterns)",
+            f"{p['rank']} ({p['unique_column_patterns']} distinct column patterns); best RMS "
+            f"{p['best_rms']:.6f}" + (f", affine {p['best_affine_rms']:.6f}" if p["best_affine_rms"] else ""),
             "",
-            "| method | starts | time / start (s) | compile (s) | median iters | best RMS | at best "
-            "| converged |",
-            "|---|---|---|---|---|---|---|---|",
+            "| method | reached / starts | time / start (s) | compile (s) | median iters | best RMS "
+            "| status |",
+            "|---|---|---|---|---|---|---|",
         ]
         for r in p["rows"]:
+            st = r.get("status_counts")
+            st = " / ".join(str(v) for v in st.values()) if st else f"{r['successful']} converged"
             lines.append(
-                f"| {r['method']} | {r['starts']} | {r['per_start_s']:.3f} | "
+                f"| {r['method']} | {r['reached']} / {r['starts']} | {r['per_start_s']:.3f} | "
                 f"{r.get('compile_s', float('nan')):.1f} | {r.get('median_iterations', float('nan')):.0f} | "
-                f"{r.get('best_rms', float('nan')):.4f} | {r.get('frac_at_best', float('nan')):.2f} | "
-                f"{r.get('successful', '-')} |"
+                f"{r.get('best_rms', float('nan')):.6f} | {st} |"
             )
         lines.append("")
     (OUT / "lowrank.md").write_text("\n".join(lines) + "\n")

@@ -298,25 +298,6 @@ def test_value_errors():
         affine_low_rank(W, np.ones((3, 8), bool))
 
 
-@pytest.mark.slow
-def test_turntable_hard_case_most_starts_reach_the_best():
-    """A 72 x 319, ~77%-missing turntable matrix (see benchmarks/lowrank.py): most starts reach the best."""
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location(
-        "bench_lowrank", Path(__file__).resolve().parents[1] / "benchmarks" / "lowrank.py"
-    )
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    W, mask = bench.turntable()
-    assert 0.7 < 1 - mask.mean() < 0.8
-    res = affine_low_rank(W, mask, num_starts=10, key=3)
-    cost = np.asarray(res.cost)
-    assert np.mean(cost <= cost.min() * (1 + 1e-6)) >= 0.6
-    assert float(res.rms[int(res.best)]) < 2.0  # pixels (1 px noise plus perspective)
-
-
 # ---------------------------------------------------------------------------------------------
 # The real benchmark: the Oxford dinosaur (72 x 319, 23% observed), best rank-4 RMS 1.084673.
 # ---------------------------------------------------------------------------------------------

@@ -361,7 +361,10 @@ def factorize(
             ``RESULTS.not_unique`` (:data:`UNIQUE_RTOL`).
         psd_rtol: relative eigenvalue floor of Q (:data:`sfm_jax.metric.PSD_RTOL`).
         **lowrank_kwargs: passed to ``affine_low_rank`` on the missing-data path (``key``,
-            ``num_starts``, ``max_steps``, ``rtol``).
+            ``num_starts`` (default 5: the start with the lowest weighted residual is used; one start
+            can fall into a local minimum on real tracks), ``max_steps``, ``rtol``, ``damping``,
+            ``max_trials``, ``vmap_starts``). The fit's per-start statuses are not kept; its best
+            start's status becomes ``result`` (``stagnated`` or ``not_converged`` included).
 
     Returns:
         A :class:`~sfm_jax.Reconstruction` in the first-frame gauge (``rotations[0] = I``, centroid at

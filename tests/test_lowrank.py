@@ -377,7 +377,7 @@ def test_separable_weights_reach_the_weighted_svd_optimum():
     np.testing.assert_allclose(res.cost, 0.5 * np.sum(s[r:] ** 2), rtol=1e-9)
     assert int(res.agree) == 3
     # the unweighted fit is a different matrix: the weights matter
-    plain = low_rank(W, None, r, num_starts=1)
+    plain = low_rank(W, None, r, num_starts=3)
     assert np.abs(plain.U @ plain.V.T - best).max() > 1e-3
 
 

@@ -120,3 +120,30 @@ def truth_scene(truth):
         points = truth["points"]
 
     return Scene()
+
+
+@pytest.mark.slow
+def test_dinosaur_end_to_end_metric_reconstruction():
+    """The real dinosaur tracks (77% missing; intrinsics unknown: nominal focal, weak-perspective reading)."""
+    from sfm_jax.lowrank import affine_low_rank
+
+    dino = sj.data.load_dino()
+    tracks, mask = dino.normalized(fill=0.0), np.asarray(dino.mask)
+    W = sj.measurement_matrix(tracks)
+    aff = affine_low_rank(W, np.concatenate([mask, mask]), num_starts=5)
+    assert is_success(aff.result[int(aff.best)]) and int(aff.agree) >= 3
+    optimum = float(aff.rms[int(aff.best)])  # the rank-3 affine optimum (1.27 px at the nominal focal)
+
+    def rms(rec, model):
+        proj = np.asarray(sj.project(rec.points, rec.rotations, rec.positions, model))
+        err = np.where(mask[..., None], proj - np.asarray(tracks), 0.0)
+        return float(np.sqrt(np.sum(err**2) / (2 * mask.sum())))
+
+    rec = sj.factorize(tracks, "paraperspective", mask=mask)  # throws unless successful
+    assert np.all(np.isfinite(np.asarray(rec.points)))
+    para = rms(rec, "paraperspective")
+    # the metric (orthonormal-camera) upgrade of the affine optimum costs accuracy on this close-range
+    # turntable: measured 1.64x the affine optimum
+    assert optimum <= para < 2.0 * optimum
+    ref = sj.refine(tracks, rec, mask=mask)
+    assert rms(ref, "perspective") < 1.1 * optimum  # measured 0.92x

@@ -49,6 +49,7 @@ from sfm_jax.lowrank import affine_low_rank, low_rank  # noqa: E402
 OUT = Path(__file__).resolve().parent / "results"
 NUM_STARTS = int(os.environ.get("LOWRANK_STARTS", 100))
 BATCH = 20
+ABLATION_STARTS = int(os.environ.get("LOWRANK_ABLATION_STARTS", 40))
 SCIPY_STARTS = int(os.environ.get("LOWRANK_SCIPY_STARTS", 3))
 ALS_STARTS = int(os.environ.get("LOWRANK_ALS_STARTS", 5))
 SAME = 1e-6  # relative cost tolerance for "reached the best optimum"
@@ -177,22 +178,23 @@ def bench_sfm(W, mask, rank, affine=False, label="", starts=NUM_STARTS, vmap=Tru
         return low_rank(W, mask, rank, key=k, num_starts=s, vmap_starts=vmap, **kw)
 
     batch = min(BATCH, starts)
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(999, batch))
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(999, batch))
-    warm = time.perf_counter() - t0
-    cost, rms, iters, evals, codes = [], [], [], [], []
-    t0 = time.perf_counter()
-    for b in range(starts // batch):
+    cost, rms, iters, evals, codes, times = [], [], [], [], [], []
+    for b in range(starts // batch):  # the first batch includes the compilation
+        t0 = time.perf_counter()
         res = jax.block_until_ready(fn(b, batch))
+        times.append(time.perf_counter() - t0)
         cost += np.asarray(res.cost).tolist()
         rms += np.asarray(res.rms).tolist()
         iters += np.asarray(res.iterations).tolist()
         evals += np.asarray(res.evaluations).tolist()
         codes += np.asarray(res.result._value).tolist()
-    total = time.perf_counter() - t0
+    if len(times) == 1:  # one batch: time a second call for the steady state
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(0, batch))
+        times.append(time.perf_counter() - t0)
+    steady = float(np.mean(times[1:]))
+    first, warm = times[0], steady  # compile = first batch - a steady batch
+    total = steady * (len(cost) / batch)
     n = len(cost)
     name = "sfm_jax " + ("affine_low_rank" if affine else "low_rank")
     return {
@@ -289,21 +291,22 @@ def main():
             print(row["method"], f"{row['per_start_s']:.3f} s/start", os.getloadavg(), flush=True)
 
         add(bench_sfm(W, mask, rank, label="default: columns, damping 1, vmapped"))
-        add(bench_sfm(W, mask, rank, label="Python loop of starts", starts=BATCH, vmap=False))
+        add(bench_sfm(W, mask, rank, label="Python loop of starts", starts=10, vmap=False))
         if pname == "dino":
-            add(bench_sfm(W, mask, rank, label="old damping 1e-4", damping=1e-4))
+            add(bench_sfm(W, mask, rank, label="old damping 1e-4", damping=1e-4, starts=ABLATION_STARTS))
             add(
                 bench_sfm(
                     W,
                     mask,
                     rank,
+                    starts=ABLATION_STARTS,
                     label="old orientation: iterate U (rows), damping 1e-4",
                     side="rows",
                     damping=1e-4,
                 )
             )
         if pname in ("dino", "hotel_band75"):
-            add(bench_sfm(W, mask, 4, affine=True, label="default"))
+            add(bench_sfm(W, mask, 4, affine=True, label="default", starts=ABLATION_STARTS))
         add(bench_baseline("numpy ALS", als, W, mask, rank, ALS_STARTS))
         add(bench_baseline("scipy least_squares (trf, lsmr)", scipy_lsq, W, mask, rank, SCIPY_STARTS))
         best = min(r["best_cost"] for r in rows if "affine" not in r["method"])

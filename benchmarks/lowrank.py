@@ -257,10 +257,9 @@ def dino():
 
 
 def main():
-    problems = {"dino": dino(), "band80": band()}
-    hotel = hotel_band()
-    if hotel is not None and os.environ.get("LOWRANK_HOTEL", "1") == "1":
-        problems["hotel_band75"] = hotel
+    wanted = os.environ.get("LOWRANK_PROBLEMS", "dino,band80,hotel_band75").split(",")
+    makers = {"dino": dino, "band80": band, "hotel_band75": hotel_band}
+    problems = {k: makers[k]() for k in wanted}
     out = {
         "machine": {
             "cpu_count": os.cpu_count(),
@@ -332,6 +331,27 @@ def main():
         }
     out["machine"]["loadavg_end"] = os.getloadavg()
     OUT.mkdir(exist_ok=True)
+    part = os.environ.get("LOWRANK_PART")  # several problems run as parallel processes, merged after
+    if part:
+        (OUT / f"lowrank.part{part}.json").write_text(json.dumps(out, indent=1))
+        return
+    write(out)
+
+
+def merge_parts():
+    """Merge ``lowrank.part*.json`` (from parallel runs with LOWRANK_PART) into lowrank.json / .md."""
+    parts = [json.loads(p.read_text()) for p in sorted(OUT.glob("lowrank.part*.json"))]
+    out = parts[0]
+    out["machine"]["parts"] = [p["machine"] for p in parts]
+    out["machine"]["loadavg_end"] = max((p["machine"]["loadavg_end"] for p in parts), key=lambda x: x[0])
+    for p in parts[1:]:
+        out["problems"].update(p["problems"])
+    write(out)
+    for p in OUT.glob("lowrank.part*.json"):
+        p.unlink()
+
+
+def write(out):
     (OUT / "lowrank.json").write_text(json.dumps(out, indent=1))
     la, lb = out["machine"]["loadavg_start"], out["machine"]["loadavg_end"]
     lines = [
@@ -371,4 +391,7 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:] == ["--merge"]:
+        merge_parts()
+    else:
+        main()

@@ -541,7 +541,7 @@ def _cmd_reconstruct(args) -> int:
     from .. import refine as refine_mod
 
     for k in range(rounds):  # reject, re-factorize, refine: the paper's loop (section 7.1)
-        tag = f" {k + 1}" if rounds > 1 else ""
+        tag = f" {k + 1}" if k else ""  # round 1 reads as before
 
         with progress(f"reject outliers (factor {args.reject_factor:g})", key=f"reject{tag}"):
             mask = None if bool(used.mask.all()) else jnp.asarray(used.mask)

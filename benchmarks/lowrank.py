@@ -12,8 +12,9 @@ Problems:
 * ``hotel_band75``: the real CMU hotel tracks (``sfm_jax/data/hotel_tracks.csv``, 102 x 491) with 75% of
   the entries removed in a band (the hotel notebook's case); rank 4 and affine.
 
-For each: compile time (first call minus a warm call), seconds per random start at steady state (batches
-of 20 vmapped starts, the default; one Python-loop batch for comparison), median accepted iterations,
+For each: compile time (first batch of 20 starts minus a steady one), seconds per random start at steady
+state (starts one after another, the default; one vmapped batch of 20 for comparison), median accepted
+iterations,
 and how many of ``LOWRANK_STARTS`` (100) random starts reach the optimum: the known one for the dinosaur,
 else the best cost found by any method on that model (within 1e-6 relative). Baselines a user would
 write, in the same run, from random starts: alternating least squares in NumPy (batched normal
@@ -171,7 +172,7 @@ def frac_at(costs, best):
     return float(np.mean(costs <= best * (1 + SAME) + 1e-300))
 
 
-def bench_sfm(W, mask, rank, affine=False, label="", starts=NUM_STARTS, vmap=True, **kw):
+def bench_sfm(W, mask, rank, affine=False, label="", starts=NUM_STARTS, vmap=False, **kw):
     def fn(k, s):
         if affine:
             return affine_low_rank(W, mask, key=k, num_starts=s, vmap_starts=vmap, **kw)
@@ -289,8 +290,8 @@ def main():
             rows.append(row)
             print(row["method"], f"{row['per_start_s']:.3f} s/start", os.getloadavg(), flush=True)
 
-        add(bench_sfm(W, mask, rank, label="default: columns, damping 1, vmapped"))
-        add(bench_sfm(W, mask, rank, label="Python loop of starts", starts=10, vmap=False))
+        add(bench_sfm(W, mask, rank, label="default: columns, damping 1, loop of starts"))
+        add(bench_sfm(W, mask, rank, label="vmapped batch of 20 starts", starts=BATCH, vmap=True))
         if pname == "dino":
             add(bench_sfm(W, mask, rank, label="old damping 1e-4", damping=1e-4, starts=ABLATION_STARTS))
             add(
@@ -363,7 +364,8 @@ def write(out):
         "",
         '"reached": starts that reach the optimum (dinosaur: RMS within 1e-4 of 1.084673; otherwise the '
         "best cost found by any method on that model, within 1e-6 relative). Time per start excludes "
-        "compilation (reported separately); sfm_jax starts run in vmapped batches of 20 unless noted. "
+        "compilation (reported separately); sfm_jax starts run one after another (batches of 20 calls) "
+        "unless noted. "
         '"status": successful / not_converged / stagnated counts.',
         "",
     ]

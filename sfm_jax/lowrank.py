@@ -27,9 +27,11 @@ divided by 3 after an accepted one, with a floor of 1e-14 of that scale. A start
 says why, when an accepted step lowers the cost by less than ``rtol`` (1e-10) relative or the fit is exact
 (``successful``), after ``max_steps`` accepted steps (``not_converged``), or after ``max_trials`` (50)
 rejected trials in a row (``stagnated``: damping at its cap, a stationary point to rounding, a local
-minimum or a plateau; never reported as successful). The starts draw V from a standard normal and run as
-one vmapped solve (a trial has no data-dependent branch, so batched starts do the same work per trial);
-the one with the lowest cost is returned and ``agree`` counts the starts within 1e-6 of it.
+minimum or a plateau; never reported as successful). The starts draw V from a standard normal and run one
+after another through one compiled solver (``vmap_starts=True`` batches them instead: a trial has no
+data-dependent branch, so batched starts do the same work per trial, but the batch runs to its slowest
+start, which measured 6x slower per start on the 80%-missing band); the one with the lowest cost is
+returned and ``agree`` counts the starts within 1e-6 of it.
 
 **What mattered** (measured on the Oxford dinosaur, 72 x 319, 23% observed, best rank-4 RMS 1.084673;
 ``benchmarks/lowrank.py``). The previous implementation iterated U (one row per *row* of W, the 72 image
@@ -401,9 +403,10 @@ def _groups(D):
     """Distinct column patterns of D: (Dg (G, m), group (n,)); identity grouping when D is traced.
 
     The number of patterns G is padded (with unused all-ones patterns, which no column refers to and
-    which therefore contribute nothing) to a power of two, at most n, and never below the padding used
-    before for a problem of the same shape. A reject-and-re-solve loop, which masks entries out and so
-    only merges patterns or adds the all-zero one, therefore reuses one compiled solver.
+    which therefore contribute nothing) to a multiple of 8 above G (room for the all-zero pattern), at
+    most n, and never below the padding used before for a problem of the same shape. A
+    reject-and-re-solve loop, which masks entries out and so only merges patterns or adds the all-zero
+    one, therefore reuses one compiled solver.
     """
     n = D.shape[1]
     if is_concrete(D):
@@ -411,7 +414,7 @@ def _groups(D):
         patterns, inverse = np.unique(Dn.T, axis=0, return_inverse=True)
         G = patterns.shape[0]
         key = (Dn.shape[0], n, str(Dn.dtype))
-        G_pad = max(G, min(n, 1 << G.bit_length()), _PATTERN_BUCKETS.get(key, 0))
+        G_pad = max(G, min(n, -(-(G + 1) // 8) * 8), _PATTERN_BUCKETS.get(key, 0))
         G_pad = min(G_pad, max(n, G))
         _PATTERN_BUCKETS[key] = G_pad
         patterns = np.concatenate([patterns, np.ones((G_pad - G, Dn.shape[0]), Dn.dtype)], axis=0)
@@ -508,7 +511,7 @@ def low_rank(
     rtol: float = 1e-10,
     damping: float = 1.0,
     max_trials: int = 50,
-    vmap_starts: bool = True,
+    vmap_starts: bool = False,
     side: str = "columns",
 ) -> LowRankResult:
     """Weighted rank-``rank`` factorization ``W ≈ U Vᵀ`` on the observed entries (damped RW2 VarPro).
@@ -538,7 +541,8 @@ def low_rank(
             matrix at the start (multiplied by 10 after a rejected trial, divided by 3 after an
             accepted one, floor 1e-14).
         max_trials: rejected trials in a row after which a start stops as ``stagnated``.
-        vmap_starts: run the starts as one vmapped solve (default) rather than one after another.
+        vmap_starts: run the starts as one vmapped solve rather than one after another (the default:
+            measured 6x faster on a band matrix, since a vmapped loop runs every start to the slowest).
         side: which factor is iterated: ``"columns"`` (V, one row per column of W; U is eliminated,
             and the linear system has ``m * rank`` unknowns) or ``"rows"`` (the transpose).
             On the dinosaur (72 x 319) iterating the 319 columns reaches the optimum from far more
@@ -607,7 +611,7 @@ def affine_low_rank(
     rtol: float = 1e-10,
     damping: float = 1.0,
     max_trials: int = 50,
-    vmap_starts: bool = True,
+    vmap_starts: bool = False,
 ) -> AffineLowRankResult:
     """Affine factorization ``W ≈ M̂ Ŝ + T 1ᵀ`` with missing and weighted entries, T estimated jointly.
 
@@ -637,7 +641,8 @@ def affine_low_rank(
             matrix at the start (multiplied by 10 after a rejected trial, divided by 3 after an
             accepted one, floor 1e-14).
         max_trials: rejected trials in a row after which a start stops as ``stagnated``.
-        vmap_starts: run the starts as one vmapped solve (default) rather than one after another.
+        vmap_starts: run the starts as one vmapped solve rather than one after another (the default:
+            measured 6x faster on a band matrix, since a vmapped loop runs every start to the slowest).
 
     Returns:
         An :class:`AffineLowRankResult`; ``result`` is ``insufficient_data`` for every start when a point

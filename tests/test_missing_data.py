@@ -86,14 +86,14 @@ def test_reject_and_resolve_loop_compiles_the_solver_once():
     tracks = ex.normalized(fill=0.0)
     mask = np.asarray(ex.mask)
     rec = sj.factorize(tracks, "paraperspective", mask=mask, throw=False, num_starts=3)
-    size = lowrank._solve_vmap._cache_size()
+    size = lowrank._solve_jit._cache_size()
     masks = [mask]
     for _ in range(3):
         mask = np.asarray(sj.reject_outliers(tracks, rec, 2.0, mask=mask).mask)
         masks.append(mask)
         rec = sj.factorize(tracks, "paraperspective", mask=mask, throw=False, num_starts=3)
     assert masks[1].sum() < masks[0].sum()  # the loop did reject (the example has two faulty tracks)
-    assert lowrank._solve_vmap._cache_size() == size
+    assert lowrank._solve_jit._cache_size() == size
 
 
 def test_reconstruct_robust_rejects_the_faulty_tracks():

@@ -51,6 +51,7 @@ OUT = Path(__file__).resolve().parent / "results"
 NUM_STARTS = int(os.environ.get("LOWRANK_STARTS", 100))
 BATCH = 20
 ABLATION_STARTS = int(os.environ.get("LOWRANK_ABLATION_STARTS", 40))
+VMAP_STARTS = int(os.environ.get("LOWRANK_VMAP_STARTS", 20))
 SCIPY_STARTS = int(os.environ.get("LOWRANK_SCIPY_STARTS", 3))
 ALS_STARTS = int(os.environ.get("LOWRANK_ALS_STARTS", 5))
 SAME = 1e-6  # relative cost tolerance for "reached the best optimum"
@@ -286,12 +287,20 @@ def main():
         print(f"== {pname}: {W.shape}, {100 * (1 - mask.mean()):.1f}% missing, rank {rank}", flush=True)
         rows = []
 
-        def add(row, rows=rows):
+        def add(row, rows=rows, pname=pname):
             rows.append(row)
+            OUT.mkdir(exist_ok=True)  # progress, in case a long run is cut short
+            (OUT / f"lowrank.progress{os.environ.get('LOWRANK_PART', '')}.json").write_text(
+                json.dumps({pname: rows}, indent=1)
+            )
             print(row["method"], f"{row['per_start_s']:.3f} s/start", os.getloadavg(), flush=True)
 
         add(bench_sfm(W, mask, rank, label="default: columns, damping 1, loop of starts"))
-        add(bench_sfm(W, mask, rank, label="vmapped batch of 20 starts", starts=BATCH, vmap=True))
+        add(
+            bench_sfm(
+                W, mask, rank, label=f"vmapped batch of {VMAP_STARTS} starts", starts=VMAP_STARTS, vmap=True
+            )
+        )
         if pname == "dino":
             add(bench_sfm(W, mask, rank, label="old damping 1e-4", damping=1e-4, starts=ABLATION_STARTS))
             add(

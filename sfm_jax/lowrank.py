@@ -47,7 +47,12 @@ code's "damping at its cap counts as converged" only hid them as ``successful``.
    drawing it: 16-17 of 20, no gain.
 2. **The initial damping**, relative to the Gauss–Newton scale: 12/20 at 1e-7, 15/20 at 1e-4, 17/20 at
    1e-2, 38/40 at 1, 36/40 at 10, 34/40 at 100. Larger early damping (gradient-like first steps) keeps
-   more starts out of the poor basins; it is 1 by default. The benchmark has the 100-start figures.
+   more starts out of the poor basins; it is 1 by default.
+
+With both, 87 of 100 random starts reach the optimum (median 64 accepted iterations); the other 13 stop,
+certified by the relative-decrease test, in local minima at RMS 1.2 to 2.3, which ``agree`` exposes. The
+issue's target of 95 of 100 per start is not reached; with the default 5 starts the best misses the
+optimum with probability about 0.13^5 < 1e-4.
 
 Two entry points:
 

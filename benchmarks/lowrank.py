@@ -258,6 +258,31 @@ def dino():
     return dino_matrix()
 
 
+def summarize(pname, W, mask, rows):
+    from sfm_jax.data import DINO_RANK4_RMS
+
+    rank = {"dino": 4, "band80": 3, "hotel_band75": 4}[pname]
+    best = min(r["best_cost"] for r in rows if "affine" not in r["method"])
+    best_affine = min((r["best_cost"] for r in rows if "affine" in r["method"]), default=np.nan)
+    for r in rows:
+        if "affine" in r["method"]:
+            r["reached"] = int(np.sum(np.asarray(r["costs"]) <= best_affine * (1 + SAME)))
+        elif pname == "dino":
+            r["reached"] = int(np.sum(np.abs(np.asarray(r["rms"]) - DINO_RANK4_RMS) <= 1e-4 * DINO_RANK4_RMS))
+        else:
+            r["reached"] = int(np.sum(np.asarray(r["costs"]) <= best * (1 + SAME)))
+    return {
+        "shape": list(W.shape),
+        "missing": float(1 - mask.mean()),
+        "rank": rank,
+        "unique_column_patterns": int(len(np.unique(mask.T, axis=0))),
+        "best_cost": best,
+        "best_rms": min(r["best_rms"] for r in rows if "affine" not in r["method"]),
+        "best_affine_rms": min((r["best_rms"] for r in rows if "affine" in r["method"]), default=None),
+        "rows": rows,
+    }
+
+
 def main():
     wanted = os.environ.get("LOWRANK_PROBLEMS", "dino,band80,hotel_band75").split(",")
     makers = {"dino": dino, "band80": band, "hotel_band75": hotel_band}
@@ -280,7 +305,6 @@ def main():
         "same_optimum_rtol": SAME,
         "problems": {},
     }
-    from sfm_jax.data import DINO_RANK4_RMS
 
     for pname, (W, mask) in problems.items():
         rank = {"dino": 4, "band80": 3, "hotel_band75": 4}[pname]
@@ -318,27 +342,7 @@ def main():
             add(bench_sfm(W, mask, 4, affine=True, label="default", starts=ABLATION_STARTS))
         add(bench_baseline("numpy ALS", als, W, mask, rank, ALS_STARTS))
         add(bench_baseline("scipy least_squares (trf, lsmr)", scipy_lsq, W, mask, rank, SCIPY_STARTS))
-        best = min(r["best_cost"] for r in rows if "affine" not in r["method"])
-        best_affine = min((r["best_cost"] for r in rows if "affine" in r["method"]), default=np.nan)
-        for r in rows:
-            if "affine" in r["method"]:
-                r["reached"] = int(np.sum(np.asarray(r["costs"]) <= best_affine * (1 + SAME)))
-            elif pname == "dino":
-                r["reached"] = int(
-                    np.sum(np.abs(np.asarray(r["rms"]) - DINO_RANK4_RMS) <= 1e-4 * DINO_RANK4_RMS)
-                )
-            else:
-                r["reached"] = int(np.sum(np.asarray(r["costs"]) <= best * (1 + SAME)))
-        out["problems"][pname] = {
-            "shape": list(W.shape),
-            "missing": float(1 - mask.mean()),
-            "rank": rank,
-            "unique_column_patterns": int(len(np.unique(mask.T, axis=0))),
-            "best_cost": best,
-            "best_rms": min(r["best_rms"] for r in rows if "affine" not in r["method"]),
-            "best_affine_rms": min((r["best_rms"] for r in rows if "affine" in r["method"]), default=None),
-            "rows": rows,
-        }
+        out["problems"][pname] = summarize(pname, W, mask, rows)
     out["machine"]["loadavg_end"] = os.getloadavg()
     OUT.mkdir(exist_ok=True)
     part = os.environ.get("LOWRANK_PART")  # several problems run as parallel processes, merged after
@@ -356,6 +360,14 @@ def merge_parts():
     out["machine"]["loadavg_end"] = max((p["machine"]["loadavg_end"] for p in parts), key=lambda x: x[0])
     for p in parts[1:]:
         out["problems"].update(p["problems"])
+    # runs cut short: their finished rows, from the progress files
+    for f in sorted(OUT.glob("lowrank.progress*.json")):
+        for pname, rows in json.loads(f.read_text()).items():
+            if pname not in out["problems"]:
+                makers = {"dino": dino, "band80": band, "hotel_band75": hotel_band}
+                W, mask = makers[pname]()
+                out["problems"][pname] = summarize(pname, W, mask, rows) | {"cut_short": True}
+        f.unlink()
     write(out)
     for p in OUT.glob("lowrank.part*.json"):
         p.unlink()

@@ -356,7 +356,7 @@ def merge_parts():
     """Merge ``lowrank.part*.json`` (from parallel runs with LOWRANK_PART) into lowrank.json / .md."""
     parts = [json.loads(p.read_text()) for p in sorted(OUT.glob("lowrank.part*.json"))]
     out = parts[0]
-    out["machine"]["parts"] = [p["machine"] for p in parts]
+    out["machine"]["parts"] = [dict(p["machine"]) for p in parts]
     out["machine"]["loadavg_end"] = max((p["machine"]["loadavg_end"] for p in parts), key=lambda x: x[0])
     for p in parts[1:]:
         out["problems"].update(p["problems"])

@@ -34,25 +34,26 @@ start, which measured 6x slower per start on the 80%-missing band); the one with
 returned and ``agree`` counts the starts within 1e-6 of it.
 
 **What mattered** (measured on the Oxford dinosaur, 72 x 319, 23% observed, best rank-4 RMS 1.084673;
-``benchmarks/lowrank.py``). The previous implementation iterated U (one row per *row* of W, the 72 image
-coordinates) and eliminated V; with the issue's prototype settings (damping 1e-4, x10 / /3, floor 1e-14,
-50 trials, QR retraction, relative-decrease stop) it reached the optimum from 8 of 20 random starts (9 of
-20 with /10), the old code 10-12 of 20. Running those same starts without any tolerance ends at the same
-costs, stopped by the damping cap: the failures are genuine stationary points (local minima at RMS 1.15 to
-2.4), not stops on plateaus, so neither the stopping rule nor the rate schedule was the cause; the old
-code's "damping at its cap counts as converged" only hid them as ``successful``. Two changes mattered:
+``benchmarks/lowrank.py``). The previous implementation (iterate U, the rows' factor; damping relative
+to the reduced RW2 matrix; the issue's prototype settings: 1e-4, x10 / /3, floor 1e-14, 50 trials, QR
+retraction, relative-decrease stop) reached the optimum from 8 of 20 random starts (9 of 20 with /10),
+10-12 of 20 as shipped. Rerun without any tolerance, the failed starts end at the same costs, stopped by
+the damping cap: they are genuine stationary points (RMS 1.15 to 2.4), not stops on plateaus, so the
+stopping rule was not the cause; the old "damping at its cap counts as converged" only labelled them
+``successful`` (now ``stagnated``). What changed the rate:
 
-1. **Which factor is iterated.** Iterating V (the 319 points) with U eliminated: 15 of 20 at the same
-   damping (1e-4), against 8 of 20 for U. Initialising V by eliminating it from a random U instead of
-   drawing it: 16-17 of 20, no gain.
-2. **The initial damping**, relative to the Gauss–Newton scale: 12/20 at 1e-7, 15/20 at 1e-4, 17/20 at
-   1e-2, 38/40 at 1, 36/40 at 10, 34/40 at 100. Larger early damping (gradient-like first steps) keeps
-   more starts out of the poor basins; it is 1 by default.
+1. **The damping**, now relative to the mean diagonal of the (unreduced) column Gram blocks, which is
+   larger than the reduced matrix's, and 1 by default: 12/20 at 1e-7, 15/20 at 1e-4, 17/20 at 1e-2,
+   38/40 at 1, 36/40 at 10, 34/40 at 100; 87/100 at 1 in the benchmark. Larger early damping
+   (gradient-like first steps) keeps more starts out of the poor basins.
+2. **Which factor is iterated** did not clearly matter with this solver (20 starts at damping 1e-4:
+   15/20 iterating V, 17/20 iterating U through ``side="rows"``), but iterating the long side keeps
+   the linear system on the short side (288 unknowns for the dinosaur, not 1,276): 5x faster per start.
 
-With both, 87 of 100 random starts reach the optimum (median 64 accepted iterations); the other 13 stop,
-certified by the relative-decrease test, in local minima at RMS 1.2 to 2.3, which ``agree`` exposes. The
-issue's target of 95 of 100 per start is not reached; with the default 5 starts the best misses the
-optimum with probability about 0.13^5 < 1e-4.
+With the defaults 87 of 100 random starts reach the optimum (median 64 accepted iterations); the other 13
+stop, certified by the relative-decrease test, in local minima at RMS 1.2 to 2.3, which ``agree``
+exposes. The issue's target of 95 of 100 per start is not reached; with the default 5 starts the best
+misses the optimum with probability about 0.13^5 < 1e-4.
 
 Two entry points:
 

@@ -131,7 +131,8 @@ def test_dinosaur_end_to_end_metric_reconstruction():
     tracks, mask = dino.normalized(fill=0.0), np.asarray(dino.mask)
     W = sj.measurement_matrix(tracks)
     aff = affine_low_rank(W, np.concatenate([mask, mask]), num_starts=5)
-    assert is_success(aff.result[int(aff.best)]) and int(aff.agree) >= 3
+    assert np.asarray(aff.result._value)[int(aff.best)] == sj.RESULTS.successful._value
+    assert int(aff.agree) >= 3
     optimum = float(aff.rms[int(aff.best)])  # the rank-3 affine optimum (1.27 px at the nominal focal)
 
     def rms(rec, model):

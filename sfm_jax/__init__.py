@@ -19,6 +19,7 @@ from . import io as io
 from . import lowrank as lowrank
 from . import metric as metric
 from . import metrics as metrics
+from . import pipeline as pipeline
 from . import plotting as plotting  # matplotlib is imported when a figure is first drawn
 
 # The deprecated module sfm_jax.refine is imported first (binding the package attribute to it); the
@@ -44,6 +45,8 @@ from .camera import tracks_from_measurement_matrix as tracks_from_measurement_ma
 from .factorization import factorize as factorize
 from .outliers import OutlierRejection as OutlierRejection
 from .outliers import reject_outliers as reject_outliers
+from .pipeline import RobustReconstruction as RobustReconstruction
+from .pipeline import reconstruct_robust as reconstruct_robust
 from .reconstruction import Reconstruction as Reconstruction
 from .reconstruction import SolverStats as SolverStats
 from .refinement import RefineStats as RefineStats

@@ -44,7 +44,7 @@ def test_canonical_gauge_equals_gauge_of_positions():
     np.testing.assert_allclose(T, -jnp.einsum("fij,fj->fi", Ra, k * ta), atol=1e-12)
     np.testing.assert_allclose(T[0, 2], 1.0, rtol=1e-12)
     # refine's name delegates to the same function
-    from sfm_jax.refine import canonical_gauge
+    from sfm_jax.refinement import canonical_gauge
 
     np.testing.assert_allclose(canonical_gauge(R0, trans, p0)[2], S, atol=0)
 

@@ -19,7 +19,16 @@ number of CPUs) makes jaxlib 0.10.2 deadlock in those kernels; if you need it, s
 
 The output is the pipeline's pytree with every leaf a NumPy array with a leading trial axis, which
 :meth:`Table.from_arrays` turns into a table (no pandas needed): :meth:`Table.to_csv`,
-:meth:`Table.to_json`, :meth:`Table.to_markdown` (also ``str(table)``).
+:meth:`Table.to_json`, :meth:`Table.to_markdown` (also ``str(table)``); :meth:`Table.to_pandas` and
+:meth:`Table.from_pandas` convert to and from a ``pandas.DataFrame`` when pandas is installed.
+
+Several hosts
+-------------
+Under ``jax.distributed`` (one process per host or per GPU, ``jax.distributed.initialize()`` called first)
+:func:`run` shards every chunk over the devices of all processes and gathers the outputs, so every process
+returns the same full result. Only process 0 should write files: guard writes with
+``jax.process_index() == 0`` (:func:`demo` and the ``sfm-jax study`` / ``demo`` commands do). See the docs
+page "Studies on many hosts" for a SLURM example.
 
 The paper's studies (Poelman & Kanade 1997, section 6)
 ------------------------------------------------------
@@ -191,6 +200,24 @@ class Table:
         cols = {n: np.array([np.nan if r[n] is None else r[n] for r in rows]) for n in names}
         return cls(cols, data.get("meta"))
 
+    @classmethod
+    def from_pandas(cls, frame: Any, meta: Mapping[str, Any] | None = None) -> Table:
+        """A table from a ``pandas.DataFrame`` (its index is dropped; ``frame.attrs`` becomes ``meta``).
+
+        Text columns (pandas ``object`` or string dtype) become NumPy string arrays, like the columns of
+        :func:`fig5`'s tables; numeric and boolean columns keep their dtype. ``meta`` given here is merged
+        over ``frame.attrs``.
+        """
+        cols = {}
+        for name in frame.columns:
+            series = frame[name]
+            kind = getattr(series.dtype, "kind", "O")
+            if kind in "biufcmM":
+                cols[str(name)] = series.to_numpy()
+            else:
+                cols[str(name)] = np.asarray(series.astype(str).to_numpy(), dtype=str)
+        return cls(cols, {**dict(getattr(frame, "attrs", {}) or {}), **dict(meta or {})})
+
     # -- access --------------------------------------------------------------------------------------
     @property
     def columns(self) -> list[str]:
@@ -249,6 +276,23 @@ class Table:
         )
         _write(path, text)
         return text
+
+    def to_pandas(self) -> Any:
+        """The table as a ``pandas.DataFrame`` (pandas is optional: imported here, on use).
+
+        One column per column, in order; ``meta`` goes to ``DataFrame.attrs``. Round trip:
+        ``Table.from_pandas(table.to_pandas())``.
+
+        Raises:
+            ImportError: when pandas is not installed (``pip install pandas``).
+        """
+        try:
+            import pandas as pd
+        except ImportError as err:  # pragma: no cover - depends on the environment
+            raise ImportError("`Table.to_pandas()` needs pandas: pip install pandas") from err
+        frame = pd.DataFrame({name: col for name, col in self._cols.items()})
+        frame.attrs.update(self.meta)
+        return frame
 
     def to_markdown(self, floatfmt: str = ".3g") -> str:
         """A GitHub-flavoured markdown table."""
@@ -846,7 +890,8 @@ def demo(out_dir: str | os.PathLike = "out", *, trials: int = 3, seed: int = 0, 
 
     Depths 3, 5, 10, 20, 30, 60; 2 px noise; the three objects; ``trials`` trials each; every method of
     :data:`METHODS`. Writes ``fig5.csv`` (one row per trial and method), ``fig5_summary.csv`` and
-    ``fig5.png`` (a Fig. 5-like plot: errors against depth, log axes) under ``out_dir``.
+    ``fig5.png`` (a Fig. 5-like plot: errors against depth, log axes) under ``out_dir`` (under
+    ``jax.distributed``, on process 0 only).
 
     Args:
         out_dir: output folder (created).
@@ -861,13 +906,14 @@ def demo(out_dir: str | os.PathLike = "out", *, trials: int = 3, seed: int = 0, 
     from .plotting import fig5 as plot_fig5
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     table = fig5(trials=trials, seed=seed, progress=progress, refine=True)
     summary = summarize(table)
-    table.to_csv(out / "fig5.csv")
-    summary.to_csv(out / "fig5_summary.csv")
-    plot_fig5(table, out / "fig5.png")
+    if jax.process_index() == 0:  # under jax.distributed every process has the table; one writes it
+        out.mkdir(parents=True, exist_ok=True)
+        table.to_csv(out / "fig5.csv")
+        summary.to_csv(out / "fig5_summary.csv")
+        plot_fig5(table, out / "fig5.png")
     total = time.perf_counter() - t0
     m = table.meta
     failed = int(np.sum(table["result"] != "successful"))

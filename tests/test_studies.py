@@ -78,6 +78,28 @@ def test_table_roundtrip(tmp_path):
         studies.Table({"a": [1, 2], "b": [1]})
 
 
+def test_table_pandas_roundtrip():
+    pd = pytest.importorskip("pandas")
+    t = studies.Table(
+        {"method": np.array(["a", "b", "a"]), "depth": [3.0, 5.0, 3.0], "err": [0.1, np.nan, 0.3],
+         "n": [1, 2, 3], "ok": [True, False, True]},
+        meta={"seed": 0},
+    )
+    df = t.to_pandas()
+    assert isinstance(df, pd.DataFrame) and list(df.columns) == t.columns and df.attrs == {"seed": 0}
+    assert df["n"].dtype.kind == "i" and df["ok"].dtype.kind == "b"
+    np.testing.assert_allclose(df["err"].to_numpy(), [0.1, np.nan, 0.3])
+    assert df.groupby("method")["depth"].mean().to_dict() == {"a": 3.0, "b": 5.0}
+    back = studies.Table.from_pandas(df, meta={"extra": 1})
+    assert back.columns == t.columns and back.meta == {"seed": 0, "extra": 1}
+    assert back["method"].dtype.kind == "U" and list(back["method"]) == ["a", "b", "a"]
+    np.testing.assert_array_equal(back["n"], t["n"])
+    np.testing.assert_allclose(back["err"], t["err"])
+    assert back.to_csv() == t.to_csv()
+    sub = studies.Table.from_pandas(df[df["method"] == "a"])  # a filtered frame: its index is dropped
+    assert len(sub) == 2 and list(sub["n"]) == [1, 3]
+
+
 def test_summarize_skips_failures():
     t = studies.Table(
         {

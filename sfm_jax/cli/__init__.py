@@ -163,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--trials", type=_positive_int, metavar="N", help="trials per depth and object (default: the study's)"
     )
     _add_cache_options(p)
+    _add_distributed_option(p)
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser(
@@ -177,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default="out", metavar="DIR", help="output directory (default: out)")
     _add_cache_options(p)
+    _add_distributed_option(p)
     p.set_defaults(func=_cmd_study)
 
     p = sub.add_parser(
@@ -294,24 +296,46 @@ def _compilation_cache(args):
 # --------------------------------------------------------------------------------------------------
 
 
+def _add_distributed_option(p):
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="call jax.distributed.initialize() first, for one process per host or GPU (SLURM and Open MPI "
+        "are detected; elsewhere set JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID): the "
+        "trials spread over every process's devices and only process 0 prints and writes files",
+    )
+
+
+def _distributed(args) -> bool:
+    """Initialise jax.distributed if asked; True on the process that prints and writes (process 0)."""
+    import jax
+
+    if getattr(args, "distributed", False):
+        jax.distributed.initialize()
+    return jax.process_index() == 0
+
+
 def _cmd_demo(args) -> int:
     from .. import studies
 
+    writer = _distributed(args)
     kwargs = {} if args.trials is None else {"trials": args.trials}
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    text = studies.demo(out, **kwargs)
-    print(text)
+    text = studies.demo(Path(args.out), **kwargs)
+    if writer:
+        print(text)
     return 0
 
 
 def _cmd_study(args) -> int:
     from .. import plotting, studies
 
+    writer = _distributed(args)
     kwargs = {} if args.trials is None else {"trials": args.trials}
+    table = getattr(studies, args.figure)(**kwargs)
+    if not writer:
+        return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    table = getattr(studies, args.figure)(**kwargs)
     png = out / f"{args.figure}.png"
     csv = out / f"{args.figure}.csv"
     getattr(plotting, args.figure)(table, png)

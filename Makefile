@@ -3,7 +3,7 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test test-all docs bench lint clean
 
 $(VENV)/.base: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -13,6 +13,10 @@ $(VENV)/.base: pyproject.toml
 
 $(VENV)/.dev: pyproject.toml $(VENV)/.base
 	$(PY) -m pip install -q -e '.[dev]'
+	touch $@
+
+$(VENV)/.docs: pyproject.toml $(VENV)/.dev
+	$(PY) -m pip install -q -e '.[dev,docs]'
 	touch $@
 
 $(VENV)/.bench: pyproject.toml $(VENV)/.dev
@@ -25,13 +29,23 @@ demo: $(VENV)/.base
 lint: $(VENV)/.dev
 	$(VENV)/bin/ruff check .
 
+# The documentation site (mkdocs-material, API reference from the docstrings, notebooks with their stored
+# outputs) into site/; --strict turns every broken reference or docstring warning into an error.
+docs: $(VENV)/.docs
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet
+
 # One BLAS thread per test worker: jax's CPU LAPACK calls go through scipy's OpenBLAS, whose threads
-# collapse when two pytest workers share two cores.
-test: lint
+# collapse when two pytest workers share two cores. Compiled programs persist in .pytest_cache/jax
+# (tests/conftest.py), so a second run compiles little. `make test` also builds the docs (strict);
+# `make test-all` adds the tests marked slow.
+test: lint docs
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist loadfile
+
+test-all: lint docs
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist loadfile -m ''
 
 bench: $(VENV)/.bench
 	$(PY) benchmarks/run_all.py
 
 clean:
-	rm -rf $(VENV) out .pytest_cache .hypothesis
+	rm -rf $(VENV) out site .pytest_cache .hypothesis

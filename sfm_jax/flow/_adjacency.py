@@ -37,11 +37,11 @@ def adjacency(
 ) -> Adjacency:
     """Adjacency condition and intersection line of two planar flows (Kanatani 1987, Lemmas 2, 3).
 
-    With [X] = X' - X the differences of the invariants (eq. 3.6), the flows agree along a line iff
-    [K]^* [S]^2 - [T + iR][S][K] + 2[U0][K]^2 = 0 and Im([U0][K][S]^*) = 0 (eq. 6.9); the line is then
-    [E] x + [F] y + [U0][K]/[S] = 0 (eq. 6.10). When [K] = 0 the condition is
-    [u0]:[v0] = [A]:[C] = [B]:[D] (eq. 6.12) and the line [u0] + [A] x + [B] y = 0 (eq. 6.13). Adjacent
-    planes need not move rigidly together; see :func:`rigid_interpretation`.
+    With ``[X] = X' - X`` the differences of the invariants (eq. 3.6), the flows agree along a line iff
+    ``[K]^* [S]^2 - [T + iR][S][K] + 2[U0][K]^2 = 0`` and ``Im([U0][K][S]^*) = 0`` (eq. 6.9); the line is
+    then ``[E] x + [F] y + [U0][K]/[S] = 0`` (eq. 6.10). When ``[K] = 0`` the condition is
+    ``[u0]:[v0] = [A]:[C] = [B]:[D]`` (eq. 6.12) and the line ``[u0] + [A] x + [B] y = 0`` (eq. 6.13).
+    Adjacent planes need not move rigidly together; see :func:`rigid_interpretation`.
 
     Args:
         params1: scalar :class:`FlowParameters` of the first patch.

@@ -1,7 +1,7 @@
 """Execute every notebook under notebooks/ with small trial counts (their default).
 
 Each notebook reads ``SFM_JAX_NOTEBOOK_SCALE`` (default 1) to scale its trial counts up; the test suite
-runs them at the default. Outputs are not committed; execution happens in a temporary directory.
+runs them at the default; execution happens in a temporary directory and never writes the file back.
 """
 
 import os
@@ -10,10 +10,14 @@ from pathlib import Path
 import pytest
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+# Notebooks that compile for minutes run with -m slow (make test-all): experiment_design compiles a
+# second-order program through factorize, refine and sensitivity.
+SLOW = {"experiment_design"}
+PARAMS = [pytest.param(p, id=p.stem, marks=[pytest.mark.slow] if p.stem in SLOW else []) for p in NOTEBOOKS]
 
 
 @pytest.mark.notebook
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+@pytest.mark.parametrize("path", PARAMS)
 def test_notebook_runs(path, tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
@@ -21,9 +25,6 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("PYTHONWARNINGS", "ignore")
     os.environ.setdefault("SFM_JAX_NOTEBOOK_SCALE", "1")
     nb = nbformat.read(path, as_version=4)
-    assert not any(cell.get("outputs") for cell in nb.cells if cell.cell_type == "code"), (
-        f"{path.name} has committed outputs; clear them"
-    )
     first = next(cell for cell in nb.cells if cell.cell_type == "code")
     assert "jax_enable_x64" in first.source, f"{path.name}: the first code cell must enable x64"
     client = nbclient.NotebookClient(

@@ -13,6 +13,14 @@ if _CACHE != "0":
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 
+# Tests are dominated by XLA compilation, not by running the programs: LLVM optimisation level 0 cuts the
+# CPU time of a compile-heavy test by about 30% (measured: the paraperspective factorization gradient test,
+# 35.0 s -> 24.7 s of CPU). The programs compute the same IEEE operations; only their speed changes.
+# SFM_JAX_TEST_FAST_COMPILE=0 compiles with XLA's default optimisation instead.
+_FLAGS = os.environ.get("XLA_FLAGS", "")
+if os.environ.get("SFM_JAX_TEST_FAST_COMPILE", "1") != "0" and "xla_backend_optimization_level" not in _FLAGS:
+    os.environ["XLA_FLAGS"] = (_FLAGS + " --xla_backend_optimization_level=0").strip()
+
 import jax  # noqa: E402
 
 if _CACHE != "0":  # in case jax was imported (and read its environment) before this file

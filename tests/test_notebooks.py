@@ -11,8 +11,10 @@ import pytest
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 # Notebooks that compile for minutes run with -m slow (make test-all): experiment_design compiles a
-# second-order program through factorize, refine and sensitivity.
-SLOW = {"experiment_design"}
+# second-order program through factorize, refine and sensitivity; the four below were the slowest tests of the
+# default run (noise_study 424 s, factorization_methods 160 s, kanatani_flow 146 s, hotel 136 s of wall time
+# at load ~20 on 2 cores). mirror_and_uniqueness stays in the default run.
+SLOW = {"experiment_design", "noise_study", "factorization_methods", "kanatani_flow", "hotel"}
 PARAMS = [pytest.param(p, id=p.stem, marks=[pytest.mark.slow] if p.stem in SLOW else []) for p in NOTEBOOKS]
 
 

@@ -15,6 +15,12 @@ from pathlib import Path
 import pytest
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+# Notebooks that compile for minutes run with -m slow (make test-all): experiment_design compiles a
+# second-order program through factorize, refine and sensitivity; the four below were the slowest tests of the
+# default run (noise_study 424 s, factorization_methods 160 s, kanatani_flow 146 s, hotel 136 s of wall time
+# at load ~20 on 2 cores). mirror_and_uniqueness stays in the default run.
+SLOW = {"experiment_design", "noise_study", "factorization_methods", "kanatani_flow", "hotel"}
+PARAMS = [pytest.param(p, id=p.stem, marks=[pytest.mark.slow] if p.stem in SLOW else []) for p in NOTEBOOKS]
 
 #: A cell that makes a figure: an sj.plotting call or a pyplot figure.
 FIGURE_CALL = re.compile(r"sj\.plotting\.(fig5|fig6|plot_\w+)\(|plt\.(subplots|figure)\(")
@@ -53,7 +59,7 @@ def test_stored_notebook_has_outputs_and_figures(path):
 
 
 @pytest.mark.notebook
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+@pytest.mark.parametrize("path", PARAMS)
 def test_notebook_runs(path, tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")

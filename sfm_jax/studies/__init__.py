@@ -19,7 +19,16 @@ number of CPUs) makes jaxlib 0.10.2 deadlock in those kernels; if you need it, s
 
 The output is the pipeline's pytree with every leaf a NumPy array with a leading trial axis, which
 :meth:`Table.from_arrays` turns into a table (no pandas needed): :meth:`Table.to_csv`,
-:meth:`Table.to_json`, :meth:`Table.to_markdown` (also ``str(table)``).
+:meth:`Table.to_json`, :meth:`Table.to_markdown` (also ``str(table)``); :meth:`Table.to_pandas` and
+:meth:`Table.from_pandas` convert to and from a ``pandas.DataFrame`` when pandas is installed.
+
+Several hosts
+-------------
+Under ``jax.distributed`` (one process per host or per GPU, ``jax.distributed.initialize()`` called first)
+:func:`run` shards every chunk over the devices of all processes and gathers the outputs, so every process
+returns the same full result. Only process 0 should write files: guard writes with
+``jax.process_index() == 0`` (:func:`demo` and the ``sfm-jax study`` / ``demo`` commands do). See the docs
+page "Studies on many hosts" for a SLURM example.
 
 The paper's studies (Poelman & Kanade 1997, section 6)
 ------------------------------------------------------

@@ -413,15 +413,17 @@ def demo(
         and the paths written.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     table = fig5(trials=trials, seed=seed, progress=progress, refine=True)
     summary = summarize(table)
     written = [out / "fig5.csv", out / "fig5_summary.csv"]
-    table.to_csv(written[0])
-    summary.to_csv(written[1])
+    if jax.process_index() == 0:  # under jax.distributed every process has the table; one writes it
+        out.mkdir(parents=True, exist_ok=True)
+        table.to_csv(written[0])
+        summary.to_csv(written[1])
+        if plot is not None:
+            plot(table, out / "fig5.png")
     if plot is not None:
-        plot(table, out / "fig5.png")
         written.append(out / "fig5.png")
     total = time.perf_counter() - t0
     m = table.meta

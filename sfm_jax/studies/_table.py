@@ -121,6 +121,24 @@ class Table:
         cols = {n: np.array([np.nan if r[n] is None else r[n] for r in rows]) for n in names}
         return cls(cols, data.get("meta"))
 
+    @classmethod
+    def from_pandas(cls, frame: Any, meta: Mapping[str, Any] | None = None) -> Table:
+        """A table from a ``pandas.DataFrame`` (its index is dropped; ``frame.attrs`` becomes ``meta``).
+
+        Text columns (pandas ``object`` or string dtype) become NumPy string arrays, like the columns of
+        :func:`fig5`'s tables; numeric and boolean columns keep their dtype. ``meta`` given here is merged
+        over ``frame.attrs``.
+        """
+        cols = {}
+        for name in frame.columns:
+            series = frame[name]
+            kind = getattr(series.dtype, "kind", "O")
+            if kind in "biufcmM":
+                cols[str(name)] = series.to_numpy()
+            else:
+                cols[str(name)] = np.asarray(series.astype(str).to_numpy(), dtype=str)
+        return cls(cols, {**dict(getattr(frame, "attrs", {}) or {}), **dict(meta or {})})
+
     # -- access --------------------------------------------------------------------------------------
     @property
     def columns(self) -> list[str]:
@@ -179,6 +197,23 @@ class Table:
         )
         _write(path, text)
         return text
+
+    def to_pandas(self) -> Any:
+        """The table as a ``pandas.DataFrame`` (pandas is optional: imported here, on use).
+
+        One column per column, in order; ``meta`` goes to ``DataFrame.attrs``. Round trip:
+        ``Table.from_pandas(table.to_pandas())``.
+
+        Raises:
+            ImportError: when pandas is not installed (``pip install pandas``).
+        """
+        try:
+            import pandas as pd
+        except ImportError as err:  # pragma: no cover - depends on the environment
+            raise ImportError("`Table.to_pandas()` needs pandas: pip install pandas") from err
+        frame = pd.DataFrame({name: col for name, col in self._cols.items()})
+        frame.attrs.update(self.meta)
+        return frame
 
     def to_markdown(self, floatfmt: str = ".3g") -> str:
         """A GitHub-flavoured markdown table."""

@@ -991,3 +991,6 @@ def _atomic_write_npz(path: Path, arrays: dict) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+from ._bal import load_bal as load_bal  # noqa: E402  (BAL files, issue 15)
+from ._bal import save_bal as save_bal  # noqa: E402

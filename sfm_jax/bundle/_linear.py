@@ -1,0 +1,387 @@
+"""Linearisation over observation lists, the reduced camera system and its solution.
+
+Parameters: per camera a rotation increment ``delta`` (3, ``R <- exp([delta]_x) R``), the translation
+``T`` (3) and its free per-camera intrinsics; one block of free shared intrinsics; per point ``s`` (3).
+Camera coordinates ``X_i = R_c s_p + T_c`` for observation ``i = (c, p)``.
+
+Per observation the residual pair ``r_i`` (robust rescaling included) is differentiated by forward mode
+with respect to ``X_i`` (``A_i = dr/dX``, 2 x 3) and to the free intrinsics; the rigid-motion chain rule
+gives the camera block ``Jc_i = [A_i [e_a x q_i]_a | A_i | dr/dk]`` (``q_i = R_c s_p``, 2 x dc with
+``dc = 6 + free per-camera intrinsics``), the point block ``Jp_i = A_i R_c`` (2 x 3) and the shared block
+``Js_i`` (2 x ns). These small blocks are the whole linearisation (``2 (dc + 3 + ns)`` numbers per
+observation); sums over cameras and points are segment sums (benchmarks/bundle_layouts.py measured them
+against sorted and padded layouts on XLA:CPU).
+
+Normal equations ``[[U, Ucs, W], [Ucs^T, Uss, Ws], [W^T, Ws^T, V]]``: eliminating the ``3 x 3`` point
+blocks gives the reduced system over cameras and shared intrinsics,
+
+    S = [[U, Ucs], [Ucs^T, Uss]] + damping - [W; Ws] V^{-1} [W; Ws]^T,
+
+solved either directly (``"cholesky"``: ``S`` formed explicitly, camera-pair blocks from the pairs of
+observations of each point, prepared once on the host; a dense Cholesky) or by preconditioned conjugate
+gradients with ``S`` applied implicitly and a block-Jacobi preconditioner (``"pcg"``).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._refine._losses import scale_factor
+from .._refine._schur import inv_sym3
+
+
+class Layout(eqx.Module):
+    """Index arrays prepared once on the host (see ``analyze``); observations sorted by point."""
+
+    order: jax.Array
+    """``(N,)`` the permutation that sorts the problem's observations by point."""
+    cam: jax.Array
+    """``(N,)`` camera of each sorted observation."""
+    pt: jax.Array
+    """``(N,)`` point of each sorted observation (non-decreasing)."""
+    pair_i: jax.Array | None
+    """``(M,)`` first observation of each same-point pair (only for the direct solver)."""
+    pair_j: jax.Array | None
+    """``(M,)`` second observation, ``cam[pair_i] <= cam[pair_j]``."""
+    pair_block: jax.Array | None
+    """``(M,)`` target block ``cam[pair_i] * C + cam[pair_j]`` of the reduced camera system."""
+    num_cameras: int = eqx.field(static=True)
+    """C."""
+    num_points: int = eqx.field(static=True)
+    """P."""
+
+
+class Blocks(eqx.Module):
+    """Per-observation Jacobian blocks and residuals at one linearisation point."""
+
+    r: jax.Array
+    """``(N, 2)`` residuals."""
+    Jc: jax.Array
+    """``(N, 2, dc)`` camera blocks."""
+    Jp: jax.Array
+    """``(N, 2, 3)`` point blocks."""
+    Js: jax.Array
+    """``(N, 2, ns)`` shared-intrinsics blocks."""
+
+
+def _seg(x, idx, n, sorted_=False):
+    return jax.ops.segment_sum(x, idx, n, indices_are_sorted=sorted_)
+
+
+def outer(a, b):
+    """``a_i^T b_i`` ``(N, da, db)`` for ``a`` ``(N, 2, da)``, ``b`` ``(N, 2, db)``, written element-wise."""
+    return a[:, 0, :, None] * b[:, 0, None, :] + a[:, 1, :, None] * b[:, 1, None, :]
+
+
+def apply(J, x):
+    """``J_i x_i`` ``(N, 2)`` for ``J`` ``(N, 2, d)``, ``x`` ``(N, d)``."""
+    return jnp.sum(J * x[:, None, :], axis=-1)
+
+
+def apply_t(J, e):
+    """``J_i^T e_i`` ``(N, d)``."""
+    return J[:, 0, :] * e[:, 0, None] + J[:, 1, :] * e[:, 1, None]
+
+
+def _bmv(M, x):
+    """``M_n x_n`` for ``M`` ``(n, a, b)``, ``x`` ``(n, b)``, element-wise."""
+    return jnp.sum(M * x[:, None, :], axis=-1)
+
+
+def camera_coords(R, T, S, lay: Layout):
+    """``q = R_c s_p`` and ``X = q + T_c`` as lists of three ``(N,)`` arrays."""
+    Rc = R[lay.cam]
+    s = S[lay.pt]
+    t = T[lay.cam]
+    q = [Rc[:, k, 0] * s[:, 0] + Rc[:, k, 1] * s[:, 1] + Rc[:, k, 2] * s[:, 2] for k in range(3)]
+    return q, [q[k] + t[:, k] for k in range(3)], Rc
+
+
+class Spec(eqx.Module):
+    """Static description of the parametrisation (which intrinsics are free, shared or per camera)."""
+
+    project: object = eqx.field(static=True)
+    """The camera model's projection function."""
+    num_intrinsics: int = eqx.field(static=True)
+    """K."""
+    free: tuple = eqx.field(static=True)
+    """Indices of the free intrinsics."""
+    shared: bool = eqx.field(static=True)
+    """Whether intrinsics are shared by all cameras."""
+    loss: str = eqx.field(static=True)
+    """Robust loss name."""
+    behind: str = eqx.field(static=True, default="drop")
+    """``"drop"``: observations with ``Z <= 0`` have residual 0 (COLMAP / Ceres); ``"keep"``: projected
+    by the formula whatever the sign of ``Z`` (BAL's definition)."""
+
+    @property
+    def dc(self) -> int:
+        """Camera block size."""
+        return 6 + (0 if self.shared else len(self.free))
+
+    @property
+    def ns(self) -> int:
+        """Shared block size."""
+        return len(self.free) if self.shared else 0
+
+
+def intrinsics_per_obs(kc, ks, base, spec: Spec, lay: Layout):
+    """The K intrinsics per observation (``(N,)`` arrays or scalars), free values substituted."""
+    out = []
+    pos = {j: a for a, j in enumerate(spec.free)}
+    for j in range(spec.num_intrinsics):
+        if spec.shared:
+            out.append(ks[pos[j]] if j in pos else base[j])
+        else:
+            out.append(kc[lay.cam, pos[j]] if j in pos else base[lay.cam, j])
+    return out
+
+
+def _residual_fn(obs, spec: Spec, scale):
+    def res(X, Y, Z, kfree, kall):
+        k = list(kall)
+        for a, j in enumerate(spec.free):
+            k[j] = kfree[a]
+        if spec.behind == "drop":
+            valid = Z > 0
+            Zs = jnp.where(valid, Z, jnp.ones_like(Z))
+            u, v = spec.project(X, Y, Zs, tuple(k))
+            eu = jnp.where(valid, u - obs[:, 0], 0.0)
+            ev = jnp.where(valid, v - obs[:, 1], 0.0)
+        else:
+            Zs = jnp.where(Z == 0, jnp.ones_like(Z), Z)
+            u, v = spec.project(X, Y, Zs, tuple(k))
+            eu = jnp.where(Z == 0, jnp.inf, u - obs[:, 0])
+            ev = jnp.where(Z == 0, jnp.inf, v - obs[:, 1])
+        if spec.loss != "squared":
+            f = scale_factor(spec.loss, eu * eu + ev * ev, scale)
+            eu, ev = f * eu, f * ev
+        return eu, ev
+
+    return res
+
+
+def residuals(R, T, kc, ks, S, base, obs, spec: Spec, lay: Layout, scale):
+    """``(N, 2)`` robust residuals (sorted order)."""
+    _, X, _ = camera_coords(R, T, S, lay)
+    kall = intrinsics_per_obs(kc, ks, base, spec, lay)
+    kfree = [kall[j] for j in spec.free]
+    eu, ev = _residual_fn(obs, spec, scale)(*X, kfree, kall)
+    return jnp.stack([eu, ev], axis=-1)
+
+
+def half_cost(R, T, kc, ks, S, base, obs, spec, lay, scale):
+    """``0.5 sum |r_i|^2`` (``inf`` when not finite)."""
+    r = residuals(R, T, kc, ks, S, base, obs, spec, lay, scale)
+    c = 0.5 * jnp.sum(r * r)
+    return jnp.where(jnp.isfinite(c), c, jnp.inf)
+
+
+def linearize(R, T, kc, ks, S, base, obs, spec: Spec, lay: Layout, scale) -> Blocks:
+    """Residuals and Jacobian blocks at ``(R, T, kc, ks, S)`` by forward mode, one pass."""
+    q, X, Rc = camera_coords(R, T, S, lay)
+    kall = intrinsics_per_obs(kc, ks, base, spec, lay)
+    N = X[0].shape[0]
+    kfree = [jnp.broadcast_to(kall[j], (N,)) for j in spec.free]
+    res = _residual_fn(obs, spec, scale)
+    one, zero = jnp.ones_like(X[0]), jnp.zeros_like(X[0])
+    nf = len(kfree)
+    cols = []
+    r = None
+    for t in range(3 + nf):
+        tx = tuple(one if t == j else zero for j in range(3))
+        tk = [one if t == 3 + a else zero for a in range(nf)]
+        r, d = jax.jvp(lambda X_, Y_, Z_, kf: res(X_, Y_, Z_, kf, kall), (*X, kfree), (*tx, tk))
+        cols.append(jnp.stack(d, axis=-1))  # (N, 2)
+    A = cols[:3]
+    Bk = cols[3:]
+    rot = [
+        -A[1] * q[2][:, None] + A[2] * q[1][:, None],
+        A[0] * q[2][:, None] - A[2] * q[0][:, None],
+        -A[0] * q[1][:, None] + A[1] * q[0][:, None],
+    ]
+    cam_cols = rot + A + ([] if spec.shared else Bk)
+    Jc = jnp.stack(cam_cols, axis=-1)
+    Jp = jnp.stack(
+        [A[0] * Rc[:, 0, m, None] + A[1] * Rc[:, 1, m, None] + A[2] * Rc[:, 2, m, None] for m in range(3)],
+        axis=-1,
+    )
+    Js = jnp.stack(Bk, axis=-1) if spec.shared and nf else jnp.zeros((N, 2, 0), X[0].dtype)
+    return Blocks(r=jnp.stack(r, axis=-1), Jc=Jc, Jp=Jp, Js=Js)
+
+
+class Normal(eqx.Module):
+    """The undamped normal equations' blocks and gradient."""
+
+    U: jax.Array
+    """``(C, dc, dc)``."""
+    V: jax.Array
+    """``(P, 3, 3)``."""
+    Ucs: jax.Array
+    """``(C, dc, ns)``."""
+    Uss: jax.Array
+    """``(ns, ns)``."""
+    gc: jax.Array
+    """``(C, dc)``."""
+    gp: jax.Array
+    """``(P, 3)``."""
+    gs: jax.Array
+    """``(ns,)``."""
+
+
+def normal_equations(b: Blocks, lay: Layout) -> Normal:
+    """Sum the per-observation blocks into cameras, points and the shared block."""
+    C, P = lay.num_cameras, lay.num_points
+    U = _seg(outer(b.Jc, b.Jc), lay.cam, C)
+    V = _seg(outer(b.Jp, b.Jp), lay.pt, P, True)
+    gc = _seg(apply_t(b.Jc, b.r), lay.cam, C)
+    gp = _seg(apply_t(b.Jp, b.r), lay.pt, P, True)
+    Ucs = _seg(outer(b.Jc, b.Js), lay.cam, C)
+    Uss = jnp.sum(outer(b.Js, b.Js), axis=0)
+    gs = jnp.sum(apply_t(b.Js, b.r), axis=0)
+    return Normal(U=U, V=V, Ucs=Ucs, Uss=Uss, gc=gc, gp=gp, gs=gs)
+
+
+def damping(ne: Normal, lo=1e-6, hi=1e32):
+    """Ceres' scaling: the diagonals of the camera, point and shared blocks clamped to ``[lo, hi]``."""
+    dc = jnp.clip(jnp.diagonal(ne.U, axis1=1, axis2=2), lo, hi)
+    dp = jnp.clip(jnp.diagonal(ne.V, axis1=1, axis2=2), lo, hi)
+    ds = jnp.clip(jnp.diagonal(ne.Uss), lo, hi)
+    return dc, dp, ds
+
+
+def _cg(matvec, precond, b, rtol, max_iter):
+    """Preconditioned CG from 0 on a pytree-free pair of arrays ``(xc, xs)``."""
+
+    def dot(a, c):
+        return jnp.sum(a[0] * c[0]) + jnp.sum(a[1] * c[1])
+
+    def axpy(al, x, y):
+        return (y[0] + al * x[0], y[1] + al * x[1])
+
+    tol2 = (rtol * rtol) * dot(b, b)
+    z0 = precond(b)
+
+    def cond(c):
+        k, _, r, _, _, _ = c
+        return (k < max_iter) & (dot(r, r) > tol2)
+
+    def body(c):
+        k, x, r, z, p, rz = c
+        Ap = matvec(p)
+        pAp = dot(p, Ap)
+        alpha = jnp.where(pAp > 0, rz / jnp.where(pAp > 0, pAp, 1.0), 0.0)
+        x = axpy(alpha, p, x)
+        r = axpy(-alpha, Ap, r)
+        z = precond(r)
+        rz_new = dot(r, z)
+        beta = jnp.where(rz > 0, rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
+        p = (z[0] + beta * p[0], z[1] + beta * p[1])
+        return k + 1, x, r, z, p, rz_new
+
+    zeros = (jnp.zeros_like(b[0]), jnp.zeros_like(b[1]))
+    init = (jnp.array(0), zeros, b, z0, z0, dot(b, z0))
+    k, x, *_ = jax.lax.while_loop(cond, body, init)
+    return x, k
+
+
+def _chol_inv(A):
+    L = jnp.linalg.cholesky(A)
+    eye = jnp.broadcast_to(jnp.eye(A.shape[-1], dtype=A.dtype), A.shape)
+    return jax.scipy.linalg.cho_solve((L, True), eye)
+
+
+def solve(b: Blocks, ne: Normal, lay: Layout, mu, diag, method: str, cg_rtol=0.1, cg_max_iter=100):
+    """Solve ``(H + mu D) d = -g`` by the Schur complement of the points.
+
+    Returns:
+        ``(dc (C, dc), ds (ns,), dp (P, 3), cg_iterations)``.
+    """
+    C, P = lay.num_cameras, lay.num_points
+    dcd, dpd, dsd = diag
+    dc_, ns = ne.U.shape[-1], ne.Uss.shape[0]
+    A = ne.U + jax.vmap(jnp.diag)(mu * dcd)
+    Ass = ne.Uss + jnp.diag(mu * dsd)
+    Binv = inv_sym3(ne.V + jax.vmap(jnp.diag)(mu * dpd))
+    t = _bmv(Binv, ne.gp)
+    f = apply(b.Jp, t[lay.pt])
+    rhs_c = -ne.gc + _seg(apply_t(b.Jc, f), lay.cam, C)
+    rhs_s = -ne.gs + jnp.sum(apply_t(b.Js, f), axis=0)
+    if method == "cholesky":
+        W = outer(b.Jc, b.Jp)  # (N, dc, 3)
+        Bo = Binv[lay.pt]
+        Y = jnp.sum(W[:, :, :, None] * Bo[:, None, :, :], axis=2)  # W_i Binv_p
+        YW = jnp.sum(Y[:, :, None, :] * W[:, None, :, :], axis=-1)  # (N, dc, dc)
+        D = A - _seg(YW, lay.cam, C)
+        Yi, Wj = Y[lay.pair_i], W[lay.pair_j]
+        pairs = jnp.sum(Yi[:, :, None, :] * Wj[:, None, :, :], axis=-1).reshape(-1, dc_ * dc_)
+        Toff = _seg(pairs, lay.pair_block, C * C).reshape(C, C, dc_, dc_)
+        eye = jnp.eye(C, dtype=A.dtype)
+        full = eye[:, :, None, None] * D[:, None] - Toff - jnp.transpose(Toff, (1, 0, 3, 2))
+        Scc = jnp.transpose(full, (0, 2, 1, 3)).reshape(C * dc_, C * dc_)
+        if ns:
+            Wsp = _seg(outer(b.Js, b.Jp), lay.pt, P, True)  # (P, ns, 3)
+            Scs = ne.Ucs - _seg(jnp.sum(Y[:, :, None, :] * Wsp[lay.pt][:, None, :, :], axis=-1), lay.cam, C)
+            WB = jnp.sum(Wsp[:, :, :, None] * Binv[:, None, :, :], axis=2)
+            Sss = Ass - jnp.sum(WB[:, :, None, :] * Wsp[:, None, :, :], axis=(0, -1))
+            Scs = Scs.reshape(C * dc_, ns)
+            Sfull = jnp.block([[Scc, Scs], [Scs.T, Sss]])
+            rhs = jnp.concatenate([rhs_c.reshape(-1), rhs_s])
+        else:
+            Sfull, rhs = Scc, rhs_c.reshape(-1)
+        L = jnp.linalg.cholesky(Sfull)
+        x = jax.scipy.linalg.cho_solve((L, True), rhs)
+        xc, xs = x[: C * dc_].reshape(C, dc_), x[C * dc_ :]
+        iters = jnp.array(0)
+    else:
+        # block-Jacobi: the diagonal camera blocks of S (Ceres' SCHUR_JACOBI) and the shared block
+        W = outer(b.Jc, b.Jp)
+        Y = jnp.sum(W[:, :, :, None] * Binv[lay.pt][:, None, :, :], axis=2)
+        D = A - _seg(jnp.sum(Y[:, :, None, :] * W[:, None, :, :], axis=-1), lay.cam, C)
+        Dinv = _chol_inv(D)
+        if ns:
+            Wsp = _seg(outer(b.Js, b.Jp), lay.pt, P, True)
+            WB = jnp.sum(Wsp[:, :, :, None] * Binv[:, None, :, :], axis=2)
+            Sss = Ass - jnp.sum(WB[:, :, None, :] * Wsp[:, None, :, :], axis=(0, -1))
+            Ssinv = _chol_inv(Sss[None])[0]
+        else:
+            Ssinv = jnp.zeros((0, 0), A.dtype)
+
+        def matvec(x):
+            xc, xs = x
+            e = apply(b.Jc, xc[lay.cam]) + apply(b.Js, jnp.broadcast_to(xs, (b.Js.shape[0], ns)))
+            h = _seg(apply_t(b.Jp, e), lay.pt, P, True)
+            fo = apply(b.Jp, _bmv(Binv, h)[lay.pt])
+            oc = (
+                _bmv(A, xc)
+                + _bmv(ne.Ucs, jnp.broadcast_to(xs, (C, ns)))
+                - _seg(apply_t(b.Jc, fo), lay.cam, C)
+            )
+            os_ = (
+                jnp.sum(jnp.sum(ne.Ucs * xc[:, :, None], axis=1), axis=0)
+                + Ass @ xs
+                - jnp.sum(apply_t(b.Js, fo), axis=0)
+            )
+            return oc, os_
+
+        def precond(x):
+            return _bmv(Dinv, x[0]), Ssinv @ x[1]
+
+        (xc, xs), iters = _cg(matvec, precond, (rhs_c, rhs_s), cg_rtol, cg_max_iter)
+    e = apply(b.Jc, xc[lay.cam]) + apply(b.Js, jnp.broadcast_to(xs, (b.Js.shape[0], ns)))
+    dp = -_bmv(Binv, ne.gp + _seg(apply_t(b.Jp, e), lay.pt, P, True))
+    return xc, xs, dp, iters
+
+
+def model_decrease(b: Blocks, ne: Normal, lay: Layout, xc, xs, dp):
+    """``-(g . d) - 0.5 |J d|^2``: the decrease the Gauss-Newton model predicts for the step."""
+    ns = b.Js.shape[-1]
+    Jd = (
+        apply(b.Jc, xc[lay.cam])
+        + apply(b.Jp, dp[lay.pt])
+        + apply(b.Js, jnp.broadcast_to(xs, (b.Js.shape[0], ns)))
+    )
+    gd = jnp.sum(ne.gc * xc) + jnp.sum(ne.gp * dp) + jnp.sum(ne.gs * xs)
+    return -gd - 0.5 * jnp.sum(Jd * Jd)

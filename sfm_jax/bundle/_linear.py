@@ -27,6 +27,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._refine._losses import scale_factor
 from .._refine._schur import inv_sym3
@@ -70,14 +71,63 @@ def _seg(x, idx, n, sorted_=False):
     return jax.ops.segment_sum(x, idx, n, indices_are_sorted=sorted_)
 
 
+def _triu(d):
+    return [(x, y) for x in range(d) for y in range(x, d)]
+
+
+def unpack_sym(m, d):
+    """``(..., d, d)`` symmetric matrices from their packed upper triangles ``(..., d (d + 1) / 2)``."""
+    pos = {k: i for i, k in enumerate(_triu(d))}
+    idx = np.array([[pos[(min(x, y), max(x, y))] for y in range(d)] for x in range(d)])
+    return m[..., idx]
+
+
+def outer_sym(a, b=None):
+    """Packed upper triangle of ``a_i^T a_i`` ``(N, d (d + 1) / 2)`` for ``a`` ``(N, 2, d)``."""
+    d = a.shape[-1]
+    if d == 0:
+        return jnp.zeros((a.shape[0], 0), a.dtype)
+    return jnp.stack([a[:, 0, x] * a[:, 0, y] + a[:, 1, x] * a[:, 1, y] for x, y in _triu(d)], axis=-1)
+
+
+def mat_mul_t_sym(a, b):
+    """Packed upper triangle of ``a_n b_n^T`` for ``a``, ``b`` ``(n, p, k)`` whose product is symmetric."""
+    p = a.shape[1]
+    return jnp.stack(
+        [_sum([a[:, x, k] * b[:, y, k] for k in range(a.shape[2])]) for x, y in _triu(p)], axis=-1
+    )
+
+
 def outer(a, b):
     """``a_i^T b_i`` ``(N, da, db)`` for ``a`` ``(N, 2, da)``, ``b`` ``(N, 2, db)``, written element-wise."""
     return a[:, 0, :, None] * b[:, 0, None, :] + a[:, 1, :, None] * b[:, 1, None, :]
 
 
+def _sum(terms):
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
+
+
 def apply(J, x):
-    """``J_i x_i`` ``(N, 2)`` for ``J`` ``(N, 2, d)``, ``x`` ``(N, d)``."""
-    return jnp.sum(J * x[:, None, :], axis=-1)
+    """``J_i x_i`` ``(N, 2)`` for ``J`` ``(N, 2, d)``, ``x`` ``(N, d)``.
+
+    Explicit sums: XLA:CPU fuses element-wise sums far better than reductions over small axes.
+    """
+    if J.shape[-1] == 0:
+        return jnp.zeros(J.shape[:2], J.dtype)
+    return _sum([J[:, :, d] * x[:, None, d] for d in range(J.shape[-1])])
+
+
+def mat_mul(a, b):
+    """``a_n b_n`` for ``a`` ``(n, p, k)``, ``b`` ``(n, k, q)`` as an explicit sum over ``k``."""
+    return _sum([a[:, :, k, None] * b[:, None, k, :] for k in range(a.shape[2])])
+
+
+def mat_mul_t(a, b):
+    """``a_n b_n^T`` for ``a`` ``(n, p, k)``, ``b`` ``(n, q, k)``."""
+    return _sum([a[:, :, None, k] * b[:, None, :, k] for k in range(a.shape[2])])
 
 
 def apply_t(J, e):
@@ -87,7 +137,9 @@ def apply_t(J, e):
 
 def _bmv(M, x):
     """``M_n x_n`` for ``M`` ``(n, a, b)``, ``x`` ``(n, b)``, element-wise."""
-    return jnp.sum(M * x[:, None, :], axis=-1)
+    if M.shape[-1] == 0:
+        return jnp.zeros(M.shape[:2], M.dtype)
+    return _sum([M[:, :, b] * x[:, None, b] for b in range(M.shape[-1])])
 
 
 def camera_coords(R, T, S, lay: Layout):
@@ -234,10 +286,12 @@ class Normal(eqx.Module):
 def normal_equations(b: Blocks, lay: Layout) -> Normal:
     """Sum the per-observation blocks into cameras, points and the shared block."""
     C, P = lay.num_cameras, lay.num_points
-    U = _seg(outer(b.Jc, b.Jc), lay.cam, C)
-    V = _seg(outer(b.Jp, b.Jp), lay.pt, P, True)
-    gc = _seg(apply_t(b.Jc, b.r), lay.cam, C)
-    gp = _seg(apply_t(b.Jp, b.r), lay.pt, P, True)
+    dc = b.Jc.shape[-1]
+    nu = dc * (dc + 1) // 2
+    cam = _seg(jnp.concatenate([outer_sym(b.Jc), apply_t(b.Jc, b.r)], axis=-1), lay.cam, C)
+    U, gc = unpack_sym(cam[:, :nu], dc), cam[:, nu:]
+    pt = _seg(jnp.concatenate([outer_sym(b.Jp), apply_t(b.Jp, b.r)], axis=-1), lay.pt, P, True)
+    V, gp = unpack_sym(pt[:, :6], 3), pt[:, 6:]
     Ucs = _seg(outer(b.Jc, b.Js), lay.cam, C)
     Uss = jnp.sum(outer(b.Js, b.Js), axis=0)
     gs = jnp.sum(apply_t(b.Js, b.r), axis=0)
@@ -312,11 +366,10 @@ def solve(b: Blocks, ne: Normal, lay: Layout, mu, diag, method: str, cg_rtol=0.1
     if method == "cholesky":
         W = outer(b.Jc, b.Jp)  # (N, dc, 3)
         Bo = Binv[lay.pt]
-        Y = jnp.sum(W[:, :, :, None] * Bo[:, None, :, :], axis=2)  # W_i Binv_p
-        YW = jnp.sum(Y[:, :, None, :] * W[:, None, :, :], axis=-1)  # (N, dc, dc)
-        D = A - _seg(YW, lay.cam, C)
+        Y = mat_mul(W, Bo)  # W_i Binv_p
+        D = A - unpack_sym(_seg(mat_mul_t_sym(Y, W), lay.cam, C), dc_)
         Yi, Wj = Y[lay.pair_i], W[lay.pair_j]
-        pairs = jnp.sum(Yi[:, :, None, :] * Wj[:, None, :, :], axis=-1).reshape(-1, dc_ * dc_)
+        pairs = mat_mul_t(Yi, Wj).reshape(-1, dc_ * dc_)
         Toff = _seg(pairs, lay.pair_block, C * C).reshape(C, C, dc_, dc_)
         eye = jnp.eye(C, dtype=A.dtype)
         full = eye[:, :, None, None] * D[:, None] - Toff - jnp.transpose(Toff, (1, 0, 3, 2))
@@ -338,8 +391,8 @@ def solve(b: Blocks, ne: Normal, lay: Layout, mu, diag, method: str, cg_rtol=0.1
     else:
         # block-Jacobi: the diagonal camera blocks of S (Ceres' SCHUR_JACOBI) and the shared block
         W = outer(b.Jc, b.Jp)
-        Y = jnp.sum(W[:, :, :, None] * Binv[lay.pt][:, None, :, :], axis=2)
-        D = A - _seg(jnp.sum(Y[:, :, None, :] * W[:, None, :, :], axis=-1), lay.cam, C)
+        Y = mat_mul(W, Binv[lay.pt])
+        D = A - unpack_sym(_seg(mat_mul_t_sym(Y, W), lay.cam, C), dc_)
         Dinv = _chol_inv(D)
         if ns:
             Wsp = _seg(outer(b.Js, b.Jp), lay.pt, P, True)

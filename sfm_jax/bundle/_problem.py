@@ -31,7 +31,7 @@ class BundleProblem(eqx.Module):
     """
 
     observations: jax.Array
-    """``(N, 2)`` observed image coordinates (pixels, or normalized units for ``camera_model="normalized"``)."""
+    """``(N, 2)`` observed image coordinates (pixels; normalized units for ``"normalized"``)."""
     camera_index: jax.Array
     """``(N,)`` int: the camera of each observation, in ``[0, C)``."""
     point_index: jax.Array

@@ -34,7 +34,15 @@ from .._refine._schur import inv_sym3
 
 
 class Layout(eqx.Module):
-    """Index arrays prepared once on the host (see ``analyze``); observations sorted by point."""
+    """Index arrays prepared once on the host (see ``analyze``); observations sorted by point.
+
+    Two padded layouts turn the camera sums into batched matrix products (XLA:CPU runs those at speed,
+    while element-wise products of small blocks are bound by memory traffic; see
+    benchmarks/bundle_layouts.py): ``cam_tab`` lists each camera's observations, and ``pair_tabs`` lists,
+    for every block of the reduced camera system that two cameras share, the pairs of observations of
+    their common points, bucketed by count (powers of two) so that padding at most doubles the work.
+    Padding entries index a zero row appended after the ``N`` observations.
+    """
 
     order: jax.Array
     """``(N,)`` the permutation that sorts the problem's observations by point."""
@@ -42,12 +50,14 @@ class Layout(eqx.Module):
     """``(N,)`` camera of each sorted observation."""
     pt: jax.Array
     """``(N,)`` point of each sorted observation (non-decreasing)."""
-    pair_i: jax.Array | None
-    """``(M,)`` first observation of each same-point pair (only for the direct solver)."""
-    pair_j: jax.Array | None
-    """``(M,)`` second observation, ``cam[pair_i] <= cam[pair_j]``."""
-    pair_block: jax.Array | None
-    """``(M,)`` target block ``cam[pair_i] * C + cam[pair_j]`` of the reduced camera system."""
+    cam_tab: jax.Array
+    """``(C, m)`` each camera's observations (sorted indices), padded with ``N``."""
+    pair_tabs: tuple | None
+    """Per bucket ``(ti (B, m), tj (B, m), block (B,))``: the observation pairs ``(i, j)`` (same point,
+    ``cam[i] < cam[j]``, padded with ``N``) summed into the block ``cam[i] * C + cam[j]`` (only for the
+    direct solver)."""
+    same_camera_pairs: tuple | None
+    """``(i (M,), j (M,))``: pairs of observations of one point by one camera (rare; summed by segments)."""
     num_cameras: int = eqx.field(static=True)
     """C."""
     num_points: int = eqx.field(static=True)
@@ -140,6 +150,23 @@ def _bmv(M, x):
     if M.shape[-1] == 0:
         return jnp.zeros(M.shape[:2], M.dtype)
     return _sum([M[:, :, b] * x[:, None, b] for b in range(M.shape[-1])])
+
+
+def pad_rows(x):
+    """``x`` with one zero row appended (the target of padding indices)."""
+    return jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)], axis=0)
+
+
+def per_camera(x, lay: Layout):
+    """``(C, m * r, d)``: the rows ``x`` ``(N, r, d)`` of each camera's observations, zero-padded."""
+    g = pad_rows(x)[lay.cam_tab]
+    C, m = lay.cam_tab.shape
+    return g.reshape(C, m * x.shape[1], x.shape[2])
+
+
+def camera_gram(a, b, lay: Layout):
+    """``sum_{i in c} a_i^T b_i`` ``(C, da, db)`` for ``a`` ``(N, r, da)``, ``b`` ``(N, r, db)``."""
+    return jnp.einsum("cja,cjb->cab", per_camera(a, lay), per_camera(b, lay))
 
 
 def camera_coords(R, T, S, lay: Layout):
@@ -238,15 +265,17 @@ def linearize(R, T, kc, ks, S, base, obs, spec: Spec, lay: Layout, scale) -> Blo
     N = X[0].shape[0]
     kfree = [jnp.broadcast_to(kall[j], (N,)) for j in spec.free]
     res = _residual_fn(obs, spec, scale)
-    one, zero = jnp.ones_like(X[0]), jnp.zeros_like(X[0])
     nf = len(kfree)
-    cols = []
-    r = None
-    for t in range(3 + nf):
-        tx = tuple(one if t == j else zero for j in range(3))
-        tk = [one if t == 3 + a else zero for a in range(nf)]
-        r, d = jax.jvp(lambda X_, Y_, Z_, kf: res(X_, Y_, Z_, kf, kall), (*X, kfree), (*tx, tk))
-        cols.append(jnp.stack(d, axis=-1))  # (N, 2)
+    primals = jnp.stack([*X, *kfree])  # (3 + nf, N)
+
+    def f(v):
+        return jnp.stack(res(v[0], v[1], v[2], [v[3 + a] for a in range(nf)], kall), axis=-1)
+
+    r, f_jvp = jax.linearize(f, primals)
+    basis = jnp.broadcast_to(jnp.eye(3 + nf, dtype=primals.dtype)[:, :, None], (3 + nf, 3 + nf, N))
+    d = jax.vmap(f_jvp)(basis)  # (3 + nf, N, 2)
+    cols = [d[t] for t in range(3 + nf)]
+    r = (r[:, 0], r[:, 1])
     A = cols[:3]
     Bk = cols[3:]
     rot = [
@@ -288,8 +317,10 @@ def normal_equations(b: Blocks, lay: Layout) -> Normal:
     C, P = lay.num_cameras, lay.num_points
     dc = b.Jc.shape[-1]
     nu = dc * (dc + 1) // 2
-    cam = _seg(jnp.concatenate([outer_sym(b.Jc), apply_t(b.Jc, b.r)], axis=-1), lay.cam, C)
-    U, gc = unpack_sym(cam[:, :nu], dc), cam[:, nu:]
+    del nu
+    Jr = jnp.concatenate([b.Jc, b.r[:, :, None]], axis=-1)
+    G = camera_gram(b.Jc, Jr, lay)
+    U, gc = G[:, :, :dc], G[:, :, dc]
     pt = _seg(jnp.concatenate([outer_sym(b.Jp), apply_t(b.Jp, b.r)], axis=-1), lay.pt, P, True)
     V, gp = unpack_sym(pt[:, :6], 3), pt[:, 6:]
     Ucs = _seg(outer(b.Jc, b.Js), lay.cam, C)
@@ -367,16 +398,35 @@ def solve(b: Blocks, ne: Normal, lay: Layout, mu, diag, method: str, cg_rtol=0.1
         W = outer(b.Jc, b.Jp)  # (N, dc, 3)
         Bo = Binv[lay.pt]
         Y = mat_mul(W, Bo)  # W_i Binv_p
-        D = A - unpack_sym(_seg(mat_mul_t_sym(Y, W), lay.cam, C), dc_)
-        Yi, Wj = Y[lay.pair_i], W[lay.pair_j]
-        pairs = mat_mul_t(Yi, Wj).reshape(-1, dc_ * dc_)
-        Toff = _seg(pairs, lay.pair_block, C * C).reshape(C, C, dc_, dc_)
+        # diagonal blocks: sum_i Jc_i^T (I - Jp_i Binv_p Jp_i^T) Jc_i, one batched product per camera
+        M = mat_mul(mat_mul(b.Jp, Bo), jnp.swapaxes(b.Jp, 1, 2))  # (N, 2, 2)
+        H = b.Jc - mat_mul(M, b.Jc)
+        D = jax.vmap(jnp.diag)(mu * dcd) + camera_gram(b.Jc, H, lay)
+        # off-diagonal blocks: sum over the common points' observation pairs of Y_i W_j^T
+        Yk = pad_rows(jnp.swapaxes(Y, 1, 2))  # (N + 1, 3, dc)
+        Wk = pad_rows(jnp.swapaxes(W, 1, 2))
+        parts, blocks = [], []
+        for ti, tj, blk in lay.pair_tabs:
+            Bn, m = ti.shape
+            Yg = Yk[ti].reshape(Bn, 3 * m, dc_)
+            Wg = Wk[tj].reshape(Bn, 3 * m, dc_)
+            parts.append(jnp.einsum("bja,bjc->bac", Yg, Wg))
+            blocks.append(blk)
+        Toff = jnp.zeros((C * C, dc_, dc_), A.dtype)
+        if parts:
+            Toff = Toff.at[jnp.concatenate(blocks)].set(jnp.concatenate(parts), unique_indices=True)
+        si, sj = lay.same_camera_pairs
+        if si.shape[0]:
+            Tsame = _seg(mat_mul_t(Y[si], W[sj]), lay.cam[si], C)
+            Tsame = Tsame + jnp.swapaxes(Tsame, 1, 2)
+            D = D - Tsame
+        Toff = Toff.reshape(C, C, dc_, dc_)
         eye = jnp.eye(C, dtype=A.dtype)
         full = eye[:, :, None, None] * D[:, None] - Toff - jnp.transpose(Toff, (1, 0, 3, 2))
         Scc = jnp.transpose(full, (0, 2, 1, 3)).reshape(C * dc_, C * dc_)
         if ns:
             Wsp = _seg(outer(b.Js, b.Jp), lay.pt, P, True)  # (P, ns, 3)
-            Scs = ne.Ucs - _seg(jnp.sum(Y[:, :, None, :] * Wsp[lay.pt][:, None, :, :], axis=-1), lay.cam, C)
+            Scs = ne.Ucs - _seg(mat_mul_t(Y, Wsp[lay.pt]), lay.cam, C)
             WB = jnp.sum(Wsp[:, :, :, None] * Binv[:, None, :, :], axis=2)
             Sss = Ass - jnp.sum(WB[:, :, None, :] * Wsp[:, None, :, :], axis=(0, -1))
             Scs = Scs.reshape(C * dc_, ns)
@@ -390,9 +440,9 @@ def solve(b: Blocks, ne: Normal, lay: Layout, mu, diag, method: str, cg_rtol=0.1
         iters = jnp.array(0)
     else:
         # block-Jacobi: the diagonal camera blocks of S (Ceres' SCHUR_JACOBI) and the shared block
-        W = outer(b.Jc, b.Jp)
-        Y = mat_mul(W, Binv[lay.pt])
-        D = A - unpack_sym(_seg(mat_mul_t_sym(Y, W), lay.cam, C), dc_)
+        Bo = Binv[lay.pt]
+        M = mat_mul(mat_mul(b.Jp, Bo), jnp.swapaxes(b.Jp, 1, 2))
+        D = jax.vmap(jnp.diag)(mu * dcd) + camera_gram(b.Jc, b.Jc - mat_mul(M, b.Jc), lay)
         Dinv = _chol_inv(D)
         if ns:
             Wsp = _seg(outer(b.Js, b.Jp), lay.pt, P, True)

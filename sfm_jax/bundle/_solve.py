@@ -46,7 +46,14 @@ def analyze(problem: BundleProblem, *, pairs: bool = True) -> ln.Layout:
     C, P = problem.num_cameras, problem.num_points
     order = np.argsort(pt, kind="stable")
     cam_s, pt_s = cam[order], pt[order]
-    pi = pj = blk = None
+    N = len(cam)
+    oc = np.argsort(cam_s, kind="stable")
+    cc = np.bincount(cam_s, minlength=C)
+    cstart = np.concatenate([[0], np.cumsum(cc)[:-1]])
+    mc = max(int(cc.max()), 1)
+    cam_tab = np.full((C, mc), N, np.int64)
+    cam_tab[cam_s[oc], np.arange(N) - np.repeat(cstart, cc)] = oc
+    tabs = same = None
     if pairs:
         counts = np.bincount(pt_s, minlength=P)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -62,16 +69,36 @@ def analyze(problem: BundleProblem, *, pairs: bool = True) -> ln.Layout:
         pj = np.concatenate(lists_j) if lists_j else np.zeros(0, np.int64)
         swap = cam_s[pi] > cam_s[pj]
         pi, pj = np.where(swap, pj, pi), np.where(swap, pi, pj)
+        eq = cam_s[pi] == cam_s[pj]
+        same = (jnp.asarray(pi[eq], jnp.int32), jnp.asarray(pj[eq], jnp.int32))
+        pi, pj = pi[~eq], pj[~eq]
         blk = cam_s[pi] * C + cam_s[pj]
-        o = np.argsort(pi, kind="stable")
-        pi, pj, blk = (jnp.asarray(x[o], jnp.int32) for x in (pi, pj, blk))
+        o = np.argsort(blk, kind="stable")
+        pi, pj, blk = pi[o], pj[o], blk[o]
+        ublk, bstart, bcount = np.unique(blk, return_index=True, return_counts=True)
+        bucket = np.ceil(np.log2(np.maximum(bcount, 1))).astype(int)
+        tabs = []
+        for k in np.unique(bucket):
+            sel = np.nonzero(bucket == k)[0]
+            m = int(bcount[sel].max())
+            ti = np.full((len(sel), m), N, np.int64)
+            tj = np.full((len(sel), m), N, np.int64)
+            rows = np.repeat(np.arange(len(sel)), bcount[sel])
+            cols = np.arange(bcount[sel].sum()) - np.repeat(np.cumsum(bcount[sel]) - bcount[sel], bcount[sel])
+            src = np.concatenate([np.arange(bstart[s_], bstart[s_] + bcount[s_]) for s_ in sel])
+            ti[rows, cols] = pi[src]
+            tj[rows, cols] = pj[src]
+            tabs.append(
+                (jnp.asarray(ti, jnp.int32), jnp.asarray(tj, jnp.int32), jnp.asarray(ublk[sel], jnp.int32))
+            )
+        tabs = tuple(tabs)
     return ln.Layout(
         order=jnp.asarray(order, jnp.int32),
         cam=jnp.asarray(cam_s, jnp.int32),
         pt=jnp.asarray(pt_s, jnp.int32),
-        pair_i=pi,
-        pair_j=pj,
-        pair_block=blk,
+        cam_tab=jnp.asarray(cam_tab, jnp.int32),
+        pair_tabs=tabs,
+        same_camera_pairs=same,
         num_cameras=C,
         num_points=P,
     )
@@ -301,8 +328,7 @@ def camera_z(R, T, S, lay):
     return ln.camera_coords(R, T, S, lay)[1][2]
 
 
-@eqx.filter_jit
-def _solve(
+def _solve_impl(
     obs,
     R0,
     T0,
@@ -381,6 +407,9 @@ def _solve(
         linear_solver=method,
     )
     return R, T, kc, ks, S, stats
+
+
+_solve = eqx.filter_jit(_solve_impl)
 
 
 def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):
@@ -495,7 +524,7 @@ def bundle_adjust(
         t_an = time.perf_counter() - t0
     else:
         t_an = 0.0
-        if linear_solver == "cholesky" and layout.pair_i is None:
+        if linear_solver == "cholesky" and layout.pair_tabs is None:
             raise ValueError(
                 "`bundle_adjust(layout=...)` must come from analyze(problem, pairs=True) for "
                 "linear_solver='cholesky'; got a layout without pairs"

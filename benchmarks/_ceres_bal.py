@@ -1,0 +1,111 @@
+"""Ceres (through pycolmap) on a BAL problem: each BAL camera its own COLMAP RADIAL camera, principal point 0.
+
+Run as a script (one process per solver, so that peak memory is per run):
+
+    python benchmarks/_ceres_bal.py FILE SOLVER THREADS   ->  prints one JSON line
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import sys
+import time
+import warnings
+
+import numpy as np
+
+
+def build(problem):
+    """A pycolmap Reconstruction of a ``BundleProblem`` (package convention = COLMAP's: +z forward)."""
+    import pycolmap
+
+    R = np.asarray(problem.rotations)
+    T = np.asarray(problem.translations)
+    K = np.asarray(problem.per_camera_intrinsics())
+    obs = np.asarray(problem.observations)
+    cam = np.asarray(problem.camera_index)
+    pt = np.asarray(problem.point_index)
+    X = np.asarray(problem.points)
+    rec = pycolmap.Reconstruction()
+    C = len(R)
+    point2d_idx = np.zeros(len(obs), np.int64)
+    for c in range(C):
+        f, k1, k2 = K[c]
+        camera = pycolmap.Camera(
+            model="RADIAL", width=2000, height=2000, params=[f, 0.0, 0.0, k1, k2], camera_id=c + 1
+        )
+        rec.add_camera_with_trivial_rig(camera)
+        sel = np.nonzero(cam == c)[0]
+        point2d_idx[sel] = np.arange(len(sel))
+        image = pycolmap.Image(name=f"{c}", keypoints=obs[sel], camera_id=c + 1, image_id=c + 1)
+        pose = pycolmap.Rigid3d(np.concatenate([R[c], T[c][:, None]], axis=1))
+        rec.add_image_with_trivial_frame(image, pose)
+    order = np.argsort(pt, kind="stable")
+    bounds = np.searchsorted(pt[order], np.arange(len(X) + 1))
+    for p in range(len(X)):
+        track = pycolmap.Track()
+        for i in order[bounds[p] : bounds[p + 1]]:
+            track.add_element(int(cam[i]) + 1, int(point2d_idx[i]))
+        rec.add_point3D(X[p], track)
+    return rec
+
+
+def solve(path, solver, threads):
+    """Load, build, solve; return the figures."""
+    import pycolmap
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import sfm_jax as sj
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        problem = sj.io.load_bal(path)
+    rec = build(problem)
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = True
+    opts.refine_principal_point = False
+    opts.refine_extra_params = True
+    so = opts.ceres.solver_options
+    opts.ceres.auto_select_solver_type = False
+    so.linear_solver_type = getattr(type(so.linear_solver_type), solver)
+    if solver == "ITERATIVE_SCHUR":
+        so.preconditioner_type = type(so.preconditioner_type).SCHUR_JACOBI
+    so.num_threads = threads
+    so.function_tolerance = 1e-6
+    so.gradient_tolerance = 1e-10
+    so.parameter_tolerance = 1e-8
+    so.max_num_iterations = 100
+    opts.ceres.min_num_residuals_for_cpu_multi_threading = 1
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    t0 = time.perf_counter()
+    adjuster = pycolmap.create_default_bundle_adjuster(opts, config, rec)
+    t1 = time.perf_counter()
+    summary = adjuster.solve()
+    t2 = time.perf_counter()
+    cs = summary.ceres_summary if hasattr(summary, "ceres_summary") else summary
+    d = cs.todict() if hasattr(cs, "todict") else {}
+    return {
+        "solver": solver,
+        "threads": threads,
+        "setup_s": t1 - t0,
+        "solve_s": t2 - t1,
+        "ceres_total_s": d.get("total_time_in_seconds"),
+        "initial_cost": d.get("initial_cost"),
+        "final_cost": d.get("final_cost"),
+        "iterations": d.get("num_successful_steps", 0) + d.get("num_unsuccessful_steps", 0),
+        "successful_steps": d.get("num_successful_steps"),
+        "termination": str(d.get("termination_type")),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "loadavg": os.getloadavg(),
+    }
+
+
+if __name__ == "__main__":
+    print(json.dumps(solve(sys.argv[1], sys.argv[2], int(sys.argv[3]))))

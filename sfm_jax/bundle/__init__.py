@@ -15,6 +15,8 @@
 See docs/bundle_adjustment.md.
 """
 
+from ._covariance import IntrinsicsCovariance as IntrinsicsCovariance
+from ._covariance import intrinsics_covariance as intrinsics_covariance
 from ._problem import BundleProblem as BundleProblem
 from ._problem import cost as cost
 from ._problem import count_behind as count_behind
@@ -26,3 +28,4 @@ from ._solve import BundleResult as BundleResult
 from ._solve import BundleStats as BundleStats
 from ._solve import analyze as analyze
 from ._solve import bundle_adjust as bundle_adjust
+from ._synthetic import synthetic_sequence as synthetic_sequence

@@ -394,7 +394,7 @@ def solve(b: Blocks, ne: Normal, lay: Layout, mu, diag, method: str, cg_rtol=0.1
     f = apply(b.Jp, t[lay.pt])
     rhs_c = -ne.gc + _seg(apply_t(b.Jc, f), lay.cam, C)
     rhs_s = -ne.gs + jnp.sum(apply_t(b.Js, f), axis=0)
-    if method == "cholesky":
+    if method in ("cholesky", "reduced"):
         W = outer(b.Jc, b.Jp)  # (N, dc, 3)
         Bo = Binv[lay.pt]
         Y = mat_mul(W, Bo)  # W_i Binv_p
@@ -434,6 +434,8 @@ def solve(b: Blocks, ne: Normal, lay: Layout, mu, diag, method: str, cg_rtol=0.1
             rhs = jnp.concatenate([rhs_c.reshape(-1), rhs_s])
         else:
             Sfull, rhs = Scc, rhs_c.reshape(-1)
+        if method == "reduced":  # the reduced system itself (for covariances)
+            return Sfull, rhs
         L = jnp.linalg.cholesky(Sfull)
         x = jax.scipy.linalg.cho_solve((L, True), rhs)
         xc, xs = x[: C * dc_].reshape(C, dc_), x[C * dc_ :]

@@ -85,7 +85,7 @@ def analyze(problem: BundleProblem, *, pairs: bool = True) -> ln.Layout:
             tj = np.full((len(sel), m), N, np.int64)
             rows = np.repeat(np.arange(len(sel)), bcount[sel])
             cols = np.arange(bcount[sel].sum()) - np.repeat(np.cumsum(bcount[sel]) - bcount[sel], bcount[sel])
-            src = np.concatenate([np.arange(bstart[s_], bstart[s_] + bcount[s_]) for s_ in sel])
+            src = np.repeat(bstart[sel], bcount[sel]) + cols
             ti[rows, cols] = pi[src]
             tj[rows, cols] = pj[src]
             tabs.append(
@@ -491,8 +491,9 @@ def bundle_adjust(
         A :class:`BundleResult`.
     """
     t_start = time.perf_counter()
-    if camera_model is not None:
-        problem = eqx.tree_at(lambda p: p.camera_model, problem, camera_model)
+    if camera_model is not None and isinstance(problem, BundleProblem):
+        get_model(camera_model, "bundle_adjust(camera_model=...)")
+        problem = dataclasses.replace(problem, camera_model=camera_model)
     check_problem(problem)
     from .._checks import check_option
 

@@ -1,0 +1,214 @@
+"""sj.bundle_adjust: the sparse engine against the file, Ceres, the dense refiner and the truth."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sfm_jax as sj
+from sfm_jax import camera_models
+from sfm_jax._results import RESULTS
+from sfm_jax.bundle import (
+    analyze,
+    bundle_adjust,
+    cost,
+    intrinsics_covariance,
+    problem_from_tracks,
+    synthetic_sequence,
+)
+from sfm_jax.reconstruction import Reconstruction
+
+BAL = Path(__file__).parent / "data" / "bal-ladybug-problem-49-7776-pre-shrink-1800.txt"
+
+
+def _bal():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return sj.io.load_bal(BAL)
+
+
+# ------------------------------------------------------------------------------------------ camera models
+
+
+def test_camera_models_match_their_formulas():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(5, 3)) + [0, 0, 5]
+    x, y = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
+    r2 = x * x + y * y
+    f, cx, cy, k1, k2 = 700.0, 3.0, -2.0, -0.2, 0.05
+    d = f * (1 + k1 * r2 + k2 * r2 * r2)
+    cases = {
+        "normalized": ((), np.stack([x, y], 1)),
+        "pinhole": ((f, cx, cy), np.stack([f * x + cx, f * y + cy], 1)),
+        "pinhole_fxfy": ((f, 1.1 * f, cx, cy), np.stack([f * x + cx, 1.1 * f * y + cy], 1)),
+        "radial": ((f, cx, cy, k1, k2), np.stack([d * x + cx, d * y + cy], 1)),
+        "bal": ((f, k1, k2), np.stack([d * x, d * y], 1)),
+    }
+    for name, (k, want) in cases.items():
+        got = camera_models.project_points(name, X, jnp.asarray(k, float))
+        np.testing.assert_allclose(got, want, rtol=1e-13, err_msg=name)
+    with pytest.raises(ValueError, match="must be one of"):
+        camera_models.get_model("fisheye")
+
+
+# --------------------------------------------------------------------------------------------- BAL / Ceres
+
+
+@pytest.mark.slow
+def test_reaches_ceres_optimum_on_shrink_1800():
+    prob = _bal()
+    res = bundle_adjust(prob, camera_model="bal")
+    assert res.result == RESULTS.successful
+    # initial cost = the cost computed directly from the file's numbers (points behind dropped, as Ceres)
+    np.testing.assert_allclose(res.stats.initial_cost, cost(prob), rtol=1e-12)
+    np.testing.assert_allclose(res.stats.initial_cost, 234409.43, atol=0.01)
+    assert float(res.stats.final_cost) <= 2945.24 * (1 + 1e-4)  # Ceres 2.2 through pycolmap: 2,945.24
+    assert int(res.stats.num_steps) <= 20
+    np.testing.assert_allclose(res.stats.final_cost, cost(res.problem), rtol=1e-10)
+    # the PCG solver reaches the same optimum
+    pcg = bundle_adjust(prob, linear_solver="pcg")
+    assert float(pcg.stats.final_cost) <= 2945.24 * (1 + 1e-4)
+    assert int(pcg.stats.cg_iterations) > 0
+    # behind="keep" is BAL's own definition of the cost
+    keep = bundle_adjust(prob, behind="keep", max_steps=1, throw=False)
+    np.testing.assert_allclose(keep.stats.initial_cost, cost(prob, behind="keep"), rtol=1e-12)
+
+
+def test_bal_problem_small_solve_matches_cost_function():
+    # a few steps on the real file: the initial cost is the file's, the cost only decreases
+    prob = _bal()
+    res = bundle_adjust(prob, max_steps=2, throw=False)
+    np.testing.assert_allclose(res.stats.initial_cost, cost(prob), rtol=1e-12)
+    assert float(res.stats.final_cost) < 0.2 * float(res.stats.initial_cost)
+    assert res.result == RESULTS.not_converged
+    assert int(res.stats.num_behind_initial) == 31
+
+
+# ------------------------------------------------------------------------------- agreement with sj.refine
+
+
+def _recon(R, t, S):
+    F, P = R.shape[0], S.shape[0]
+    return Reconstruction(
+        rotations=R,
+        positions=t,
+        points=S,
+        depths=jnp.ones(F),
+        M=jnp.zeros((2 * F, 3)),
+        T=jnp.zeros(2 * F),
+        singular_values=jnp.zeros(min(2 * F, P)),
+        Q=jnp.eye(3),
+        result=RESULTS.successful,
+        model="perspective",
+    )
+
+
+def test_agrees_with_dense_refine_on_fully_visible_data():
+    truth, init = synthetic_sequence(6, 40, camera_model="normalized", noise_px=1e-3, perturb=0.02, seed=3)
+    res = bundle_adjust(init, rtol=1e-14, atol=1e-16, xtol=1e-14, max_steps=200, throw=False)
+    assert res.result in (RESULTS.successful, RESULTS.not_converged)
+    F, P = 6, 40
+    tracks = jnp.zeros((F, P, 2)).at[init.camera_index, init.point_index].set(init.observations)
+    ref = sj.refine(
+        tracks,
+        _recon(init.rotations, init.positions, init.points),
+        try_mirror=False,
+        rtol=1e-14,
+        atol=1e-16,
+        xtol=1e-14,
+        max_steps=200,
+        throw=False,
+    )
+    # refine's cost is sum |e|^2 (eq. 43); bundle_adjust's is half of it
+    np.testing.assert_allclose(2 * res.stats.final_cost, ref.stats.final_cost, rtol=1e-9)
+    np.testing.assert_allclose(2 * res.stats.initial_cost, ref.stats.initial_cost, rtol=1e-12)
+
+
+# ----------------------------------------------------------------------------------- recovering the truth
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shared", [True, False])
+def test_recovers_focal_length_and_k1_within_their_standard_deviations(shared):
+    truth, init = synthetic_sequence(
+        8, 120, camera_model="radial", shared=shared, noise_px=0.5, perturb=0.02, seed=1
+    )
+    fixed = ("cx", "cy", "k2")
+    res = bundle_adjust(init, fixed=fixed)
+    cov = intrinsics_covariance(res.problem, fixed=fixed)
+    assert cov.names == ("f", "k1")
+    assert int(cov.rank_deficiency) == 7  # the similarity gauge only
+    want = np.asarray(truth.intrinsics)[..., [0, 3]]
+    z = np.abs(np.asarray(cov.values) - want) / np.asarray(cov.std)
+    # first-order standard deviations: within 3 sigma each, and of the right size on average
+    assert np.all(z < 3.0), z
+    np.testing.assert_allclose(float(cov.sigma), 0.5, rtol=0.2)
+
+
+# --------------------------------------------------------------------------------------------- bad input
+
+
+def test_bad_input_raises_naming_the_argument():
+    prob = _bal()
+    with pytest.raises(ValueError, match="fixed=.*must name intrinsics.*got \\['cx'\\]"):
+        bundle_adjust(prob, fixed=("cx",))
+    with pytest.raises(ValueError, match="linear_solver"):
+        bundle_adjust(prob, linear_solver="qr")
+    with pytest.raises(ValueError, match="camera_model"):
+        bundle_adjust(prob, camera_model="fisheye")
+    with pytest.raises(ValueError, match="intrinsics=.*must have shape \\(49, 5\\) or \\(5,\\)"):
+        bundle_adjust(prob, camera_model="radial")
+    bad = dataclasses.replace(prob, camera_index=prob.camera_index.at[3].set(49))
+    with pytest.raises(ValueError, match="camera_index=.*must lie in \\[0, 49\\).*observation 3"):
+        bundle_adjust(bad)
+    bad = dataclasses.replace(prob, point_index=prob.point_index[:-1])
+    with pytest.raises(ValueError, match="point_index=.*must have shape"):
+        bundle_adjust(bad)
+    with pytest.raises(ValueError, match="must be a BundleProblem"):
+        bundle_adjust("problem.txt")
+
+
+def test_nonfinite_start_is_reported_not_raised_with_throw_false():
+    truth, init = synthetic_sequence(4, 10, camera_model="normalized", noise_px=0.0, seed=0)
+    bad = dataclasses.replace(init, points=init.points.at[0, 0].set(jnp.nan))
+    res = bundle_adjust(bad, throw=False, max_steps=3)
+    assert res.result == RESULTS.nonfinite
+    with pytest.raises(Exception, match="non-finite"):
+        jax.block_until_ready(bundle_adjust(bad, max_steps=3).problem.points)
+
+
+# ------------------------------------------------------------------------------------------- constructors
+
+
+def test_problem_from_tracks_and_layout():
+    truth, _ = synthetic_sequence(5, 12, camera_model="pinhole", noise_px=0.0, seed=2)
+    F, P = 5, 12
+    pix = np.full((F, P, 2), np.nan)
+    pix[np.asarray(truth.camera_index), np.asarray(truth.point_index)] = np.asarray(truth.observations)
+    mask = np.isfinite(pix[..., 0])
+    mask[0, :3] = False
+    pix[~mask] = np.nan
+    tracks = sj.io.Tracks(
+        pixels=pix,
+        mask=mask,
+        weights=None,
+        frame_ids=np.arange(F),
+        point_ids=np.arange(P),
+        focal=800.0,
+        principal_point=(0.0, 0.0),
+    )
+    prob = problem_from_tracks(tracks, truth.rotations, truth.positions, truth.points, camera_model="pinhole")
+    assert prob.num_observations == F * P - 3
+    np.testing.assert_allclose(prob.intrinsics, [800.0, 0.0, 0.0])
+    np.testing.assert_allclose(cost(prob), 0.0, atol=1e-18)
+    lay = analyze(prob)
+    assert np.all(np.diff(np.asarray(lay.pt)) >= 0)
+    assert sum(int(np.sum(np.asarray(ti) < prob.num_observations)) for ti, _, _ in lay.pair_tabs) + int(
+        lay.same_camera_pairs[0].shape[0]
+    ) == sum(n * (n - 1) // 2 for n in np.bincount(np.asarray(prob.point_index)))

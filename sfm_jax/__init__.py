@@ -12,6 +12,7 @@ from importlib.metadata import version as _version
 
 from . import refine as refine  # the module, callable: sj.refine(tracks, init, ...) is refine.refine
 from ._results import RESULTS as RESULTS
+from .bundle import bundle_adjust as bundle_adjust  # issue 15: sparse bundle adjustment (sj.bundle)
 from .camera import denormalize_tracks as denormalize_tracks
 from .camera import measurement_matrix as measurement_matrix
 from .camera import normalize_tracks as normalize_tracks

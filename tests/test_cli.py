@@ -261,3 +261,22 @@ def test_compilation_cache_switch(monkeypatch, tmp_path, capsys):
     assert cli.main([*argv, "--cache-dir", str(tmp_path)]) == 0 and calls == [str(tmp_path)]
     assert cli.main(argv) == 0 and calls == [str(tmp_path), None]
     capsys.readouterr()
+
+
+@pytest.mark.slow
+def test_reconstruct_without_focal_self_calibrates(capsys, tmp_path):
+    """No --focal and no sidecar: one shared focal length is estimated and reported with its uncertainty."""
+    import shutil
+
+    src = tmp_path / "tracks.csv"
+    shutil.copy(sj.data.example_path(), src)  # the CSV without its JSON sidecar (true focal 600 px)
+    rc = cli.main(["reconstruct", str(src), "--out", str(tmp_path / "out"), "--no-uniqueness"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    line = next(ln for ln in captured.out.splitlines() if ln.startswith("calibration"))
+    m = re.search(r"focal ([0-9,]+) \+/- ([0-9,]+) px", line)
+    assert m, line
+    f, std = (float(x.replace(",", "")) for x in m.groups())
+    assert abs(f - 600.0) < 3 * std  # the truth within 3 first-order standard deviations
+    assert ("not determined" in line) == (std >= 0.1 * f)
+    assert "self-calibration" in captured.err

@@ -9,12 +9,14 @@
   implicit gradients through the optimum.
 * :func:`analyze`: the once-per-problem host preparation.
 * :func:`refine_sparse`: ``sj.refine``'s problem (normalized tracks, mask, init) on this engine.
-* :func:`intrinsics_covariance` / :func:`self_calibrate`: first-order uncertainty of the intrinsics and
+* :func:`intrinsics_covariance` / :func:`estimate_focal`: first-order uncertainty of the intrinsics and
   the CLI's shared-focal-length estimate.
 
 See docs/bundle_adjustment.md.
 """
 
+from ._calibrate import FocalEstimate as FocalEstimate
+from ._calibrate import estimate_focal as estimate_focal
 from ._covariance import IntrinsicsCovariance as IntrinsicsCovariance
 from ._covariance import intrinsics_covariance as intrinsics_covariance
 from ._problem import BundleProblem as BundleProblem

@@ -326,7 +326,7 @@ def _cmd_study(args) -> int:
 # --------------------------------------------------------------------------------------------------
 
 
-def _load(args):
+def _load(args, allow_unknown_focal=False):
     from ..io import load_tracks
 
     pp = None
@@ -342,7 +342,7 @@ def _load(args):
         format=args.format,
         missing=args.missing,
     )
-    if tracks.focal is None:
+    if tracks.focal is None and not allow_unknown_focal:
         raise _CLIError(
             f"{args.tracks}: the focal length is not known: pass --focal F (pixels) and --cx/--cy, or write "
             'a sidecar {"focal": F, "principal_point": [cx, cy]} as '
@@ -493,7 +493,14 @@ def _cmd_reconstruct(args) -> int:
     out = Path(args.out) if args.out else Path("out") / Path(args.tracks).stem
 
     with progress("load", announce=False):  # a load error is the only line on stderr
-        tracks = _load(args)
+        tracks = _load(args, allow_unknown_focal=True)
+    calibration = None
+    if tracks.focal is None:  # issue 15: estimate one shared focal length (sfm_jax/cli/_calibrate.py)
+        from ._calibrate import self_calibrate
+
+        progress.total += 1
+        with progress("self-calibration"):
+            tracks, calibration = self_calibrate(tracks)
     lines.append(
         f"tracks      {args.tracks}: {tracks.num_frames} frames x {tracks.num_points} points, "
         f"{int(tracks.mask.sum())} observations, {100 * tracks.missing_fraction:.1f}% missing"
@@ -504,6 +511,8 @@ def _cmd_reconstruct(args) -> int:
         f"intrinsics  focal {tracks.focal:g} px, principal point ({pp[0]:g}, {pp[1]:g}), "
         f"aspect {tracks.aspect:g}"
     )
+    if calibration is not None:
+        lines.append(f"calibration {calibration}")
 
     if not args.no_uniqueness:
         with progress("uniqueness"):

@@ -19,6 +19,7 @@ from ._calibrate import FocalEstimate as FocalEstimate
 from ._calibrate import estimate_focal as estimate_focal
 from ._covariance import IntrinsicsCovariance as IntrinsicsCovariance
 from ._covariance import intrinsics_covariance as intrinsics_covariance
+from ._dense import refine_sparse as refine_sparse
 from ._problem import BundleProblem as BundleProblem
 from ._problem import cost as cost
 from ._problem import count_behind as count_behind

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow"]
+SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow", "bundle_layouts", "bundle", "bundle_vs_refine"]
 
 
 def main(argv: list[str]) -> int:

@@ -80,6 +80,7 @@ def test_reaches_ceres_optimum_on_shrink_1800():
     np.testing.assert_allclose(keep.stats.initial_cost, cost(prob, behind="keep"), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_bal_problem_small_solve_matches_cost_function():
     # a few steps on the real file: the initial cost is the file's, the cost only decreases
     prob = _bal()
@@ -175,12 +176,14 @@ def test_bad_input_raises_naming_the_argument():
 
 
 def test_nonfinite_start_is_reported_not_raised_with_throw_false():
-    truth, init = synthetic_sequence(4, 10, camera_model="normalized", noise_px=0.0, seed=0)
+    # same shapes and options as test_agrees_with_dense_refine: the compiled solve is reused
+    truth, init = synthetic_sequence(6, 40, camera_model="normalized", noise_px=1e-3, perturb=0.02, seed=3)
     bad = dataclasses.replace(init, points=init.points.at[0, 0].set(jnp.nan))
-    res = bundle_adjust(bad, throw=False, max_steps=3)
+    opts = dict(rtol=1e-14, atol=1e-16, xtol=1e-14, max_steps=200)
+    res = bundle_adjust(bad, throw=False, **opts)
     assert res.result == RESULTS.nonfinite
     with pytest.raises(Exception, match="non-finite"):
-        jax.block_until_ready(bundle_adjust(bad, max_steps=3).problem.points)
+        jax.block_until_ready(bundle_adjust(bad, **opts).problem.points)
 
 
 # ------------------------------------------------------------------------------------------- constructors

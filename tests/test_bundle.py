@@ -215,3 +215,29 @@ def test_problem_from_tracks_and_layout():
     assert sum(int(np.sum(np.asarray(ti) < prob.num_observations)) for ti, _, _ in lay.pair_tabs) + int(
         lay.same_camera_pairs[0].shape[0]
     ) == sum(n * (n - 1) // 2 for n in np.bincount(np.asarray(prob.point_index)))
+
+
+@pytest.mark.slow
+def test_implicit_gradient_through_the_optimum():
+    """d(final cost)/d(observations) = -(predicted - observed) at the optimum (envelope theorem), and the
+    refined points' derivative matches finite differences of the solve."""
+    truth, init = synthetic_sequence(4, 12, camera_model="normalized", noise_px=1e-3, perturb=0.01, seed=5)
+    opts = dict(rtol=1e-14, atol=1e-16, xtol=1e-14, max_steps=100, throw=False)
+
+    def final_cost(obs):
+        return bundle_adjust(dataclasses.replace(init, observations=obs), **opts).stats.final_cost
+
+    g = jax.grad(final_cost)(init.observations)
+    res = bundle_adjust(init, **opts)
+    e, _ = sj.bundle.reprojection_errors(res.problem)
+    np.testing.assert_allclose(g, -e, atol=1e-9)
+
+    def reprojection(obs):  # gauge invariant: the refined model's predicted observations
+        p = bundle_adjust(dataclasses.replace(init, observations=obs), **opts).problem
+        return sj.bundle.reprojection_errors(p)[0] + obs
+
+    v = jnp.zeros_like(init.observations).at[3, 0].set(1.0)
+    _, jv = jax.jvp(reprojection, (init.observations,), (v,))
+    h = 1e-6
+    fd = (reprojection(init.observations + h * v) - reprojection(init.observations - h * v)) / (2 * h)
+    np.testing.assert_allclose(jv, fd, atol=1e-6)

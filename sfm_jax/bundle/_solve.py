@@ -394,7 +394,9 @@ def _solve_impl(
     )
     stats = BundleStats(
         initial_cost=st.initial_cost,
-        final_cost=st.cost,
+        final_cost=jnp.where(
+            jnp.isfinite(st.cost), _half_cost(R, T, kc, ks, S, args), st.cost
+        ),  # differentiable
         initial_rms=rms0,
         rms=rms,
         num_steps=sol.stats["num_steps"],

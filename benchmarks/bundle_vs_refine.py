@@ -41,7 +41,7 @@ def recon(R, t, S):
 
 
 rows = []
-for F, P, tl in [(30, 300, None), (100, 1000, None), (200, 2000, (10, 30)), (400, 4000, (10, 30))]:
+for F, P, tl in [(30, 300, None), (100, 1000, None), (200, 2000, (10, 30))]:
     truth, init = synthetic_sequence(
         F, P, track_length=tl, camera_model="normalized", noise_px=1e-3, perturb=0.01, seed=0
     )

@@ -241,3 +241,22 @@ def test_implicit_gradient_through_the_optimum():
     h = 1e-6
     fd = (reprojection(init.observations + h * v) - reprojection(init.observations - h * v)) / (2 * h)
     np.testing.assert_allclose(jv, fd, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_robust_loss_resists_an_outlier():
+    truth, init = synthetic_sequence(6, 40, camera_model="pinhole", noise_px=0.3, perturb=0.01, seed=7)
+    bad = dataclasses.replace(init, observations=init.observations.at[5].add(jnp.array([40.0, -30.0])))
+    fixed = ("f", "cx", "cy")
+    sq = bundle_adjust(bad, fixed=fixed)
+    hub = bundle_adjust(bad, fixed=fixed, loss="huber", loss_scale=1.0)
+    e_sq, _ = sj.bundle.reprojection_errors(sq.problem)
+    e_hub, _ = sj.bundle.reprojection_errors(hub.problem)
+    others = np.ones(bad.num_observations, bool)
+    others[5] = False
+    # the robust fit explains the other observations at the noise level and leaves the outlier out
+    assert float(np.sqrt(np.mean(np.asarray(e_hub)[others] ** 2))) < 0.4
+    assert float(np.sqrt(np.mean(np.asarray(e_hub)[others] ** 2))) < float(
+        np.sqrt(np.mean(np.asarray(e_sq)[others] ** 2))
+    )
+    assert float(np.linalg.norm(e_hub[5])) > 40.0

@@ -33,14 +33,16 @@ BAL = Path(os.environ.get("SFM_JAX_BAL", "/work/shared/data/bal")) / "problem-49
 OUT = Path(__file__).parent / "results"
 
 
-def _time(fn, *args, repeat=30):
+def _time(fn, *args, repeat=20):
+    """Median wall and process-CPU milliseconds (CPU time is the steadier figure on a loaded machine)."""
     jax.block_until_ready(fn(*args))
-    ts = []
+    ts, cs = [], []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn(*args))
         ts.append(time.perf_counter() - t)
-    return float(np.median(ts)) * 1e3
+        cs.append(time.process_time() - c)
+    return float(np.median(ts)) * 1e3, float(np.median(cs)) * 1e3
 
 
 def _padded(idx, n_seg):
@@ -83,7 +85,7 @@ def main():
 
     def record(name, fn, *args):
         results[name] = _time(jax.jit(fn), *args)
-        print(f"{name:60s} {results[name]:8.3f} ms", flush=True)
+        print(f"{name:60s} {results[name][0]:8.3f} ms wall {results[name][1]:8.3f} ms CPU", flush=True)
 
     # camera sums (N, 81) -> C
     x81 = jnp.asarray(rng.standard_normal((N, 81)))
@@ -152,7 +154,7 @@ def main():
     Y = jnp.asarray(rng.standard_normal((N, 9, 3)))
     pij, pjj = jnp.asarray(pi[ob]), jnp.asarray(pj[ob])
     record(
-        "pair blocks: gather + (9x3)(3x9) products",
+        "pair blocks: gather + (9x3)(3x9) products (einsum)",
         lambda Y: jnp.einsum("nak,nbk->nab", Y[pij], Y[pjj]).reshape(-1, 81),
         Y,
     )
@@ -161,6 +163,31 @@ def main():
         lambda Y: jax.ops.segment_sum(jnp.einsum("nak,nbk->nab", Y[pij], Y[pjj]).reshape(-1, 81), bsj, C * C),
         Y,
     )
+    # what the engine does: batched matrix products over the padded tables of sj.bundle.analyze
+    import warnings
+
+    import sfm_jax as sj
+    from sfm_jax.bundle import _linear as ln
+    from sfm_jax.bundle import analyze
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        prob = sj.io.load_bal(BAL)
+    lay = analyze(prob)
+    Jc = jnp.asarray(rng.standard_normal((N, 2, 9)))
+    record(
+        "camera (N,2,9) Gram -> 49x9x9: batched product over cam_tab", lambda J: ln.camera_gram(J, J, lay), Jc
+    )
+    Yk = ln.pad_rows(jnp.swapaxes(Y, 1, 2))
+
+    def pair_products(Yk):
+        parts = []
+        for ti, tj, _ in lay.pair_tabs:
+            b, m = ti.shape
+            parts.append(jnp.einsum("bja,bjc->bac", Yk[ti].reshape(b, 3 * m, 9), Yk[tj].reshape(b, 3 * m, 9)))
+        return jnp.concatenate(parts)
+
+    record("pair blocks: batched products over per-block pair tables (engine)", pair_products, Yk)
     S = jnp.asarray(rng.standard_normal((441, 441)))
     S = S @ S.T + 441 * jnp.eye(441)
     record(
@@ -193,12 +220,20 @@ def main():
     lines = [
         "# XLA:CPU reductions at Ladybug-49's sizes (benchmarks/bundle_layouts.py)",
         "",
-        f"load average {os.getloadavg()}, {os.cpu_count()} CPUs, jax {jax.__version__}; median of 30.",
+        f"load average {os.getloadavg()}, {os.cpu_count()} CPUs, jax {jax.__version__}; median of 20.",
         "",
-        "| reduction | ms |",
-        "|---|---|",
+        "| reduction | wall ms | CPU ms |",
+        "|---|---|---|",
     ]
-    lines += [f"| {k} | {v:.3f} |" for k, v in results.items()]
+    lines += [f"| {k} | {v[0]:.3f} | {v[1]:.3f} |" for k, v in results.items()]
+    lines += [
+        "",
+        "Conclusion used by sj.bundle: segment sums into cameras and points are cheap and sorting does not"
+        " help; padded and one-hot layouts are slower. The explicit Schur complement's cost is forming the ~91k"
+        " same-point pair products: as element-wise products plus a scatter it is bound by memory traffic; as"
+        " batched matrix products over per-block pair tables (and per-camera Gram products for the camera"
+        " sums) it is several times cheaper.",
+    ]
     (OUT / "bundle_layouts.md").write_text("\n".join(lines) + "\n")
 
 

@@ -9,7 +9,8 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow", "bundle_layouts", "bundle", "bundle_vs_refine"]
+SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow"]
+SCRIPTS += ["bundle_layouts", "bundle", "bundle_vs_refine"]  # issue 15
 
 
 def main(argv: list[str]) -> int:

@@ -230,9 +230,9 @@ def main():
         "",
         "Conclusion used by sj.bundle: segment sums into cameras and points are cheap and sorting does not"
         " help; padded and one-hot layouts are slower. The explicit Schur complement's cost is forming"
-        " the ~91k same-point pair products: as element-wise products plus a scatter it is bound by memory traffic; as"
-        " batched matrix products over per-block pair tables (and per-camera Gram products for the camera"
-        " sums) it is several times cheaper.",
+        " the ~91k same-point pair products: as element-wise products plus a scatter it is bound by"
+        " memory traffic; as batched matrix products over per-block pair tables (and per-camera Gram"
+        " products for the camera sums) it is several times cheaper.",
     ]
     (OUT / "bundle_layouts.md").write_text("\n".join(lines) + "\n")
 

@@ -97,7 +97,7 @@ def _cov(problem, base, spec, lay, sigma, free, names):
     w, Q = jnp.linalg.eigh(S * d[:, None] * d[None, :])
     keep = jnp.arange(w.shape[0]) >= 7
     winv = jnp.where(keep, 1.0 / jnp.where(keep & (w > 0), w, jnp.finfo(w.dtype).tiny), 0.0)
-    Sinv = ((Q * winv) @ Q.T) * d[:, None] * d[None, :]
+    Sinv = ((Q * winv[None, :]) @ Q.T) * d[:, None] * d[None, :]
     tol = jnp.max(w) * 1e-12
     N = obs.shape[0]
     n_par = S.shape[0] + 3 * problem.num_points

@@ -73,6 +73,7 @@ nav:
       - Command line: cli.md
       - Files and shipped data: files.md
       - Studies on many hosts: distributed.md
+      - Bundle adjustment and BAL: bundle_adjustment.md
       - Feature tracking, images to cameras: tracking.md
       - Missing data: missing_data.md
       - Failures and readable results: failures.md

@@ -10,6 +10,8 @@ Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the fun
 from importlib.metadata import PackageNotFoundError as _PackageNotFoundError
 from importlib.metadata import version as _version
 
+from . import bundle as bundle
+from . import camera_models as camera_models
 from . import cli as cli
 from . import data as data
 from . import factorization as factorization
@@ -37,6 +39,7 @@ from ._results import RESULTS as RESULTS
 from ._results import result_from_code as result_from_code
 from ._results import result_from_name as result_from_name
 from ._results import result_name as result_name
+from .bundle import bundle_adjust as bundle_adjust
 from .camera import denormalize_tracks as denormalize_tracks
 from .camera import measurement_matrix as measurement_matrix
 from .camera import normalize_tracks as normalize_tracks

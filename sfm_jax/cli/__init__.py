@@ -388,7 +388,7 @@ def _cmd_study(args) -> int:
 # --------------------------------------------------------------------------------------------------
 
 
-def _load(args):
+def _load(args, allow_unknown_focal=False):
     from ..io import load_tracks
 
     pp = None
@@ -407,7 +407,7 @@ def _load(args):
         )
     except ValueError as err:  # the API's wording of the format option, in the CLI's
         raise _CLIError(str(err).replace("pass format= one of", "pass --format, one of")) from None
-    if tracks.focal is None:
+    if tracks.focal is None and not allow_unknown_focal:
         raise _CLIError(
             f"{args.tracks}: the focal length is not known: pass --focal F (pixels) and --cx/--cy, or write "
             'a sidecar {"focal": F, "principal_point": [cx, cy]} as '
@@ -621,8 +621,15 @@ def _reconstruct(args, out: Path) -> int:
     lines = []
 
     with progress("load", announce=False):  # a load error is the only line on stderr
-        tracks = _load(args)
+        tracks = _load(args, allow_unknown_focal=True)
         _check_size(tracks, "reconstruct")
+    calibration = None
+    if tracks.focal is None:  # estimate one shared focal length (sfm_jax/cli/_calibrate.py)
+        from ._calibrate import self_calibrate
+
+        progress.total += 1
+        with progress("self-calibration"):
+            tracks, calibration = self_calibrate(tracks)
     lines.append(
         f"tracks      {args.tracks}: {tracks.num_frames} frames x {tracks.num_points} points, "
         f"{int(tracks.mask.sum())} observations, {100 * tracks.missing_fraction:.1f}% missing"
@@ -633,6 +640,8 @@ def _reconstruct(args, out: Path) -> int:
         f"intrinsics  focal {tracks.focal:g} px, principal point ({pp[0]:g}, {pp[1]:g}), "
         f"aspect {tracks.aspect:g}"
     )
+    if calibration is not None:
+        lines.append(f"calibration {calibration}")
 
     if not args.no_uniqueness:
         with progress("uniqueness"):

@@ -55,8 +55,9 @@ def _ours_worker(path, solver, cache, repeats=3):
 
     jax.config.update("jax_enable_x64", True)
     import sfm_jax as sj
-    from sfm_jax.refine import enable_compilation_cache
+    from sfm_jax.runtime import enable_compilation_cache, limit_blas_threads
 
+    limit_blas_threads()  # opt-in (SFM_JAX_BLAS_THREADS), as the CLI does
     enable_compilation_cache(cache)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -93,8 +94,9 @@ def _second_process_worker(path, solver, cache):
 
     jax.config.update("jax_enable_x64", True)
     import sfm_jax as sj
-    from sfm_jax.refine import enable_compilation_cache
+    from sfm_jax.runtime import enable_compilation_cache, limit_blas_threads
 
+    limit_blas_threads()  # opt-in (SFM_JAX_BLAS_THREADS), as the CLI does
     enable_compilation_cache(cache)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -111,6 +113,8 @@ def _scale_worker(num_obs):
     jax.config.update("jax_enable_x64", True)
     import sfm_jax as sj
     from sfm_jax.bundle import analyze, synthetic_sequence
+
+    sj.runtime.limit_blas_threads()
 
     C = 2000
     P = int(round(num_obs / 25.0))

@@ -19,6 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import sfm_jax as sj
+
+sj.runtime.limit_blas_threads()  # opt-in, as the CLI does
 from sfm_jax._results import RESULTS
 from sfm_jax.bundle import refine_sparse, synthetic_sequence
 from sfm_jax.reconstruction import Reconstruction

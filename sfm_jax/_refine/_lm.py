@@ -57,7 +57,7 @@ class LMState(eqx.Module):
 
 
 def _max_abs(*xs):
-    return jnp.max(jnp.stack([jnp.max(jnp.abs(x)) for x in xs]))
+    return jnp.max(jnp.stack([jnp.max(jnp.abs(x), initial=0.0) for x in xs]))  # 0 for empty blocks
 
 
 def _norm(*xs):

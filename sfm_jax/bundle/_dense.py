@@ -50,7 +50,7 @@ def refine_sparse(
         linear_solver: ``bundle_adjust``'s.
         throw: raise when not successful.
     """
-    from ..refine import RefineStats, canonical_gauge
+    from ..refinement import RefineStats, canonical_gauge
 
     t = np.asarray(tracks, float)
     obs_mask = np.all(np.isfinite(t), axis=-1)

@@ -13,6 +13,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from .._refine._lm import LMState, _max_abs, _norm
 from .._refine._losses import LOSSES
 from .._refine._problem import relative_axis_angle, rotate
 from .._results import RESULTS, raise_if_failed
@@ -187,29 +188,6 @@ def _residuals(y, args: Args):
 
 def _half_cost(R, T, kc, ks, S, a: Args):
     return ln.half_cost(R, T, kc, ks, S, a.base, a.obs, a.spec, a.lay, a.scale)
-
-
-class LMState(eqx.Module):
-    """State between LM steps."""
-
-    R: jax.Array
-    cost: jax.Array
-    initial_cost: jax.Array
-    mu: jax.Array
-    nu: jax.Array
-    num_accepted: jax.Array
-    num_rejected: jax.Array
-    cg_iterations: jax.Array
-    terminate: jax.Array
-    result: optx.RESULTS
-
-
-def _max_abs(*xs):
-    return jnp.max(jnp.stack([jnp.max(jnp.abs(x), initial=0.0) for x in xs]))
-
-
-def _norm(*xs):
-    return jnp.sqrt(sum(jnp.sum(x * x) for x in xs))
 
 
 class BundleLM(optx.AbstractLeastSquaresSolver):
@@ -544,9 +522,6 @@ def bundle_adjust(
         adjoint = optx.ImplicitAdjoint(
             linear_solver=lx.SVD() if n <= 3000 else lx.CG(rtol=1e-10, atol=1e-14, max_steps=10 * n)
         )
-    from ..refine import _auto_limit_blas
-
-    _auto_limit_blas()
     t1 = time.perf_counter()
     R, T, kc, ks, S, stats = _solve(
         problem.observations,

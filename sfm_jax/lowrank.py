@@ -547,8 +547,9 @@ def low_rank(
             matrix at the start (multiplied by 10 after a rejected trial, divided by 3 after an
             accepted one, floor 1e-14).
         max_trials: rejected trials in a row after which a start stops as ``stagnated``.
-        vmap_starts: run the starts as one vmapped solve rather than one after another (the default:
-            measured 6x faster on a band matrix, since a vmapped loop runs every start to the slowest).
+        vmap_starts: run the starts as one vmapped solve rather than one after another. Default False:
+            one after another measured 6x faster per start on a band matrix, since a vmapped loop runs
+            every start to the slowest.
         side: which factor is iterated: ``"columns"`` (V, one row per column of W; U is eliminated,
             and the linear system has ``m * rank`` unknowns) or ``"rows"`` (the transpose).
             On the dinosaur (72 x 319) iterating the 319 columns reaches the optimum from far more
@@ -647,8 +648,9 @@ def affine_low_rank(
             matrix at the start (multiplied by 10 after a rejected trial, divided by 3 after an
             accepted one, floor 1e-14).
         max_trials: rejected trials in a row after which a start stops as ``stagnated``.
-        vmap_starts: run the starts as one vmapped solve rather than one after another (the default:
-            measured 6x faster on a band matrix, since a vmapped loop runs every start to the slowest).
+        vmap_starts: run the starts as one vmapped solve rather than one after another. Default False:
+            one after another measured 6x faster per start on a band matrix, since a vmapped loop runs
+            every start to the slowest.
 
     Returns:
         An :class:`AffineLowRankResult`; ``result`` is ``insufficient_data`` for every start when a point

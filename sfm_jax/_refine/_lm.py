@@ -56,6 +56,26 @@ class LMState(eqx.Module):
     """The optimistix result so far."""
 
 
+def initial_state(R, cost, mu) -> LMState:
+    """The LM state before the first step: cost at the start, damping ``mu``, no steps taken.
+
+    Shared by :class:`SchurLevenbergMarquardt` and the bundle adjuster's solver; a non-finite starting
+    cost terminates at once.
+    """
+    return LMState(
+        R=R,
+        cost=cost,
+        initial_cost=cost,
+        mu=mu,
+        nu=jnp.asarray(2.0, mu.dtype),
+        num_accepted=jnp.array(0),
+        num_rejected=jnp.array(0),
+        cg_iterations=jnp.array(0),
+        terminate=~jnp.isfinite(cost),
+        result=optx.RESULTS.successful,
+    )
+
+
 def _max_abs(*xs):
     return jnp.max(jnp.stack([jnp.max(jnp.abs(x), initial=0.0) for x in xs]))  # 0 for empty blocks
 
@@ -84,18 +104,7 @@ class SchurLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         R = pb.rotate(omega, args.R0)
         cost = pb.half_cost(R, T, S, args)
         dtype = S.dtype
-        return LMState(
-            R=R,
-            cost=cost,
-            initial_cost=cost,
-            mu=jnp.asarray(self.initial_mu, dtype),
-            nu=jnp.asarray(2.0, dtype),
-            num_accepted=jnp.array(0),
-            num_rejected=jnp.array(0),
-            cg_iterations=jnp.array(0),
-            terminate=~jnp.isfinite(cost),
-            result=optx.RESULTS.successful,
-        )
+        return initial_state(R, cost, jnp.asarray(self.initial_mu, dtype))
 
     def step(self, fn, y, args, options, state: LMState, tags):
         """Linearise, then one damped Gauss-Newton step, accepted by the gain ratio."""

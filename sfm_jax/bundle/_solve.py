@@ -13,7 +13,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .._refine._lm import LMState, _max_abs, _norm
+from .._refine._lm import LMState, _max_abs, _norm, initial_state
 from .._refine._losses import LOSSES
 from .._refine._problem import relative_axis_angle, rotate
 from .._results import RESULTS, raise_if_failed
@@ -212,18 +212,7 @@ class BundleLM(optx.AbstractLeastSquaresSolver):
         R = rotate(omega, args.R0)
         cost = _half_cost(R, T, kc, ks, S, args)
         dtype = S.dtype
-        return LMState(
-            R=R,
-            cost=cost,
-            initial_cost=cost,
-            mu=jnp.asarray(self.initial_mu, dtype),
-            nu=jnp.asarray(2.0, dtype),
-            num_accepted=jnp.array(0),
-            num_rejected=jnp.array(0),
-            cg_iterations=jnp.array(0),
-            terminate=~jnp.isfinite(cost),
-            result=optx.RESULTS.successful,
-        )
+        return initial_state(R, cost, jnp.asarray(self.initial_mu, dtype))
 
     def step(self, fn, y, args: Args, options, state: LMState, tags):
         """Linearise, solve the damped system, accept by the gain ratio."""

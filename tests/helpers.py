@@ -98,3 +98,36 @@ def assert_finite(tree):
 def is_success(result) -> bool:
     """True when a (scalar) RESULTS value is successful."""
     return bool(result == sj.RESULTS.successful)
+
+
+def load_temple_ring(frames=None):
+    """The Middlebury templeRing views of ``tests/data/temple_ring`` (README there) and their cameras.
+
+    Args:
+        frames: an index or slice into the 46 views (None: all).
+
+    Returns:
+        ``(images (F, H, W) uint8, cameras)``, where ``cameras`` holds numpy arrays ``R (F, 3, 3)`` (rows: the
+        camera axes in world coordinates), ``t (F, 3)`` (x_cam = R X + t), ``positions (F, 3)`` (the centres
+        -R^T t), ``K (F, 4)`` (fx, fy, cx, cy in pixels) and the float ``scene_size`` (the diagonal of the
+        object's bounding box, metres).
+    """
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).parent / "data" / "temple_ring"
+    meta = json.loads((root / "cameras.json").read_text())
+    cams = meta["cameras"]
+    sel = np.arange(len(cams))[slice(None) if frames is None else frames]
+    images = sj.io.load_images([root / cams[k]["file"] for k in sel])
+    R = np.array([cams[k]["R"] for k in sel])
+    t = np.array([cams[k]["t"] for k in sel])
+    K = np.array([[cams[k][n] for n in ("fx", "fy", "cx", "cy")] for k in sel])
+    lo, hi = np.array(meta["bounding_box"])
+    return np.asarray(images), {
+        "R": R,
+        "t": t,
+        "positions": -np.einsum("fji,fj->fi", R, t),
+        "K": K,
+        "scene_size": float(np.linalg.norm(hi - lo)),
+    }

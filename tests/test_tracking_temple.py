@@ -1,0 +1,90 @@
+"""Cameras from real images: the calibrated Middlebury templeRing sequence (tests/data/temple_ring).
+
+Issue 13 asks that `track` on a real calibrated turntable or walk-around sequence be good enough for
+``factorize(..., mask=)``, ``refine`` and section 7.1 rejection (``sj.reconstruct_robust``) to recover the
+cameras within a few percent of the scene size. templeRing is 46 views on a ring around a 0.20 m object,
+7.7 degrees apart, with strong perspective (the cameras are 0.5 m away) and short tracks (median 6 frames),
+so the missing-data engine does the factorization. The ground truth is the data set's calibration; camera
+errors are after the best similarity alignment of the focal points (`sj.tracking.camera_errors`), relative to
+the object's bounding-box diagonal.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import load_temple_ring
+
+import sfm_jax as sj
+from sfm_jax import tracking
+
+
+def _normalized(pixels, mask, K):
+    """Pixels ``(F, P, 2)`` to normalized coordinates, per-view intrinsics ``K (F, 4)``; 0 where missing."""
+    x = (pixels[..., 0] - K[:, None, 2]) / K[:, None, 0]
+    y = (pixels[..., 1] - K[:, None, 3]) / K[:, None, 1]
+    return np.where(mask[..., None], np.stack([x, y], -1), 0.0)
+
+
+def _sampson(p0, p1, R0, t0, R1, t1, K0, K1):
+    """Sampson distances (px) of point pairs ``(N, 2)`` to the epipolar geometry of two calibrated views."""
+    R = R1 @ R0.T
+    t = t1 - R @ t0
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+
+    def kinv(k):
+        return np.linalg.inv(np.array([[k[0], 0.0, k[2]], [0.0, k[1], k[3]], [0.0, 0.0, 1.0]]))
+
+    F = kinv(K1).T @ tx @ R @ kinv(K0)
+    x0 = np.c_[p0, np.ones(len(p0))]
+    x1 = np.c_[p1, np.ones(len(p1))]
+    Fx0, Ftx1 = x0 @ F.T, x1 @ F
+    norm = np.sqrt(Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2)
+    return np.abs(np.sum(x1 * Fx0, 1)) / norm
+
+
+def test_tracks_on_real_images_obey_the_calibrated_epipolar_geometry():
+    """Three real views, default settings: tracked points lie on the epipolar lines of the true cameras.
+
+    An independent check of the tracker on real images: nothing in `track` knows the cameras. Measured:
+    median Sampson distance 0.085 and 0.088 px, 90th percentiles 0.43 and 0.71 px; 206 and 185 of the 300
+    features survive each step (the forward-backward and dissimilarity checks drop the rest).
+    """
+    images, cams = load_temple_ring(slice(2, 5))
+    res = tracking.track(images, max_features=300)
+    pix, mask = np.asarray(res.pixels, dtype=np.float64), np.asarray(res.mask)
+    assert mask[0].sum() >= 250
+    for f in range(2):
+        s = mask[f] & mask[f + 1]
+        assert s.sum() >= 0.5 * mask[f].sum()  # 7.7 degrees per frame: features turn away or fail the checks
+        d = _sampson(
+            pix[f, s], pix[f + 1, s], cams["R"][f], cams["t"][f], cams["R"][f + 1], cams["t"][f + 1],
+            cams["K"][f], cams["K"][f + 1],
+        )
+        assert np.median(d) < 0.15, np.median(d)
+        assert np.percentile(d, 90) < 1.0, np.percentile(d, 90)
+
+
+@pytest.mark.slow
+def test_cameras_from_the_real_temple_ring_within_a_few_percent():
+    """46 real views -> track (defaults) -> reconstruct_robust (Huber refinement) -> cameras within 4%.
+
+    Measured: 2.7% RMS (9% max) of the 0.20 m bounding-box diagonal for the focal points and 0.74 degrees RMS
+    for the rotations (the refinement's RMS 0.33 px); the re-factorization alone is at 15%. With squared loss
+    the refinement ends at 5.9%: a few tracks that slide along the silhouette survive section 7.1's rejection,
+    and the Huber loss discounts them. OpenCV's tracker with a forward-backward check, through the same
+    pipeline: see benchmarks/tracking_temple.py.
+    """
+    images, cams = load_temple_ring()
+    res = tracking.track(images)
+    tr = res.to_tracks(min_length=3)
+    pix, mask = np.asarray(tr.pixels), np.asarray(tr.mask)
+    assert pix.shape[1] > 2000 and mask.sum(0).max() < 40  # short tracks: missing data throughout
+    xy = _normalized(pix, mask, cams["K"])
+    rob = sj.reconstruct_robust(jnp.asarray(xy), mask=jnp.asarray(mask), refine_kwargs=dict(loss="huber"))
+    rec = rob.reconstruction
+    assert sj.result_name(rec.result) == "successful"
+    e = tracking.camera_errors(rec.rotations, rec.positions, cams["R"], cams["positions"], cams["scene_size"])
+    assert e["position"] < 0.04, e
+    assert e["rotation_deg"] < 1.5, e

@@ -10,11 +10,12 @@
   Shi-Tomasi corners, and OpenCV from its own goodFeaturesToTrack corners.
 
 Times: ``compile`` = first call - steady; ``steady`` = best of ``--repeats`` calls. The machine is shared:
-``os.getloadavg()`` is recorded before and after. Results: benchmarks/results/tracking.json and .md.
+``os.getloadavg()`` is recorded before and after. Results: benchmarks/results/tracking.json and .md
+(``--out`` changes the stem).
 
 Usage::
 
-    python benchmarks/tracking.py [--repeats 3]
+    python benchmarks/tracking.py [--repeats 3] [--no-turntable] [--out tracking]
 """
 
 from __future__ import annotations
@@ -303,6 +304,8 @@ def _markdown(meta, hotel, syn, turntable=None):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--no-turntable", action="store_true", help="skip the turntable part")
+    parser.add_argument("--out", default="tracking", help="results file stem under benchmarks/results")
     args = parser.parse_args(argv)
     import cv2
     import jax
@@ -310,7 +313,7 @@ def main(argv=None):
     load_before = [round(x, 2) for x in os.getloadavg()]
     hotel = bench_hotel(args.repeats)
     syn = bench_synthetic()
-    turn = bench_turntable()
+    turn = None if args.no_turntable else bench_turntable()
     meta = {
         "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(),
@@ -322,11 +325,11 @@ def main(argv=None):
         "python": platform.python_version(),
     }
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "tracking.json").write_text(
+    (RESULTS / f"{args.out}.json").write_text(
         json.dumps({"meta": meta, "hotel": hotel, "synthetic": syn, "turntable": turn}, indent=2)
     )
     md = _markdown(meta, hotel, syn, turn)
-    (RESULTS / "tracking.md").write_text(md)
+    (RESULTS / f"{args.out}.md").write_text(md)
     print(md)
     return 0
 

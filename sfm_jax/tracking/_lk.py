@@ -31,6 +31,11 @@ __all__ = [
 
 FIRST_PASS = 3
 """Gauss-Newton steps that every feature of a batch takes together before the stragglers are compacted."""
+FIRST_PASS_SMALL = 5
+"""``FIRST_PASS`` for windows of at most ``SMALL_WINDOW`` pixels: their steps are cheap beside the fixed cost
+of a compaction, so more steps for all before compacting pay (benchmarks/README.md)."""
+SMALL_WINDOW = 9
+"""Largest window (pixels) that takes ``FIRST_PASS_SMALL``."""
 TAIL = 32
 """Size of the compacted batches in which the features still iterating after ``FIRST_PASS`` steps go on."""
 CASCADE = True
@@ -272,7 +277,8 @@ def _lk_batch(
     if guess is None:
         guess = jnp.zeros_like(points)
     points = jax.lax.stop_gradient(points)
-    first_pass = FIRST_PASS if first_pass is None else first_pass
+    if first_pass is None:
+        first_pass = FIRST_PASS_SMALL if window <= SMALL_WINDOW else FIRST_PASS
     tail = TAIL if tail is None else tail
     n = points.shape[0]
     if active is None:

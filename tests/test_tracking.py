@@ -149,6 +149,23 @@ def test_synthetic_accuracy_median_below_a_tenth_of_a_pixel(sequence):
     np.testing.assert_array_equal(res.pixels[0], pts.astype(np.float32))  # given points first, in order
 
 
+def test_cascade_gives_each_feature_the_steps_it_takes_alone(sequence):
+    """The compacted cascade (default first pass, 5 at small windows, and 1) = one batch run to the end."""
+    from sfm_jax.tracking import _lk
+
+    window = 7
+    m = _lk.margin_for(window, window)
+    a, b = (_lk.level_images(jnp.asarray(sequence.images[i], jnp.float32), 2, m) for i in (0, 3))
+    pts = jnp.asarray(_corners(sequence.images[0], 120), jnp.float32)
+    kw = dict(window=window, iterations=30, epsilon=0.01, margin=m)
+    plain = _lk.lk_batch(a, b, pts, tail=len(pts), **kw)  # no compaction: the batch runs to its slowest
+    for first_pass in (None, 1):
+        q, eig, used = _lk.lk_batch(a, b, pts, first_pass=first_pass, tail=8, **kw)
+        np.testing.assert_array_equal(used, plain[2])  # the same number of steps, feature by feature
+        np.testing.assert_allclose(q, plain[0], atol=1e-4)  # up to float rounding (other batch sizes)
+        np.testing.assert_array_equal(eig, plain[1])
+
+
 def test_forward_backward_check_drops_features_pushed_onto_the_occluder(occluded_sequence):
     seq = occluded_sequence
     pts = _corners(seq.images[0])

@@ -228,6 +228,8 @@ def _init_jit(opts, image0, points, capacity, target, redetect):
     return _init(opts, image0, points, capacity, target, redetect)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+# the carry is donated: the next chunk's scan takes over its buffers (the two-frame atlas among them), so XLA
+# neither copies the atlas into the scan nor allocates a fresh one (about 3,700 page faults per call)
+@functools.partial(jax.jit, static_argnums=(0, 1, 2), donate_argnums=(3,))
 def _scan_jit(opts, target, redetect, carry, frames):
     return jax.lax.scan(functools.partial(_step, opts, target, redetect), carry, frames)

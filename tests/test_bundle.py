@@ -83,6 +83,11 @@ def test_reaches_ceres_optimum_on_shrink_1800():
     assert pcg32.problem.points.dtype == jnp.float64
     chol32 = bundle_adjust(prob, linear_solver="cholesky", schur_precision="float32")
     assert float(chol32.stats.final_cost) <= 2945.24 * (1 + 1e-4)
+    # and with float32 Jacobian blocks as well (the fastest configuration on problem-49)
+    fast = bundle_adjust(prob, linear_solver="pcg", schur_precision="float32", jacobian_precision="float32")
+    assert fast.result == RESULTS.successful
+    assert float(fast.stats.final_cost) <= 2945.24 * (1 + 1e-4)
+    np.testing.assert_allclose(fast.stats.final_cost, cost(fast.problem), rtol=1e-10)
     # behind="keep" is BAL's own definition of the cost
     keep = bundle_adjust(prob, behind="keep", max_steps=1, throw=False)
     np.testing.assert_allclose(keep.stats.initial_cost, cost(prob, behind="keep"), rtol=1e-12)
@@ -154,6 +159,41 @@ def test_float32_schur_products_reach_the_float64_optimum(solver):
     assert (int(r32.stats.cg_iterations) > 0) == (solver == "pcg")
     np.testing.assert_allclose(r32.stats.final_cost, r64.stats.final_cost, rtol=1e-8)
     np.testing.assert_allclose(r32.stats.final_cost, cost(r32.problem), rtol=1e-10)
+
+
+@pytest.mark.parametrize(
+    ("solver", "shared", "loss"),
+    [
+        ("pcg", False, "squared"),
+        ("cholesky", False, "squared"),
+        pytest.param("pcg", False, "huber", marks=pytest.mark.slow),
+        pytest.param("pcg", True, "squared", marks=pytest.mark.slow),
+    ],
+)
+def test_float32_jacobian_blocks_reach_the_float64_optimum(solver, shared, loss):
+    # float32 Jacobian blocks (and float32 Schur products) only change the LM steps: the residuals, costs,
+    # normal-equation sums and gain ratio stay in float64, so both end at the same minimum
+    _, init = synthetic_sequence(
+        10, 150, track_length=(3, 7), camera_model="radial", shared=shared, perturb=0.02, seed=4
+    )
+    # (one shared focal length converges slowly in both precisions: 70 to 100 steps at rtol=1e-12)
+    kw: dict[str, Any] = dict(
+        linear_solver=solver, fixed=("cx", "cy", "k2"), rtol=1e-12, max_steps=150, loss=loss
+    )
+    r64 = bundle_adjust(init, **kw)
+    r32 = bundle_adjust(init, schur_precision="float32", jacobian_precision="float32", **kw)
+    assert r32.result == RESULTS.successful
+    assert r32.problem.points.dtype == jnp.float64
+    np.testing.assert_allclose(r32.stats.final_cost, r64.stats.final_cost, rtol=1e-8)
+    np.testing.assert_allclose(r32.stats.initial_cost, r64.stats.initial_cost, rtol=1e-14)
+    # the minimum is flat along the intrinsics (f 3e-6, k1 5e-5 relative apart at rtol=1e-12): same cost
+    np.testing.assert_allclose(r32.problem.intrinsics, r64.problem.intrinsics, rtol=1e-3)
+
+
+def test_jacobian_precision_is_checked():
+    _, init = synthetic_sequence(4, 30, track_length=(2, 4), camera_model="bal", seed=1)
+    with pytest.raises(ValueError, match="jacobian_precision"):
+        bundle_adjust(init, jacobian_precision="float16")
 
 
 # ----------------------------------------------------------------------------------- recovering the truth

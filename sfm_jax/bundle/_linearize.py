@@ -52,6 +52,9 @@ class Spec(eqx.Module):
     behind: str = eqx.field(static=True, default="drop")
     """``"drop"``: observations with ``Z <= 0`` have residual 0 (COLMAP / Ceres); ``"keep"``: projected
     by the formula whatever the sign of ``Z`` (BAL's definition)."""
+    jacobian_dtype: str | None = eqx.field(static=True, default=None)
+    """A dtype (e.g. ``"float32"``) in which the Jacobian blocks are computed and stored (the residuals,
+    and every sum of the blocks' products, stay in the input dtype); ``None``: the input dtype."""
 
     @property
     def dc(self) -> int:
@@ -125,6 +128,17 @@ def linearize(R, T, kc, ks, S, base, obs, spec: Spec, lay: Layout, scale) -> Blo
     res = _residual_fn(obs, spec, scale)
     nf = len(kfree)
     primals = jnp.stack([*X, *kfree])  # (3 + nf, N)
+    r64 = None
+    if spec.jacobian_dtype is not None:
+        # residuals in the input dtype; the derivatives evaluated (and stored) in ``jacobian_dtype``: the
+        # linearisation is bound by memory traffic over its many per-observation intermediates
+        jd = jnp.dtype(spec.jacobian_dtype)
+        r64 = res(X[0], X[1], X[2], kfree, kall)
+        primals = primals.astype(jd)
+        kall = [jnp.asarray(k).astype(jd) for k in kall]
+        res = _residual_fn(obs.astype(jd), spec, jnp.asarray(scale).astype(jd))
+        q = [v.astype(jd) for v in q]
+        Rc = Rc.astype(jd)
 
     def f(v):
         return jnp.stack(res(v[0], v[1], v[2], [v[3 + a] for a in range(nf)], kall), axis=-1)
@@ -133,7 +147,7 @@ def linearize(R, T, kc, ks, S, base, obs, spec: Spec, lay: Layout, scale) -> Blo
     basis = jnp.broadcast_to(jnp.eye(3 + nf, dtype=primals.dtype)[:, :, None], (3 + nf, 3 + nf, N))
     d = jax.vmap(f_jvp)(basis)  # (3 + nf, N, 2)
     cols = [d[t] for t in range(3 + nf)]
-    r = (r[:, 0], r[:, 1])
+    r = (r[:, 0], r[:, 1]) if r64 is None else r64
     A = cols[:3]
     Bk = cols[3:]
     rot = [

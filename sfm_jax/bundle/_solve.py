@@ -186,6 +186,7 @@ def bundle_adjust(
     cg_rtol: float = 0.1,
     cg_max_iter: int = 100,
     schur_precision: str = "float64",
+    jacobian_precision: str = "float64",
     layout: ln.Layout | None = None,
     adjoint: optx.AbstractAdjoint | None = None,
     throw: bool = True,
@@ -230,6 +231,13 @@ def bundle_adjust(
             ``"float32"`` halves the memory traffic of those products; the LM step only needs to be a
             good descent direction, and its gain ratio is evaluated in the problem's dtype
             (benchmarks/results/bundle_ideas.md measures it on problem-49).
+        jacobian_precision: ``"float64"`` or ``"float32"``: the dtype in which the per-observation
+            Jacobian blocks are evaluated and stored. The residuals, the costs, the gain ratio and every
+            sum of the blocks' products (the normal equations, the reduced system) stay in the problem's
+            dtype; ``"float32"`` rounds the Jacobian entries (about 6e-8 relative), which changes the
+            LM steps, not the cost they are judged by. With ``linear_solver="pcg"`` and
+            ``schur_precision="float32"`` it is the fastest configuration on BAL problem-49
+            (docs/bundle_adjustment.md).
         layout: a precomputed :func:`analyze` of this problem's observation lists.
         adjoint: how to differentiate through the optimum; default ``optimistix.ImplicitAdjoint`` (dense
             SVD solve up to 3000 parameters, CG beyond).
@@ -249,6 +257,7 @@ def bundle_adjust(
     check_option("bundle_adjust", "linear_solver", linear_solver, LINEAR_SOLVERS)
     check_option("bundle_adjust", "behind", behind, BEHIND)
     check_option("bundle_adjust", "schur_precision", schur_precision, SCHUR_PRECISIONS)
+    check_option("bundle_adjust", "jacobian_precision", jacobian_precision, SCHUR_PRECISIONS)
     if isinstance(fixed, str):
         fixed = (fixed,)
     model = get_model(problem.camera_model)
@@ -260,6 +269,11 @@ def bundle_adjust(
         shared=shared,
         loss=loss,
         behind=behind,
+        jacobian_dtype=(  # only ever lowers the precision (a float32 problem keeps float32 blocks)
+            str(jacobian_precision)
+            if jnp.dtype(jacobian_precision).itemsize < jnp.dtype(problem.points.dtype).itemsize
+            else None
+        ),
     )
     C = problem.num_cameras
     n_unknowns = C * spec.dc + spec.ns

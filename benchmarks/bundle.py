@@ -48,13 +48,15 @@ PROBLEMS = {
 }
 CERES_REFERENCE = {"problem-49": 13308.48, "shrink-1800": 2945.24}
 CERES_SOLVERS = ["DENSE_SCHUR", "SPARSE_SCHUR", "ITERATIVE_SCHUR"]
-OURS = ["cholesky", "cholesky-f32", "pcg", "pcg-f32"]
-#: ``bundle_adjust`` options of each of our rows (``-f32``: ``schur_precision="float32"``)
+OURS = ["cholesky", "cholesky-f32", "pcg", "pcg-f32", "pcg-f32j"]
+#: ``bundle_adjust`` options of each of our rows (``-f32``: ``schur_precision="float32"``; ``-f32j``: and
+#: ``jacobian_precision="float32"``, float32 Jacobian blocks)
 OUR_OPTIONS: dict[str, dict[str, Any]] = {
     "cholesky": {"linear_solver": "cholesky"},
     "cholesky-f32": {"linear_solver": "cholesky", "schur_precision": "float32"},
     "pcg": {"linear_solver": "pcg"},
     "pcg-f32": {"linear_solver": "pcg", "schur_precision": "float32"},
+    "pcg-f32j": {"linear_solver": "pcg", "schur_precision": "float32", "jacobian_precision": "float32"},
 }
 
 
@@ -179,15 +181,16 @@ def _run(args, timeout=1800):
 
 
 def _machine():
+    from importlib.metadata import version
+
     import jax
-    import jaxlib
 
     info = {
         "platform": platform.platform(),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "jax": jax.__version__,
-        "jaxlib": jaxlib.__version__,
+        "jaxlib": version("jaxlib"),
         "loadavg_start": os.getloadavg(),
     }
     try:
@@ -340,7 +343,7 @@ def main():
         elif kind == "scale":
             print(json.dumps(_scale_worker(int(sys.argv[3]))))
         return
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
     ap.add_argument("--scale", action="store_true", help="run the scaling part instead of BAL")
     ap.add_argument("--problems", nargs="*", default=list(PROBLEMS))
     ap.add_argument("--sizes", nargs="*", type=int, default=[100_000, 300_000, 1_000_000, 2_500_000])

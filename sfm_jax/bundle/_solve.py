@@ -7,6 +7,7 @@ The pieces: :mod:`._layout` (``analyze``), :mod:`._lm` (the optimistix solver ``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Sequence
 
@@ -147,7 +148,42 @@ def _solve_impl(
     return R, T, kc, ks, S, stats
 
 
-_solve = eqx.filter_jit(_solve_impl)
+_STATIC = ("spec", "method", "max_steps", "rtol", "atol", "xtol", "cg_rtol", "cg_max_iter", "adjoint")
+_STATIC += ("schur_precision",)
+
+#: Compile options of the solve program. XLA:CPU (jaxlib 0.10) hands reductions and some dots to YNNPACK
+#: library fusions, which on this engine's many small per-step reductions (the model decrease, the costs)
+#: cost more than they save: one LM step on problem-49 took 10 % less CPU without them, in an interleaved
+#: A/B (benchmarks/results/bundle_ideas.md). Only this program is compiled so; nothing global changes.
+SOLVE_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.cache
+def _compiler_options() -> tuple:
+    """:data:`SOLVE_COMPILER_OPTIONS` where this jaxlib and backend accept them, else none."""
+    if jax.default_backend() != "cpu":
+        return ()
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=SOLVE_COMPILER_OPTIONS).lower(1.0).compile()
+    except Exception:  # an XLA without the option: compile with the defaults
+        return ()
+    return tuple(SOLVE_COMPILER_OPTIONS.items())
+
+
+@functools.cache
+def _jitted(options: tuple):
+    return jax.jit(_solve_impl, static_argnames=_STATIC, compiler_options=dict(options) or None)
+
+
+_solve_filter = eqx.filter_jit(_solve_impl)
+
+
+def _solve(*args, **kw):
+    try:
+        hash(tuple(kw[k] for k in _STATIC))
+    except TypeError:  # e.g. an adjoint holding arrays: equinox's filtered jit, default options
+        return _solve_filter(*args, **kw)
+    return _jitted(_compiler_options())(*args, **kw)
 
 
 def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):

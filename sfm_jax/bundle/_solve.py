@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
+from jax.core import Tracer
 from jaxtyping import ArrayLike, Float
 
 from .._refine._losses import LOSSES
@@ -179,11 +180,24 @@ _solve_filter = eqx.filter_jit(_solve_impl)
 
 
 def _solve(*args, **kw):
-    try:
-        hash(tuple(kw[k] for k in _STATIC))
-    except TypeError:  # e.g. an adjoint holding arrays: equinox's filtered jit, default options
-        return _solve_filter(*args, **kw)
-    return _jitted(_compiler_options())(*args, **kw)
+    """The solve as its own program with :data:`SOLVE_COMPILER_OPTIONS`, or by equinox's filtered jit.
+
+    The latter when the call is traced (under ``jit``, ``grad``, ``vmap``: compile options are only for
+    top-level programs) or a static argument is not hashable (e.g. an adjoint holding arrays).
+    """
+    options = _compiler_options()
+    if options and not any(isinstance(x, Tracer) for x in jax.tree.leaves(args)):
+        try:
+            hash(tuple(kw[k] for k in _STATIC))
+        except TypeError:
+            pass
+        else:
+            try:
+                return _jitted(options)(*args, **kw)
+            except ValueError as err:  # a nested jit (traced by an enclosing transformation)
+                if "compiler_options" not in str(err):
+                    raise
+    return _solve_filter(*args, **kw)
 
 
 def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):

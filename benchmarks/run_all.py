@@ -11,6 +11,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow", "tracking"]
 SCRIPTS += ["bundle_layouts", "bundle", "bundle_profile", "bundle_vs_refine", "bundle_ideas"]
+SCRIPTS += ["bundle_ideas_precision"]
 SCRIPTS += ["tracking_profile"]
 
 

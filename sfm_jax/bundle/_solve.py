@@ -155,7 +155,7 @@ _STATIC += ("schur_precision",)
 #: Compile options of the solve program. XLA:CPU (jaxlib 0.10) hands reductions and some dots to YNNPACK
 #: library fusions, which on this engine's many small per-step reductions (the model decrease, the costs)
 #: cost more than they save: one LM step on problem-49 took 10 % less CPU without them, in an interleaved
-#: A/B (benchmarks/results/bundle_ideas.md). Only this program is compiled so; nothing global changes.
+#: A/B (benchmarks/results/bundle_ideas_precision.md). Only this program is compiled so.
 SOLVE_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 

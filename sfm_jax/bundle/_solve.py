@@ -285,9 +285,9 @@ def bundle_adjust(
             Jacobian blocks are evaluated and stored. The residuals, the costs, the gain ratio and every
             sum of the blocks' products (the normal equations, the reduced system) stay in the problem's
             dtype; ``"float32"`` rounds the Jacobian entries (about 6e-8 relative), which changes the
-            LM steps, not the cost they are judged by. With ``linear_solver="pcg"`` and
-            ``schur_precision="float32"`` it is the fastest configuration on BAL problem-49
-            (docs/bundle_adjustment.md).
+            LM steps, not the cost they are judged by. The linearisation takes about half the CPU time
+            (docs/bundle_adjustment.md); whether a whole solve is faster depends on how many LM steps
+            the changed rounding takes (on BAL problem-49: 31 to 36, against 32 in float64).
         layout: a precomputed :func:`analyze` of this problem's observation lists.
         adjoint: how to differentiate through the optimum; default ``optimistix.ImplicitAdjoint`` (dense
             SVD solve up to 3000 parameters, CG beyond).

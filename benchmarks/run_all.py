@@ -11,7 +11,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow", "tracking"]
 SCRIPTS += ["bundle_layouts", "bundle", "bundle_profile", "bundle_vs_refine", "bundle_ideas"]
-SCRIPTS += ["tracking_profile", "tracking_first_pass"]
+SCRIPTS += ["bundle_ideas_precision"]
+SCRIPTS += ["tracking_profile", "tracking_first_pass", "tracking_temple"]
 
 
 def main(argv: list[str]) -> int:

@@ -7,6 +7,7 @@ The pieces: :mod:`._layout` (``analyze``), :mod:`._lm` (the optimistix solver ``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Sequence
 
@@ -15,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
+from jax.core import Tracer
 from jaxtyping import ArrayLike, Float
 
 from .._refine._losses import LOSSES
@@ -147,7 +149,55 @@ def _solve_impl(
     return R, T, kc, ks, S, stats
 
 
-_solve = eqx.filter_jit(_solve_impl)
+_STATIC = ("spec", "method", "max_steps", "rtol", "atol", "xtol", "cg_rtol", "cg_max_iter", "adjoint")
+_STATIC += ("schur_precision",)
+
+#: Compile options of the solve program. XLA:CPU (jaxlib 0.10) hands reductions and some dots to YNNPACK
+#: library fusions, which on this engine's many small per-step reductions (the model decrease, the costs)
+#: cost more than they save: one LM step on problem-49 took 10 % less CPU without them, in an interleaved
+#: A/B (benchmarks/results/bundle_ideas_precision.md). Only this program is compiled so.
+SOLVE_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.cache
+def _compiler_options() -> tuple:
+    """:data:`SOLVE_COMPILER_OPTIONS` where this jaxlib and backend accept them, else none."""
+    if jax.default_backend() != "cpu":
+        return ()
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=SOLVE_COMPILER_OPTIONS).lower(1.0).compile()
+    except Exception:  # an XLA without the option: compile with the defaults
+        return ()
+    return tuple(SOLVE_COMPILER_OPTIONS.items())
+
+
+@functools.cache
+def _jitted(options: tuple):
+    return jax.jit(_solve_impl, static_argnames=_STATIC, compiler_options=dict(options) or None)
+
+
+_solve_filter = eqx.filter_jit(_solve_impl)
+
+
+def _solve(*args, **kw):
+    """The solve as its own program with :data:`SOLVE_COMPILER_OPTIONS`, or by equinox's filtered jit.
+
+    The latter when the call is traced (under ``jit``, ``grad``, ``vmap``: compile options are only for
+    top-level programs) or a static argument is not hashable (e.g. an adjoint holding arrays).
+    """
+    options = _compiler_options()
+    if options and not any(isinstance(x, Tracer) for x in jax.tree.leaves(args)):
+        try:
+            hash(tuple(kw[k] for k in _STATIC))
+        except TypeError:
+            pass
+        else:
+            try:
+                return _jitted(options)(*args, **kw)
+            except ValueError as err:  # a nested jit (traced by an enclosing transformation)
+                if "compiler_options" not in str(err):
+                    raise
+    return _solve_filter(*args, **kw)
 
 
 def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):
@@ -186,6 +236,7 @@ def bundle_adjust(
     cg_rtol: float = 0.1,
     cg_max_iter: int = 100,
     schur_precision: str = "float64",
+    jacobian_precision: str = "float64",
     layout: ln.Layout | None = None,
     adjoint: optx.AbstractAdjoint | None = None,
     throw: bool = True,
@@ -230,6 +281,13 @@ def bundle_adjust(
             ``"float32"`` halves the memory traffic of those products; the LM step only needs to be a
             good descent direction, and its gain ratio is evaluated in the problem's dtype
             (benchmarks/results/bundle_ideas.md measures it on problem-49).
+        jacobian_precision: ``"float64"`` or ``"float32"``: the dtype in which the per-observation
+            Jacobian blocks are evaluated and stored. The residuals, the costs, the gain ratio and every
+            sum of the blocks' products (the normal equations, the reduced system) stay in the problem's
+            dtype; ``"float32"`` rounds the Jacobian entries (about 6e-8 relative), which changes the
+            LM steps, not the cost they are judged by. The linearisation takes about half the CPU time
+            (docs/bundle_adjustment.md); whether a whole solve is faster depends on how many LM steps
+            the changed rounding takes (on BAL problem-49: 31 to 36, against 32 in float64).
         layout: a precomputed :func:`analyze` of this problem's observation lists.
         adjoint: how to differentiate through the optimum; default ``optimistix.ImplicitAdjoint`` (dense
             SVD solve up to 3000 parameters, CG beyond).
@@ -249,6 +307,7 @@ def bundle_adjust(
     check_option("bundle_adjust", "linear_solver", linear_solver, LINEAR_SOLVERS)
     check_option("bundle_adjust", "behind", behind, BEHIND)
     check_option("bundle_adjust", "schur_precision", schur_precision, SCHUR_PRECISIONS)
+    check_option("bundle_adjust", "jacobian_precision", jacobian_precision, SCHUR_PRECISIONS)
     if isinstance(fixed, str):
         fixed = (fixed,)
     model = get_model(problem.camera_model)
@@ -260,6 +319,11 @@ def bundle_adjust(
         shared=shared,
         loss=loss,
         behind=behind,
+        jacobian_dtype=(  # only ever lowers the precision (a float32 problem keeps float32 blocks)
+            str(jacobian_precision)
+            if jnp.dtype(jacobian_precision).itemsize < jnp.dtype(problem.points.dtype).itemsize
+            else None
+        ),
     )
     C = problem.num_cameras
     n_unknowns = C * spec.dc + spec.ns

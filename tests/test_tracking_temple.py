@@ -70,11 +70,11 @@ def test_tracks_on_real_images_obey_the_calibrated_epipolar_geometry():
 def test_cameras_from_the_real_temple_ring_within_a_few_percent():
     """46 real views -> track (defaults) -> reconstruct_robust (Huber refinement) -> cameras within 4%.
 
-    Measured: 2.7% RMS (9% max) of the 0.20 m bounding-box diagonal for the focal points and 0.74 degrees RMS
-    for the rotations (the refinement's RMS 0.33 px); the re-factorization alone is at 15%. With squared loss
-    the refinement ends at 5.9%: a few tracks that slide along the silhouette survive section 7.1's rejection,
-    and the Huber loss discounts them. OpenCV's tracker with a forward-backward check, through the same
-    pipeline: see benchmarks/tracking_temple.py.
+    Measured: 2.67% RMS (9.1% max) of the 0.20 m bounding-box diagonal for the focal points and 0.74 degrees
+    RMS for the rotations (the refinement's RMS 0.33 px); the re-factorization alone is at 15%. With squared
+    loss the refinement ends at 4.1%: a few tracks that slide along the silhouette survive section 7.1's
+    rejection, and the Huber loss discounts them. OpenCV's tracker with a forward-backward check, through the
+    same pipeline, gives 6.6% (benchmarks/tracking_temple.py).
     """
     images, cams = load_temple_ring()
     res = tracking.track(images)

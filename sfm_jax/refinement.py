@@ -58,6 +58,7 @@ import optimistix as optx
 from jaxtyping import ArrayLike, Bool, Float
 
 from . import gauge as _gauge
+from ._adjoint import ImplicitAdjoint
 from ._refine import _sparse as sparse_layout
 from ._refine._losses import LOSSES
 from ._refine._solve import COLLAPSE_TOL as COLLAPSE_TOL
@@ -180,7 +181,9 @@ def refine(
         try_mirror: when ``init.mirror`` is set, also refine the mirror solution and keep the better.
         adjoint: how to differentiate through the solve; default ``optimistix.ImplicitAdjoint`` with a
             dense SVD solve of the Hessian (which has the 7-dimensional gauge null space) up to 3000
-            parameters, conjugate gradients beyond.
+            parameters, conjugate gradients beyond. The SVD case is the same pseudo-inverse solve without
+            optimistix's host callback (``sfm_jax._adjoint``), so that its programs persist in JAX's
+            compilation cache.
         layout: how the observations are stored during the solve (``method="joint"`` only):
             ``"dense"``: ``(F, P)`` arrays with a weight of 0 for what is missing, time and memory
             ``O(F P)`` (the fastest layout when most entries are observed); ``"sparse"``: the list of the
@@ -288,8 +291,10 @@ def refine(
         linear_solver = "cholesky" if F <= AUTO_CHOLESKY_MAX_FRAMES else "pcg"
     if adjoint is None:
         n = 6 * F + 3 * P
-        adjoint = optx.ImplicitAdjoint(
-            linear_solver=lx.SVD() if n <= 3000 else lx.CG(rtol=1e-10, atol=1e-14, max_steps=10 * n)
+        adjoint = (  # the SVD case, with no host callback so that the program persists (_adjoint.py)
+            ImplicitAdjoint()
+            if n <= 3000
+            else optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=1e-10, atol=1e-14, max_steps=10 * n))
         )
     if weights is not None:  # the package's convention: (F, P) non-negative inverse variances
         weights = check_weights("refine", weights, (F, P), dtype)

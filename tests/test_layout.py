@@ -14,7 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "sfm_jax"
 
 LAYERS = [
-    ["_results", "_numeric", "_checks", "runtime"],
+    ["_results", "_numeric", "_checks", "runtime", "_adjoint"],
     ["_format", "rotations"],
     ["camera", "camera_models"],
     ["reconstruction"],

@@ -17,6 +17,7 @@ import lineax as lx
 import optimistix as optx
 from jaxtyping import ArrayLike, Float
 
+from .._adjoint import ImplicitAdjoint
 from .._refine._losses import LOSSES
 from .._refine._problem import rotate
 from .._results import RESULTS, from_optimistix, raise_if_failed
@@ -232,7 +233,8 @@ def bundle_adjust(
             (benchmarks/results/bundle_ideas.md measures it on problem-49).
         layout: a precomputed :func:`analyze` of this problem's observation lists.
         adjoint: how to differentiate through the optimum; default ``optimistix.ImplicitAdjoint`` (dense
-            SVD solve up to 3000 parameters, CG beyond).
+            SVD solve up to 3000 parameters, CG beyond); the SVD case without optimistix's host
+            callback (``sfm_jax._adjoint``), so that its programs persist in JAX's compilation cache.
         throw: raise at run time when the result is not successful.
 
     Returns:
@@ -288,8 +290,10 @@ def bundle_adjust(
         ks0 = jnp.zeros((0,), dtype)
     if adjoint is None:
         n = 6 * C + 3 * problem.num_points + kc0.size + ks0.size
-        adjoint = optx.ImplicitAdjoint(
-            linear_solver=lx.SVD() if n <= 3000 else lx.CG(rtol=1e-10, atol=1e-14, max_steps=10 * n)
+        adjoint = (  # the SVD case, with no host callback so that the program persists (_adjoint.py)
+            ImplicitAdjoint()
+            if n <= 3000
+            else optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=1e-10, atol=1e-14, max_steps=10 * n))
         )
     t1 = time.perf_counter()
     R, T, kc, ks, S, stats = _solve(

@@ -245,6 +245,19 @@ def test_problem_from_tracks_and_layout():
     ) == sum(n * (n - 1) // 2 for n in np.bincount(np.asarray(prob.point_index)))
 
 
+def test_gradient_programs_carry_no_host_callback():
+    """The default adjoint puts no eqx.error_if into a differentiated solve, so its program persists in
+    JAX's compilation cache (sfm_jax/_adjoint.py; lowering only: the values are checked by the slow test
+    below and by tests/test_refine.py)."""
+    _, init = synthetic_sequence(3, 8, camera_model="normalized", noise_px=1e-3, perturb=0.01, seed=5)
+
+    def final_cost(obs):
+        res = bundle_adjust(dataclasses.replace(init, observations=obs), max_steps=5, throw=False)
+        return res.stats.final_cost
+
+    assert "callback" not in jax.jit(jax.grad(final_cost)).lower(init.observations).as_text()
+
+
 @pytest.mark.slow
 def test_implicit_gradient_through_the_optimum():
     """d(final cost)/d(observations) = -(predicted - observed) at the optimum (envelope theorem), and the

@@ -362,6 +362,10 @@ def test_implicit_gradient_matches_finite_differences():
     d = jnp.asarray(rng.normal(size=tracks.shape))
     _, jvp = jax.jvp(f, (tracks,), (d,))
     np.testing.assert_allclose(jvp, jnp.sum(g * d), rtol=1e-8)
+    # no host callback (eqx.error_if) in the differentiated programs, so that they persist in JAX's
+    # compilation cache (sfm_jax/_adjoint.py; optimistix's own adjoint puts two in each)
+    for program in (jax.grad(f), lambda t: jax.jvp(f, (t,), (d,))[1]):
+        assert "callback" not in jax.jit(program).lower(tracks).as_text()
 
 
 def test_public_names():

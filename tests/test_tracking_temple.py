@@ -80,7 +80,8 @@ def test_cameras_from_the_real_temple_ring_within_a_few_percent():
     res = tracking.track(images)
     tr = res.to_tracks(min_length=3)
     pix, mask = np.asarray(tr.pixels), np.asarray(tr.mask)
-    assert pix.shape[1] > 2000 and mask.sum(0).max() < 40  # short tracks: missing data throughout
+    # short tracks (median 6 frames), none in every view: missing data throughout
+    assert pix.shape[1] > 2000 and np.median(mask.sum(0)) <= 10 and not mask.all(0).any()
     xy = _normalized(pix, mask, cams["K"])
     rob = sj.reconstruct_robust(jnp.asarray(xy), mask=jnp.asarray(mask), refine_kwargs=dict(loss="huber"))
     rec = rob.reconstruction

@@ -1,17 +1,44 @@
-"""Process-wide settings: the persistent compilation cache and the OpenBLAS thread count.
+"""Process-wide settings (compilation cache, OpenBLAS threads) and the hot programs' compile options.
 
-Nothing here runs on import or as a side effect of solving: these change the whole process (JAX
-configuration, a shared library's thread pool), so the caller opts in. The command line and the
-benchmarks call both.
+Nothing here runs on import or as a side effect of solving: the two settings change the whole process (JAX
+configuration, a shared library's thread pool), so the caller opts in; the command line and the benchmarks
+call both. :func:`cpu_compiler_options` only concerns the programs that the package compiles itself.
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import glob
 import os
 
-__all__ = ["enable_compilation_cache", "limit_blas_threads"]
+__all__ = ["enable_compilation_cache", "limit_blas_threads", "CPU_COMPILER_OPTIONS", "cpu_compiler_options"]
+
+#: XLA:CPU compile options of the package's hot programs (``bundle_adjust``'s solve, ``track``'s frame scan).
+#: jaxlib 0.10's XLA:CPU hands reductions and some dots to YNNPACK library fusions, which on these programs'
+#: many small reductions (per-feature window sums, the LM model decrease) cost more than they save: without
+#: them one LM step on BAL problem-49 took 3-12% less CPU and a 15 x 15 / 3-level hotel track 12-16% less
+#: wall time, in interleaved A/Bs (benchmarks/results/bundle_ideas_precision.md, benchmarks/README.md).
+CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.cache
+def cpu_compiler_options() -> tuple:
+    """:data:`CPU_COMPILER_OPTIONS` as ``(name, value)`` pairs where this jaxlib and backend accept them.
+
+    Probed once per process: empty off the CPU backend, or when this XLA does not know an option (the
+    programs then compile with XLA's defaults). Options only apply to top-level ``jax.jit`` programs; a
+    caller falls back to a plain jit when it is being traced.
+    """
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return ()
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=CPU_COMPILER_OPTIONS).lower(1.0).compile()
+    except Exception:  # an XLA without the option: compile with the defaults
+        return ()
+    return tuple(CPU_COMPILER_OPTIONS.items())
 
 
 def enable_compilation_cache(path: str | None = None, min_compile_time_secs: float = 0.0) -> str:

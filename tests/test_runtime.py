@@ -28,3 +28,27 @@ def test_the_command_line_opts_in(monkeypatch, capsys):
     cli.main(["analyze", str(sj.data.example_path())])
     capsys.readouterr()
     assert calls == [None]
+
+
+def test_cpu_compiler_options_are_accepted_here_and_change_no_result(monkeypatch):
+    """The hot programs' compile options (no YNNPACK fusions) compile on this XLA and leave tracks unchanged.
+
+    Independent check: the same track with the options switched off (the plain jit) agrees to float32
+    rounding, and the options are really in use (the probe returns them on the CPU backend).
+    """
+    import jax
+    import numpy as np
+
+    from sfm_jax import tracking
+    from sfm_jax.tracking import _scan
+
+    if jax.default_backend() == "cpu":
+        assert runtime.cpu_compiler_options() == tuple(runtime.CPU_COMPILER_OPTIONS.items())
+    seq = tracking.homography_sequence(6, (96, 72), noise=0.0, blur=0.7, seed=3)
+    images = seq.images.astype(np.float32)
+    tuned = tracking.track(images, max_features=40, window=7, levels=2)
+    monkeypatch.setattr(_scan, "cpu_compiler_options", lambda: ())
+    plain = tracking.track(images, max_features=40, window=7, levels=2)
+    assert np.array_equal(tuned.mask, plain.mask)
+    assert tuned.mask.sum() > 100
+    np.testing.assert_allclose(tuned.pixels[tuned.mask], plain.pixels[plain.mask], atol=1e-3)

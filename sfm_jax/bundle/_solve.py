@@ -24,6 +24,7 @@ from .._refine._losses import LOSSES
 from .._refine._problem import rotate
 from .._results import RESULTS, from_optimistix, raise_if_failed
 from ..camera_models import get_model
+from ..runtime import CPU_COMPILER_OPTIONS, cpu_compiler_options
 from . import _linear as ln
 from ._layout import analyze as analyze
 from ._layout import num_pairs as num_pairs
@@ -153,23 +154,9 @@ def _solve_impl(
 _STATIC = ("spec", "method", "max_steps", "rtol", "atol", "xtol", "cg_rtol", "cg_max_iter", "adjoint")
 _STATIC += ("schur_precision",)
 
-#: Compile options of the solve program. XLA:CPU (jaxlib 0.10) hands reductions and some dots to YNNPACK
-#: library fusions, which on this engine's many small per-step reductions (the model decrease, the costs)
-#: cost more than they save: one LM step on problem-49 took 10 % less CPU without them, in an interleaved
-#: A/B (benchmarks/results/bundle_ideas_precision.md). Only this program is compiled so.
-SOLVE_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
-
-
-@functools.cache
-def _compiler_options() -> tuple:
-    """:data:`SOLVE_COMPILER_OPTIONS` where this jaxlib and backend accept them, else none."""
-    if jax.default_backend() != "cpu":
-        return ()
-    try:
-        jax.jit(lambda x: x + 1, compiler_options=SOLVE_COMPILER_OPTIONS).lower(1.0).compile()
-    except Exception:  # an XLA without the option: compile with the defaults
-        return ()
-    return tuple(SOLVE_COMPILER_OPTIONS.items())
+#: Compile options of the solve program (:data:`sfm_jax.runtime.CPU_COMPILER_OPTIONS`: no YNNPACK fusions;
+#: one LM step on problem-49 took 10 % less CPU without them, benchmarks/results/bundle_ideas_precision.md).
+SOLVE_COMPILER_OPTIONS = CPU_COMPILER_OPTIONS
 
 
 @functools.cache
@@ -186,7 +173,7 @@ def _solve(*args, **kw):
     The latter when the call is traced (under ``jit``, ``grad``, ``vmap``: compile options are only for
     top-level programs) or a static argument is not hashable (e.g. an adjoint holding arrays).
     """
-    options = _compiler_options()
+    options = cpu_compiler_options()
     if options and not any(isinstance(x, Tracer) for x in jax.tree.leaves(args)):
         try:
             hash(tuple(kw[k] for k in _STATIC))

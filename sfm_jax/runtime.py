@@ -12,7 +12,13 @@ import functools
 import glob
 import os
 
-__all__ = ["enable_compilation_cache", "limit_blas_threads", "CPU_COMPILER_OPTIONS", "cpu_compiler_options"]
+__all__ = [
+    "enable_compilation_cache",
+    "limit_blas_threads",
+    "CPU_COMPILER_OPTIONS",
+    "cpu_compiler_options",
+    "jit_with_cpu_options",
+]
 
 #: XLA:CPU compile options of the package's hot programs (``bundle_adjust``'s solve, ``track``'s frame scan).
 #: jaxlib 0.10's XLA:CPU hands reductions and some dots to YNNPACK library fusions, which on these programs'
@@ -39,6 +45,35 @@ def cpu_compiler_options() -> tuple:
     except Exception:  # an XLA without the option: compile with the defaults
         return ()
     return tuple(CPU_COMPILER_OPTIONS.items())
+
+
+def jit_with_cpu_options(fun, fallback, **jit_kwargs):
+    """``fun`` compiled by ``jax.jit(**jit_kwargs)`` with :func:`cpu_compiler_options`, else ``fallback``.
+
+    The returned callable runs the tuned program when it is called at top level; under an enclosing
+    transformation (traced arguments, or a jit over closed-over data: compile options are refused on a
+    nested jit), or where no option applies, it calls ``fallback`` (the same function, jitted plainly) with
+    the same arguments.
+    """
+    import jax
+    from jax.core import Tracer
+
+    @functools.cache
+    def tuned(options: tuple):
+        return jax.jit(fun, compiler_options=dict(options), **jit_kwargs)
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        options = cpu_compiler_options()
+        if options and not any(isinstance(x, Tracer) for x in jax.tree.leaves((args, kwargs))):
+            try:
+                return tuned(options)(*args, **kwargs)
+            except ValueError as err:  # a nested jit (traced by an enclosing transformation)
+                if "compiler_options" not in str(err):
+                    raise
+        return fallback(*args, **kwargs)
+
+    return call
 
 
 def enable_compilation_cache(path: str | None = None, min_compile_time_secs: float = 0.0) -> str:

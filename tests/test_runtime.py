@@ -40,14 +40,13 @@ def test_cpu_compiler_options_are_accepted_here_and_change_no_result(monkeypatch
     import numpy as np
 
     from sfm_jax import tracking
-    from sfm_jax.tracking import _scan
 
     if jax.default_backend() == "cpu":
         assert runtime.cpu_compiler_options() == tuple(runtime.CPU_COMPILER_OPTIONS.items())
     seq = tracking.homography_sequence(6, (96, 72), noise=0.0, blur=0.7, seed=3)
     images = seq.images.astype(np.float32)
     tuned = tracking.track(images, max_features=40, window=7, levels=2)
-    monkeypatch.setattr(_scan, "cpu_compiler_options", lambda: ())
+    monkeypatch.setattr(runtime, "cpu_compiler_options", lambda: ())
     plain = tracking.track(images, max_features=40, window=7, levels=2)
     assert np.array_equal(tuned.mask, plain.mask)
     assert tuned.mask.sum() > 100

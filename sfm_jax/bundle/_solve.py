@@ -7,7 +7,6 @@ The pieces: :mod:`._layout` (``analyze``), :mod:`._lm` (the optimistix solver ``
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 from collections.abc import Sequence
 
@@ -16,7 +15,6 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
-from jax.core import Tracer
 from jaxtyping import ArrayLike, Float
 
 from .._adjoint import ImplicitAdjoint
@@ -24,7 +22,7 @@ from .._refine._losses import LOSSES
 from .._refine._problem import rotate
 from .._results import RESULTS, from_optimistix, raise_if_failed
 from ..camera_models import get_model
-from ..runtime import CPU_COMPILER_OPTIONS, cpu_compiler_options
+from ..runtime import CPU_COMPILER_OPTIONS, jit_with_cpu_options
 from . import _linear as ln
 from ._layout import analyze as analyze
 from ._layout import num_pairs as num_pairs
@@ -159,33 +157,22 @@ _STATIC += ("schur_precision",)
 SOLVE_COMPILER_OPTIONS = CPU_COMPILER_OPTIONS
 
 
-@functools.cache
-def _jitted(options: tuple):
-    return jax.jit(_solve_impl, static_argnames=_STATIC, compiler_options=dict(options) or None)
-
-
 _solve_filter = eqx.filter_jit(_solve_impl)
+_solve_tuned = jit_with_cpu_options(_solve_impl, _solve_filter, static_argnames=_STATIC)
 
 
 def _solve(*args, **kw):
     """The solve as its own program with :data:`SOLVE_COMPILER_OPTIONS`, or by equinox's filtered jit.
 
     The latter when the call is traced (under ``jit``, ``grad``, ``vmap``: compile options are only for
-    top-level programs) or a static argument is not hashable (e.g. an adjoint holding arrays).
+    top-level programs; :func:`sfm_jax.runtime.jit_with_cpu_options`) or a static argument is not hashable
+    (e.g. an adjoint holding arrays).
     """
-    options = cpu_compiler_options()
-    if options and not any(isinstance(x, Tracer) for x in jax.tree.leaves(args)):
-        try:
-            hash(tuple(kw[k] for k in _STATIC))
-        except TypeError:
-            pass
-        else:
-            try:
-                return _jitted(options)(*args, **kw)
-            except ValueError as err:  # a nested jit (traced by an enclosing transformation)
-                if "compiler_options" not in str(err):
-                    raise
-    return _solve_filter(*args, **kw)
+    try:
+        hash(tuple(kw[k] for k in _STATIC))
+    except TypeError:
+        return _solve_filter(*args, **kw)
+    return _solve_tuned(*args, **kw)
 
 
 def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):

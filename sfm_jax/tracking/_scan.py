@@ -10,9 +10,8 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jax.core import Tracer
 
-from ..runtime import cpu_compiler_options
+from ..runtime import jit_with_cpu_options
 from ._detect import eigen_score, select_corners
 from ._lk import (
     Levels,
@@ -239,23 +238,7 @@ def _scan_impl(opts, target, redetect, carry, frames):
 _scan_plain = jax.jit(_scan_impl, static_argnums=(0, 1, 2), donate_argnums=(3,))
 
 
-@functools.cache
-def _scan_tuned(options: tuple):
-    return jax.jit(_scan_impl, static_argnums=(0, 1, 2), donate_argnums=(3,), compiler_options=dict(options))
-
-
-def _scan_jit(opts, target, redetect, carry, frames):
-    """One compiled chunk of frames, with :func:`sfm_jax.runtime.cpu_compiler_options` when top-level.
-
-    No YNNPACK fusions: in an interleaved A/B on the hotel frames, 11% less wall and CPU time at window
-    15 / 3 levels, 4% less wall at 7 / 2. Under an enclosing transformation it is a plain jit (compile
-    options are refused on a nested jit).
-    """
-    options = cpu_compiler_options()
-    if options and not any(isinstance(x, Tracer) for x in jax.tree.leaves((carry, frames))):
-        try:
-            return _scan_tuned(options)(opts, target, redetect, carry, frames)
-        except ValueError as err:  # traced by an enclosing transformation
-            if "compiler_options" not in str(err):
-                raise
-    return _scan_plain(opts, target, redetect, carry, frames)
+#: One compiled chunk of frames, with :func:`sfm_jax.runtime.cpu_compiler_options` when top-level. No
+#: YNNPACK fusions: in an interleaved A/B on the hotel frames, 11% less wall and CPU time at window 15 / 3
+#: levels, 4% less wall at 7 / 2. Under an enclosing transformation it is the plain jit.
+_scan_jit = jit_with_cpu_options(_scan_impl, _scan_plain, static_argnums=(0, 1, 2), donate_argnums=(3,))

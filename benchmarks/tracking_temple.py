@@ -86,13 +86,15 @@ def _opencv_tracks(cv2, images, *, window=15, levels=3, max_features=500, fb=1.0
 
 
 def _sampson_stats(pix, mask, cams):
-    from test_tracking_temple import _sampson
+    from helpers import sampson_distances
 
     med, p90, n = [], [], []
     for f in range(len(pix) - 1):
         s = mask[f] & mask[f + 1]
-        d = _sampson(pix[f, s], pix[f + 1, s], cams["R"][f], cams["t"][f], cams["R"][f + 1], cams["t"][f + 1],
-                     cams["K"][f], cams["K"][f + 1])
+        d = sampson_distances(
+            pix[f, s], pix[f + 1, s], cams["R"][f], cams["t"][f], cams["R"][f + 1], cams["t"][f + 1],
+            cams["K"][f], cams["K"][f + 1],
+        )
         med.append(np.median(d))
         p90.append(np.percentile(d, 90))
         n.append(int(s.sum()))
@@ -102,13 +104,13 @@ def _sampson_stats(pix, mask, cams):
 
 def _reconstruct(pix, mask, cams, loss):
     import jax.numpy as jnp
-    from test_tracking_temple import _normalized
+    from helpers import normalize_per_view
 
     import sfm_jax as sj
     from sfm_jax import tracking
 
     t0 = time.perf_counter()
-    xy = _normalized(np.where(mask[..., None], pix, 0.0), mask, cams["K"])
+    xy = normalize_per_view(pix, mask, cams["K"])
     rob = sj.reconstruct_robust(jnp.asarray(xy), mask=jnp.asarray(mask), refine_kwargs=dict(loss=loss))
     rec = rob.reconstruction
     out = {}

@@ -131,3 +131,27 @@ def load_temple_ring(frames=None):
         "K": K,
         "scene_size": float(np.linalg.norm(hi - lo)),
     }
+
+
+def normalize_per_view(pixels, mask, K):
+    """Pixels ``(F, P, 2)`` to normalized coordinates, per-view intrinsics ``K (F, 4)``; 0 where missing."""
+    x = (pixels[..., 0] - K[:, None, 2]) / K[:, None, 0]
+    y = (pixels[..., 1] - K[:, None, 3]) / K[:, None, 1]
+    return np.where(mask[..., None], np.stack([x, y], -1), 0.0)
+
+
+def sampson_distances(p0, p1, R0, t0, R1, t1, K0, K1):
+    """Sampson distances (px) of point pairs ``(N, 2)`` to the epipolar geometry of two calibrated views."""
+    R = R1 @ R0.T
+    t = t1 - R @ t0
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+
+    def kinv(k):
+        return np.linalg.inv(np.array([[k[0], 0.0, k[2]], [0.0, k[1], k[3]], [0.0, 0.0, 1.0]]))
+
+    F = kinv(K1).T @ tx @ R @ kinv(K0)
+    x0 = np.c_[p0, np.ones(len(p0))]
+    x1 = np.c_[p1, np.ones(len(p1))]
+    Fx0, Ftx1 = x0 @ F.T, x1 @ F
+    norm = np.sqrt(Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2)
+    return np.abs(np.sum(x1 * Fx0, 1)) / norm

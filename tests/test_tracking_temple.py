@@ -14,34 +14,10 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import load_temple_ring
+from helpers import load_temple_ring, normalize_per_view, sampson_distances
 
 import sfm_jax as sj
 from sfm_jax import tracking
-
-
-def _normalized(pixels, mask, K):
-    """Pixels ``(F, P, 2)`` to normalized coordinates, per-view intrinsics ``K (F, 4)``; 0 where missing."""
-    x = (pixels[..., 0] - K[:, None, 2]) / K[:, None, 0]
-    y = (pixels[..., 1] - K[:, None, 3]) / K[:, None, 1]
-    return np.where(mask[..., None], np.stack([x, y], -1), 0.0)
-
-
-def _sampson(p0, p1, R0, t0, R1, t1, K0, K1):
-    """Sampson distances (px) of point pairs ``(N, 2)`` to the epipolar geometry of two calibrated views."""
-    R = R1 @ R0.T
-    t = t1 - R @ t0
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-
-    def kinv(k):
-        return np.linalg.inv(np.array([[k[0], 0.0, k[2]], [0.0, k[1], k[3]], [0.0, 0.0, 1.0]]))
-
-    F = kinv(K1).T @ tx @ R @ kinv(K0)
-    x0 = np.c_[p0, np.ones(len(p0))]
-    x1 = np.c_[p1, np.ones(len(p1))]
-    Fx0, Ftx1 = x0 @ F.T, x1 @ F
-    norm = np.sqrt(Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2)
-    return np.abs(np.sum(x1 * Fx0, 1)) / norm
 
 
 def test_tracks_on_real_images_obey_the_calibrated_epipolar_geometry():
@@ -58,7 +34,7 @@ def test_tracks_on_real_images_obey_the_calibrated_epipolar_geometry():
     for f in range(2):
         s = mask[f] & mask[f + 1]
         assert s.sum() >= 0.5 * mask[f].sum()  # 7.7 degrees per frame: features turn away or fail the checks
-        d = _sampson(
+        d = sampson_distances(
             pix[f, s], pix[f + 1, s], cams["R"][f], cams["t"][f], cams["R"][f + 1], cams["t"][f + 1],
             cams["K"][f], cams["K"][f + 1],
         )
@@ -82,7 +58,7 @@ def test_cameras_from_the_real_temple_ring_within_a_few_percent():
     pix, mask = np.asarray(tr.pixels), np.asarray(tr.mask)
     # short tracks (median 6 frames), none in every view: missing data throughout
     assert pix.shape[1] > 2000 and np.median(mask.sum(0)) <= 10 and not mask.all(0).any()
-    xy = _normalized(pix, mask, cams["K"])
+    xy = normalize_per_view(pix, mask, cams["K"])
     rob = sj.reconstruct_robust(jnp.asarray(xy), mask=jnp.asarray(mask), refine_kwargs=dict(loss="huber"))
     rec = rob.reconstruction
     assert sj.result_name(rec.result) == "successful"

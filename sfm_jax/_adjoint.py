@@ -25,10 +25,14 @@ import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
+import lineax as lx
 import optimistix as optx
 from jax.flatten_util import ravel_pytree
 
-__all__ = ["ImplicitAdjoint"]
+__all__ = ["ImplicitAdjoint", "default_adjoint", "DENSE_ADJOINT_MAX"]
+
+DENSE_ADJOINT_MAX = 3000
+"""Largest number of unknowns for which the default adjoint materialises the optimality Jacobian."""
 
 
 class ImplicitAdjoint(optx.AbstractAdjoint):
@@ -85,3 +89,17 @@ def _zeros_like(tree):
     if hasattr(jax.custom_derivatives, "zero_from_primal"):
         return jax.custom_derivatives.zero_from_primal(tree, symbolic_zeros=True)  # pyright: ignore
     return jtu.tree_map(jnp.zeros_like, tree)
+
+
+def default_adjoint(num_unknowns: int) -> optx.AbstractAdjoint:
+    """The default adjoint of ``refine`` and ``bundle_adjust`` for a solve with ``num_unknowns`` unknowns.
+
+    :class:`ImplicitAdjoint` (dense pseudo-inverse, no host callback) up to :data:`DENSE_ADJOINT_MAX`;
+    beyond, optimistix's implicit adjoint with conjugate gradients (``rtol`` 1e-10, ``atol`` 1e-14, at most
+    10 n steps), whose step limit must still raise.
+    """
+    if num_unknowns <= DENSE_ADJOINT_MAX:
+        return ImplicitAdjoint()
+    return optx.ImplicitAdjoint(
+        linear_solver=lx.CG(rtol=1e-10, atol=1e-14, max_steps=10 * num_unknowns)
+    )

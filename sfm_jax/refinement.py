@@ -52,13 +52,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optimistix as optx
 from jaxtyping import ArrayLike, Bool, Float
 
 from . import gauge as _gauge
-from ._adjoint import ImplicitAdjoint
+from ._adjoint import default_adjoint
 from ._refine import _sparse as sparse_layout
 from ._refine._losses import LOSSES
 from ._refine._solve import COLLAPSE_TOL as COLLAPSE_TOL
@@ -290,12 +289,7 @@ def refine(
     if linear_solver == "auto":
         linear_solver = "cholesky" if F <= AUTO_CHOLESKY_MAX_FRAMES else "pcg"
     if adjoint is None:
-        n = 6 * F + 3 * P
-        adjoint = (  # the SVD case, with no host callback so that the program persists (_adjoint.py)
-            ImplicitAdjoint()
-            if n <= 3000
-            else optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=1e-10, atol=1e-14, max_steps=10 * n))
-        )
+        adjoint = default_adjoint(6 * F + 3 * P)
     if weights is not None:  # the package's convention: (F, P) non-negative inverse variances
         weights = check_weights("refine", weights, (F, P), dtype)
     if loss_scale is not None:

@@ -17,7 +17,7 @@ import lineax as lx
 import optimistix as optx
 from jaxtyping import ArrayLike, Float
 
-from .._adjoint import ImplicitAdjoint
+from .._adjoint import default_adjoint
 from .._refine._losses import LOSSES
 from .._refine._problem import rotate
 from .._results import RESULTS, from_optimistix, raise_if_failed
@@ -327,12 +327,7 @@ def bundle_adjust(
         kc0 = base[:, jnp.asarray(free, jnp.int32)] if free else jnp.zeros((C, 0), dtype)
         ks0 = jnp.zeros((0,), dtype)
     if adjoint is None:
-        n = 6 * C + 3 * problem.num_points + kc0.size + ks0.size
-        adjoint = (  # the SVD case, with no host callback so that the program persists (_adjoint.py)
-            ImplicitAdjoint()
-            if n <= 3000
-            else optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=1e-10, atol=1e-14, max_steps=10 * n))
-        )
+        adjoint = default_adjoint(6 * C + 3 * problem.num_points + kc0.size + ks0.size)
     t1 = time.perf_counter()
     R, T, kc, ks, S, stats = _solve(
         problem.observations,

@@ -365,3 +365,47 @@ def test_moved_names_still_resolve_with_a_deprecation_warning(name, module):
     assert old is getattr(importlib.import_module(f"sfm_jax.{module}"), name)
     with pytest.raises(AttributeError, match="no attribute"):
         _ = sj.bundle.no_such_name
+
+
+@pytest.mark.parametrize("chunk", [None, 40])
+def test_reduced_matrix_is_the_dense_schur_complement(monkeypatch, chunk):
+    # the explicit reduced camera system (pair-table products, one per bucket or in chunks with a
+    # remainder) against the Schur complement of a dense Jacobian assembled from the same blocks
+    from sfm_jax.bundle import _linear as ln
+    from sfm_jax.bundle import _reduced
+    from sfm_jax.bundle import _solve as so
+
+    if chunk is not None:
+        monkeypatch.setattr(_reduced, "PAIR_CHUNK", chunk)
+    _, prob = synthetic_sequence(
+        8, 60, track_length=(2, 6), camera_model="radial", shared=False, perturb=0.02, seed=5
+    )
+    model = camera_models.get_model("radial")
+    shared, free, base = so._intrinsics_layout(prob, model, False, ("cx", "cy", "k2"))
+    spec = ln.Spec(project=model.project, num_intrinsics=5, free=free, shared=shared, loss="squared")
+    lay = analyze(prob)
+    if chunk is not None:  # some bucket is looped over in chunks, with a remainder
+        rows = [(ti.shape[0], max(1, chunk // ti.shape[1])) for ti, _, _ in lay.pair_tabs]
+        assert any(r < n and n % r for n, r in rows), rows
+    kc = base[:, jnp.asarray(free)]
+    ks = jnp.zeros((0,), kc.dtype)
+    obs = prob.observations[lay.order]
+    scale = jnp.asarray(1.0)
+    b = ln.linearize(prob.rotations, prob.translations, kc, ks, prob.points, base, obs, spec, lay, scale)
+    ne = ln.normal_equations(b, lay)
+    diag = ln.damping(ne)
+    mu = jnp.asarray(0.3)
+    Binv = ln.point_inverse(ne, mu, diag[1])
+    S = ln.reduced_matrix(b, ne, lay, mu, diag, Binv)
+    C, P, N, dc = prob.num_cameras, prob.num_points, b.Jc.shape[0], b.Jc.shape[-1]
+    cam, pt = np.asarray(lay.cam), np.asarray(lay.pt)
+    J = np.zeros((2 * N, C * dc + 3 * P))
+    for i in range(N):
+        J[2 * i : 2 * i + 2, cam[i] * dc : (cam[i] + 1) * dc] = np.asarray(b.Jc[i])
+        J[2 * i : 2 * i + 2, C * dc + 3 * pt[i] : C * dc + 3 * pt[i] + 3] = np.asarray(b.Jp[i])
+    H = J.T @ J
+    D = np.diag(np.concatenate([np.asarray(diag[0]).ravel(), np.asarray(diag[1]).ravel()]))
+    H = H + float(mu) * D
+    n = C * dc
+    expected = H[:n, :n] - H[:n, n:] @ np.linalg.solve(H[n:, n:], H[n:, :n])
+    np.testing.assert_allclose(np.asarray(S), expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())

@@ -22,10 +22,12 @@ from ._layout import Layout
 from ._linearize import Blocks, Normal
 from ._pcg import pcg_solve
 
-#: ``reduced_matrix`` forms the camera-pair blocks in chunks of about this many observation pairs. On
-#: problem-49 (load ~5) 1024 took 48 ms CPU against 60 ms for one batched product per bucket, with the
-#: same matrix bit for bit; whole Cholesky solves 1.60-1.72 s against 1.66-2.07 s (benchmarks/README.md).
-PAIR_CHUNK = 1024
+#: ``reduced_matrix`` forms the camera-pair blocks of a bucket in one batched product when the bucket has at
+#: most this many observation-pair slots, and in a loop over chunks of about this many beyond (the gathered
+#: pair tables then stay below ~14 MB in float32). Quiet machine, problem-49, Cholesky with float32 products:
+#: one product per bucket 0.58-0.64 s per solve against 0.77-0.81 s for chunks of 1,024 pairs (the chunked
+#: loop paid a transposed copy and a small product per camera pair; benchmarks/README.md).
+PAIR_CHUNK = 1 << 16
 
 
 def point_inverse(ne: Normal, mu, dpd):
@@ -48,8 +50,9 @@ def reduced_matrix(b: Blocks, ne: Normal, lay: Layout, mu, diag, Binv, precision
     With ``W_i = Jc_i^T Jp_i`` and ``Y_i = W_i V_p^-1`` per observation, the camera-pair block
     ``(c, c')`` of ``W V^-1 W^T`` is ``sum Y_i W_j^T`` over the pairs of observations ``(i, j)`` of a
     common point with ``cam[i] = c``, ``cam[j] = c'``. Diagonal blocks are one batched product per
-    camera over its observations (``cam_tab``); off-diagonal blocks batched products over chunks of
-    ``PAIR_CHUNK`` pairs of each bucket of the pair tables (``pair_tabs``), gathered from ``Y`` and ``W``
+    camera over its observations (``cam_tab``); off-diagonal blocks one batched product per bucket of the
+    pair tables (``pair_tabs``; chunks of about ``PAIR_CHUNK`` pair slots in larger buckets), gathered from
+    ``Y`` and ``W``
     materialised first (an optimisation barrier keeps XLA from fusing their computation into every
     gathered pair slot). ``precision``: a dtype (e.g. ``"float32"``) for the off-diagonal camera-pair
     products (their gathers and sums; nothing is added to them, so their rounding is relative to their own
@@ -73,13 +76,21 @@ def reduced_matrix(b: Blocks, ne: Normal, lay: Layout, mu, diag, Binv, precision
     for ti, tj, blk in lay.pair_tabs or ():
         Bn, m = ti.shape
 
-        def block(t, m=m):  # one camera-pair block: sum over its m pair slots of Y_i W_j^T
+        def block(t, m=m):  # camera-pair blocks ``(B, dc, dc)``: sums over their m pair slots of Y_i W_j^T
             a, c = t
-            return Yk[a].reshape(3 * m, dc_).T @ Wk[c].reshape(3 * m, dc_)
+            B = a.shape[0]
+            ya, wc = Yk[a].reshape(B, 3 * m, dc_), Wk[c].reshape(B, 3 * m, dc_)
+            return jax.lax.dot_general(ya, wc, (((1,), (1,)), ((0,), (0,))))
 
-        # in chunks of about PAIR_CHUNK pairs (a loop of batched products): the gathered pair tables stay
-        # small and are reused, rather than one large temporary per bucket
-        parts.append(jax.lax.map(block, (ti, tj), batch_size=max(1, min(Bn, PAIR_CHUNK // m))))
+        rows = max(1, PAIR_CHUNK // m)
+        if rows >= Bn:  # one batched product (contracting the gathered axis: no transposed copy)
+            parts.append(block((ti, tj)))
+        else:  # a loop over chunks of about PAIR_CHUNK pair slots: the gathered tables stay small
+            full = (Bn // rows) * rows
+            chunks = jax.lax.map(block, (ti[:full].reshape(-1, rows, m), tj[:full].reshape(-1, rows, m)))
+            parts.append(chunks.reshape(full, dc_, dc_))
+            if full < Bn:
+                parts.append(block((ti[full:], tj[full:])))
         blocks.append(blk)
     Toff = jnp.zeros((C * C, dc_, dc_), D.dtype)
     if parts:

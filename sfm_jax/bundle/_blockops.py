@@ -97,8 +97,19 @@ def per_camera(x, lay: Layout):
 
 
 def camera_gram(a, b, lay: Layout):
-    """``sum_{i in c} a_i^T b_i`` ``(C, da, db)`` for ``a`` ``(N, r, da)``, ``b`` ``(N, r, db)``."""
-    return jnp.einsum("cja,cjb->cab", per_camera(a, lay), per_camera(b, lay))
+    """``sum_{i in c} a_i^T b_i`` ``(C, da, db)`` for ``a`` ``(N, r, da)``, ``b`` ``(N, r, db)``.
+
+    One batched product per bucket of cameras with similar observation counts (``lay.cam_tabs``).
+    """
+    N, r = a.shape[:2]
+    ap, bp = pad_rows(a), pad_rows(b)
+    out = jnp.zeros((lay.num_cameras, a.shape[-1], b.shape[-1]), jnp.result_type(a, b))
+    for cams, tab in lay.cam_tabs:
+        B, m = tab.shape
+        ga = ap[tab].reshape(B, m * r, a.shape[-1])
+        gb = bp[tab].reshape(B, m * r, b.shape[-1])
+        out = out.at[cams].set(jnp.einsum("cja,cjb->cab", ga, gb), unique_indices=True)
+    return out
 
 
 def chol_inv(A):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ._problem import BundleProblem
@@ -29,6 +28,10 @@ class Layout(eqx.Module):
     """``(N,)`` point of each sorted observation (non-decreasing)."""
     cam_tab: jax.Array
     """``(C, m)`` each camera's observations (sorted indices), padded with ``N``."""
+    cam_tabs: tuple
+    """Per bucket of cameras with similar observation counts ``(cams (B,), tab (B, m))``: the cameras and
+    their observations padded with ``N`` to the bucket's largest count (``camera_gram``'s layout; on the
+    shrink-1800 subsample the counts run from 18 to 815, so one table padded to 815 did 3.7x the work)."""
     pair_tabs: tuple | None
     """Per bucket ``(ti (B, m), tj (B, m), block (B,))``: the observation pairs ``(i, j)`` (same point,
     ``cam[i] < cam[j]``, padded with ``N``) summed into the block ``cam[i] * C + cam[j]`` (only for the
@@ -60,6 +63,12 @@ def analyze(problem: BundleProblem, *, pairs: bool = True) -> Layout:
     mc = max(int(cc.max()), 1)
     cam_tab = np.full((C, mc), N, np.int64)
     cam_tab[cam_s[oc], np.arange(N) - np.repeat(cstart, cc)] = oc
+    cbucket = _buckets(cc)
+    cam_tabs = []
+    for k in np.unique(cbucket):
+        cams = np.nonzero(cbucket == k)[0]
+        m = max(int(cc[cams].max()), 1)
+        cam_tabs.append((cams.astype(np.int32), cam_tab[cams, :m].astype(np.int32)))
     tabs = same = None
     if pairs:
         counts = np.bincount(pt_s, minlength=P)
@@ -77,7 +86,7 @@ def analyze(problem: BundleProblem, *, pairs: bool = True) -> Layout:
         swap = cam_s[pi] > cam_s[pj]
         pi, pj = np.where(swap, pj, pi), np.where(swap, pi, pj)
         eq = cam_s[pi] == cam_s[pj]
-        same = (jnp.asarray(pi[eq], jnp.int32), jnp.asarray(pj[eq], jnp.int32))
+        same = (pi[eq].astype(np.int32), pj[eq].astype(np.int32))
         pi, pj = pi[~eq], pj[~eq]
         blk = cam_s[pi] * C + cam_s[pj]
         o = np.argsort(blk, kind="stable")
@@ -95,17 +104,29 @@ def analyze(problem: BundleProblem, *, pairs: bool = True) -> Layout:
             src = np.repeat(bstart[sel], bcount[sel]) + cols
             ti[rows, cols] = pi[src]
             tj[rows, cols] = pj[src]
-            tabs.append(
-                (jnp.asarray(ti, jnp.int32), jnp.asarray(tj, jnp.int32), jnp.asarray(ublk[sel], jnp.int32))
-            )
+            tabs.append((ti.astype(np.int32), tj.astype(np.int32), ublk[sel].astype(np.int32)))
         tabs = tuple(tabs)
+    # every table goes to the device in one transfer (one jnp.asarray per table cost ~0.15 ms each: a
+    # third of analyze's time on the shrink-1800 subsample)
+    arrays = jax.device_put(
+        (
+            order.astype(np.int32),
+            cam_s.astype(np.int32),
+            pt_s.astype(np.int32),
+            cam_tab.astype(np.int32),
+            tuple(cam_tabs),
+            tabs,
+            same,
+        )
+    )
     return Layout(
-        order=jnp.asarray(order, jnp.int32),
-        cam=jnp.asarray(cam_s, jnp.int32),
-        pt=jnp.asarray(pt_s, jnp.int32),
-        cam_tab=jnp.asarray(cam_tab, jnp.int32),
-        pair_tabs=tabs,
-        same_camera_pairs=same,
+        order=arrays[0],
+        cam=arrays[1],
+        pt=arrays[2],
+        cam_tab=arrays[3],
+        cam_tabs=arrays[4],
+        pair_tabs=arrays[5],
+        same_camera_pairs=arrays[6],
         num_cameras=C,
         num_points=P,
     )

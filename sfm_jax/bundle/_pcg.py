@@ -54,6 +54,17 @@ def _cg(matvec, precond, b, eta, max_iter):
     return x, k
 
 
+def schur_diagonal(b: Blocks, ne: Normal, lay: Layout, mu, dcd, Binv):
+    """``(C, dc, dc)`` the diagonal camera blocks of the damped reduced system, in the problem's dtype.
+
+    ``U_c + mu diag(dcd_c) - sum_{i in c} Jc_i^T M_i Jc_i`` with ``M_i = Jp_i V_p^-1 Jp_i^T`` (2 x 2): the
+    same as ``sum W_i V^-1 W_i^T``, as one camera Gram product over two rows per observation instead of
+    three. Ceres' SCHUR_JACOBI preconditioner and the explicit system's diagonal.
+    """
+    M = mat_mul(mat_mul(b.Jp, Binv[lay.pt]), jnp.swapaxes(b.Jp, 1, 2))
+    return add_diag(ne.U, mu * dcd) - camera_gram(b.Jc, mat_mul(M, b.Jc), lay)
+
+
 def pcg_solve(
     b: Blocks, ne: Normal, lay: Layout, mu, diag, Binv, rhs_c, rhs_s, cg_rtol, cg_max_iter, precision=None
 ):
@@ -72,9 +83,7 @@ def pcg_solve(
     A = add_diag(ne.U, mu * dcd)
     Ass = add_diag(ne.Uss, mu * dsd)
     # block-Jacobi: the diagonal camera blocks of S (Ceres' SCHUR_JACOBI) and the shared block
-    Bo = Binv[lay.pt]
-    M = mat_mul(mat_mul(b.Jp, Bo), jnp.swapaxes(b.Jp, 1, 2))
-    D = A - camera_gram(b.Jc, mat_mul(M, b.Jc), lay)
+    D = schur_diagonal(b, ne, lay, mu, dcd, Binv)
     Dinv = chol_inv(D)
     if ns:
         Wsp = seg(outer(b.Js, b.Jp), lay.pt, P, True)

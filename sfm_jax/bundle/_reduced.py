@@ -11,7 +11,6 @@ from ._blockops import (
     apply,
     apply_t,
     bmv,
-    camera_gram,
     mat_mul,
     mat_mul_t,
     outer,
@@ -20,7 +19,7 @@ from ._blockops import (
 )
 from ._layout import Layout
 from ._linearize import Blocks, Normal
-from ._pcg import pcg_solve
+from ._pcg import pcg_solve, schur_diagonal
 
 #: ``reduced_matrix`` forms the camera-pair blocks of a bucket in one batched product when the bucket has at
 #: most this many observation-pair slots, and in a loop over chunks of about this many beyond (the gathered
@@ -62,13 +61,14 @@ def reduced_matrix(b: Blocks, ne: Normal, lay: Layout, mu, diag, Binv, precision
     dcd, _, dsd = diag
     dc_, ns = ne.U.shape[-1], ne.Uss.shape[0]
     N = b.Jc.shape[0]
-    W = outer(b.Jc, b.Jp)  # (N, dc, 3)
-    Y = mat_mul(W, Binv[lay.pt])  # W_i V_p^-1
-    Yt, Wt = jnp.swapaxes(Y, 1, 2), jnp.swapaxes(W, 1, 2)  # (N, 3, dc)
-    D = add_diag(ne.U, mu * dcd) - camera_gram(Yt, Wt, lay)
-    # materialised once (an optimisation barrier), so that the gathers below read Y and W rather than
-    # XLA fusing their computation into every gathered pair slot
+    D = schur_diagonal(b, ne, lay, mu, dcd, Binv)
+    # the off-diagonal products' factors, in their precision from the blocks: W_i = Jc_i^T Jp_i and
+    # Y_i = W_i V_p^-1, materialised once (an optimisation barrier), so that the gathers below read Y and W
+    # rather than XLA fusing their computation into every gathered pair slot
     pdt = D.dtype if precision is None else jnp.dtype(precision)
+    W = outer(b.Jc, b.Jp)  # (N, dc, 3)
+    Y = mat_mul(W, Binv[lay.pt])
+    Yt, Wt = jnp.swapaxes(Y, 1, 2), jnp.swapaxes(W, 1, 2)  # (N, 3, dc)
     Yk, Wk = jax.lax.optimization_barrier(
         (pad_rows(Yt.reshape(N, 3 * dc_)).astype(pdt), pad_rows(Wt.reshape(N, 3 * dc_)).astype(pdt))
     )

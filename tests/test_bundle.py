@@ -409,3 +409,11 @@ def test_reduced_matrix_is_the_dense_schur_complement(monkeypatch, chunk):
     n = C * dc
     expected = H[:n, :n] - H[:n, n:] @ np.linalg.solve(H[n:, n:], H[n:, :n])
     np.testing.assert_allclose(np.asarray(S), expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("bound", [1, 7, 2401, 1 << 16, (1 << 16) + 1, 10**6, 1 << 33])
+def test_layout_radix_argsort_is_numpys_stable_argsort(bound):
+    from sfm_jax.bundle._layout import _argsort_stable
+
+    keys = np.random.default_rng(bound % 1000).integers(0, bound, 20_000)
+    np.testing.assert_array_equal(_argsort_stable(keys, bound), np.argsort(keys, kind="stable"))

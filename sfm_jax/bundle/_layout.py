@@ -54,10 +54,10 @@ def analyze(problem: BundleProblem, *, pairs: bool = True) -> Layout:
     cam = np.asarray(problem.camera_index, np.int64)
     pt = np.asarray(problem.point_index, np.int64)
     C, P = problem.num_cameras, problem.num_points
-    order = np.argsort(pt, kind="stable")
+    order = _argsort_stable(pt, P)
     cam_s, pt_s = cam[order], pt[order]
     N = len(cam)
-    oc = np.argsort(cam_s, kind="stable")
+    oc = _argsort_stable(cam_s, C)
     cc = np.bincount(cam_s, minlength=C)
     cstart = np.concatenate([[0], np.cumsum(cc)[:-1]])
     mc = max(int(cc.max()), 1)
@@ -71,25 +71,20 @@ def analyze(problem: BundleProblem, *, pairs: bool = True) -> Layout:
         cam_tabs.append((cams.astype(np.int32), cam_tab[cams, :m].astype(np.int32)))
     tabs = same = None
     if pairs:
+        # each observation pairs with the later observations of its point (sorted by point, so they are
+        # the next ones): one vectorised pass, no loop over track lengths
         counts = np.bincount(pt_s, minlength=P)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        lists_i, lists_j = [], []
-        for n in np.unique(counts):
-            if n < 2:
-                continue
-            sel = starts[counts == n]
-            a, b = np.triu_indices(int(n), 1)
-            lists_i.append((sel[:, None] + a[None]).ravel())
-            lists_j.append((sel[:, None] + b[None]).ravel())
-        pi = np.concatenate(lists_i) if lists_i else np.zeros(0, np.int64)
-        pj = np.concatenate(lists_j) if lists_j else np.zeros(0, np.int64)
+        end = np.cumsum(counts)[pt_s]  # one past the last observation of each observation's point
+        later = end - np.arange(N) - 1
+        pi = np.repeat(np.arange(N), later)
+        pj = pi + 1 + np.arange(len(pi)) - np.repeat(np.cumsum(later) - later, later)
         swap = cam_s[pi] > cam_s[pj]
         pi, pj = np.where(swap, pj, pi), np.where(swap, pi, pj)
         eq = cam_s[pi] == cam_s[pj]
         same = (pi[eq].astype(np.int32), pj[eq].astype(np.int32))
         pi, pj = pi[~eq], pj[~eq]
         blk = cam_s[pi] * C + cam_s[pj]
-        o = np.argsort(blk, kind="stable")
+        o = _argsort_stable(blk, C * C)
         pi, pj, blk = pi[o], pj[o], blk[o]
         ublk, bstart, bcount = np.unique(blk, return_index=True, return_counts=True)
         bucket = _buckets(bcount)
@@ -130,6 +125,24 @@ def analyze(problem: BundleProblem, *, pairs: bool = True) -> Layout:
         num_cameras=C,
         num_points=P,
     )
+
+
+def _argsort_stable(keys, bound: int):
+    """``np.argsort(keys, kind="stable")`` for integer keys in ``[0, bound)``, by 16-bit digits.
+
+    numpy sorts 16-bit integers stably by radix (O(n)) and wider ones by merge sort: on problem-49's 91k
+    camera-pair keys 0.8 against 6.5 ms. Keys below 2**16 take one pass, wider keys one pass per 16-bit
+    digit from the lowest (least significant digit first, each pass stable).
+    """
+    keys = np.asarray(keys, np.int64)
+    order = np.arange(len(keys))
+    shift = 0
+    while True:
+        digit = ((keys[order] >> shift) & 0xFFFF).astype(np.uint16)
+        order = order[np.argsort(digit, kind="stable")]
+        shift += 16
+        if bound <= (1 << shift):
+            return order
 
 
 def _buckets(counts, min_log2=4, slack=0.1):

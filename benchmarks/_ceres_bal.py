@@ -52,8 +52,13 @@ def build(problem):
     return rec
 
 
-def solve(path, solver, threads):
-    """Load, build, solve; return the figures."""
+def solve(path, solver, threads, repeats=3):
+    """Load, build, solve ``repeats`` times from the file's start; return the figures of the fastest solve.
+
+    Each solve gets a fresh reconstruction (a solve refines it in place), so every repeat starts at the
+    file's values; ``ceres_total_s`` is Ceres' own ``total_time_in_seconds`` (preprocessing included),
+    the best of the repeats as for sfm_jax's steady state, and ``ceres_total_all_s`` lists them all.
+    """
     import pycolmap
 
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
@@ -65,7 +70,6 @@ def solve(path, solver, threads):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         problem = sj.io.load_bal(path)
-    rec = build(problem)
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = True
     opts.refine_principal_point = False
@@ -81,22 +85,28 @@ def solve(path, solver, threads):
     so.parameter_tolerance = 1e-8
     so.max_num_iterations = 100
     opts.ceres.min_num_residuals_for_cpu_multi_threading = 1
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in rec.reg_image_ids():
-        config.add_image(image_id)
-    t0 = time.perf_counter()
-    adjuster = pycolmap.create_default_bundle_adjuster(opts, config, rec)
-    t1 = time.perf_counter()
-    summary = adjuster.solve()
-    t2 = time.perf_counter()
-    cs = summary.ceres_summary if hasattr(summary, "ceres_summary") else summary
-    d = cs.todict() if hasattr(cs, "todict") else {}
+    runs = []
+    for _ in range(repeats):
+        rec = build(problem)
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in rec.reg_image_ids():
+            config.add_image(image_id)
+        t0 = time.perf_counter()
+        adjuster = pycolmap.create_default_bundle_adjuster(opts, config, rec)
+        t1 = time.perf_counter()
+        summary = adjuster.solve()
+        t2 = time.perf_counter()
+        cs = summary.ceres_summary if hasattr(summary, "ceres_summary") else summary
+        d = cs.todict() if hasattr(cs, "todict") else {}
+        runs.append((d.get("total_time_in_seconds", t2 - t1), t1 - t0, t2 - t1, d))
+    total, setup, solve_s, d = min(runs, key=lambda r: r[0])
     return {
         "solver": solver,
         "threads": threads,
-        "setup_s": t1 - t0,
-        "solve_s": t2 - t1,
-        "ceres_total_s": d.get("total_time_in_seconds"),
+        "setup_s": setup,
+        "solve_s": solve_s,
+        "ceres_total_s": total,
+        "ceres_total_all_s": [r[0] for r in runs],
         "initial_cost": d.get("initial_cost"),
         "final_cost": d.get("final_cost"),
         "iterations": d.get("num_successful_steps", 0) + d.get("num_unsuccessful_steps", 0),

@@ -10,7 +10,9 @@ SCHUR_JACOBI, 2 threads; the same tolerances everywhere (function 1e-6, gradient
 Each run is a fresh subprocess (peak RSS = its ``ru_maxrss``). For sfm_jax: ``one_shot`` = the first call
 (compile + solve), ``steady`` = the best of 3 calls after it, ``compile`` = one_shot - steady,
 ``second_process`` = the one-shot time of another process reading JAX's persistent compilation cache that
-the first one wrote. Ceres has no compilation: its time is one solve (``ceres_total_s``).
+the first one wrote. Ceres has no compilation: its time is the best of 3 solves from the file's start
+(``ceres_total_s``, Ceres' own total time, preprocessing included). The whole set runs in ``--rounds``
+interleaved rounds (default 2), and each row is the solver's best round, with all rounds' times kept.
 
 Scale part (``--scale``): synthetic sequences of 2,000 frames, tracks of 10-40 frames, 100k / 300k / 1M /
 2.5M observations, PCG, a few LM steps: seconds per LM iteration and peak RSS; the log-log slope of time
@@ -207,25 +209,43 @@ def _machine():
     return info
 
 
-def bal_part(problems):
+def bal_part(problems, rounds=1):
+    """Every solver on every problem, ``rounds`` times interleaved; per solver the round with the best time.
+
+    On a machine whose speed drifts by 10-20% over minutes, interleaved rounds give every solver the same
+    chances; each row keeps the times of all its rounds (``steady_rounds_s``).
+    """
+    best: dict[tuple[str, str], dict] = {}
+    times: dict[tuple[str, str], list] = {}
+    for _ in range(rounds):
+        for name in problems:
+            path = str(PROBLEMS[name])
+            for solver in OURS:
+                cache = tempfile.mkdtemp(prefix="sfm_jax_bundle_cache_")
+                row = _run(["--worker", "ours", path, solver, cache])
+                if "error" not in row:
+                    row.update(_run(["--worker", "second", path, solver, cache]))
+                row["problem"] = name
+                _keep(best, times, row, "steady_s")
+            for solver in CERES_SOLVERS:
+                row = _run(["--worker", "ceres", path, solver])
+                row["problem"] = name
+                row["solver"] = f"Ceres {solver}" + (" + SCHUR_JACOBI" if solver == "ITERATIVE_SCHUR" else "")
+                _keep(best, times, row, "ceres_total_s")
     rows = []
-    for name in problems:
-        path = str(PROBLEMS[name])
-        for solver in OURS:
-            cache = tempfile.mkdtemp(prefix="sfm_jax_bundle_cache_")
-            row = _run(["--worker", "ours", path, solver, cache])
-            if "error" not in row:
-                row.update(_run(["--worker", "second", path, solver, cache]))
-            row["problem"] = name
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-        for solver in CERES_SOLVERS:
-            row = _run(["--worker", "ceres", path, solver])
-            row["problem"] = name
-            row["solver"] = f"Ceres {solver}" + (" + SCHUR_JACOBI" if solver == "ITERATIVE_SCHUR" else "")
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+    for key, row in best.items():
+        row["steady_rounds_s"] = times[key]
+        rows.append(row)
     return rows
+
+
+def _keep(best, times, row, field):
+    print(json.dumps(row), flush=True)
+    key = (row["problem"], row.get("solver", "?"))
+    times.setdefault(key, []).append(row.get(field))
+    old = best.get(key)
+    if old is None or "error" in old or ("error" not in row and row[field] < old[field]):
+        best[key] = row
 
 
 def _fmt(x, spec):
@@ -242,23 +262,28 @@ def write_bal(rows, machine):
         f"{machine.get('pycolmap', '-')}. **The machine is shared with other jobs**: load averages "
         "(1, 5, 15 min) are given per run; times under load are inflated for every solver.",
         "",
-        "| problem | solver | steady s | steady CPU s | compile s | one-shot s | 2nd-process s | "
+        f"Steady time: the best of 3 solves per process, for sfm_jax and for Ceres alike; the whole set "
+        f"ran in {machine.get('rounds', 1)} interleaved round(s), each row is the solver's best round and "
+        "`rounds` lists every round's time.",
+        "",
+        "| problem | solver | steady s | rounds s | steady CPU s | compile s | one-shot s | 2nd-process s | "
         "iterations | final cost | peak RSS MB | load (1 min) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['problem']} | {r.get('solver', '?')} | error | | | | | | | | |")
+            lines.append(f"| {r['problem']} | {r.get('solver', '?')} | error | | | | | | | | | |")
             continue
         steady = r.get("steady_s", r.get("ceres_total_s"))
         lines.append(
             f"| {r['problem']} | {r['solver']} | {_fmt(steady, '.3f')} | "
+            f"{' / '.join(_fmt(t, '.3f') for t in r.get('steady_rounds_s', []))} | "
             f"{_fmt(r.get('steady_cpu_s'), '.3f')} | {_fmt(r.get('compile_s'), '.1f')} | "
             f"{_fmt(r.get('one_shot_s'), '.1f')} | {_fmt(r.get('second_process_s'), '.2f')} | "
             f"{r['iterations']} | "
             f"{r['final_cost']:,.2f} | {r['peak_rss_mb']:.0f} | {r['loadavg'][0]:.1f} |"
         )
-    for name in {r["problem"] for r in rows}:
+    for name in dict.fromkeys(r["problem"] for r in rows):
         ours = [
             r
             for r in rows
@@ -351,6 +376,7 @@ def main():
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
     ap.add_argument("--scale", action="store_true", help="run the scaling part instead of BAL")
     ap.add_argument("--problems", nargs="*", default=list(PROBLEMS))
+    ap.add_argument("--rounds", type=int, default=2, help="interleaved rounds (best per solver)")
     ap.add_argument("--sizes", nargs="*", type=int, default=[100_000, 300_000, 1_000_000, 2_500_000])
     args = ap.parse_args()
     machine = _machine()
@@ -359,7 +385,8 @@ def main():
         machine["loadavg_end"] = os.getloadavg()
         write_scale(rows, slope, machine)
     else:
-        rows = bal_part(args.problems)
+        rows = bal_part(args.problems, args.rounds)
+        machine["rounds"] = args.rounds
         machine["loadavg_end"] = os.getloadavg()
         write_bal(rows, machine)
 

@@ -94,7 +94,7 @@ def _time(fn, repeats):
     return out, first, best, cpu
 
 
-def bench_hotel(repeats):
+def bench_hotel(repeats, settings=None):
     import cv2
 
     from sfm_jax import tracking
@@ -102,7 +102,7 @@ def bench_hotel(repeats):
     frames, kp, r, idx, good = _hotel()
     work = len(kp) * (len(frames) - 1)
     rows = []
-    for win, level in SETTINGS:
+    for win, level in settings or SETTINGS:
         (px, m), first, best, cpu = _time(
             lambda win=win, level=level: _opencv_track(cv2, frames, kp, win, level), repeats
         )
@@ -263,15 +263,16 @@ def _markdown(meta, hotel, syn, turntable=None):
             f"{1e3 * r['steady_s']:.0f} | {1e3 * r['steady_cpu_s']:.0f} | {ratio} | "
             f"{r['feature_frames_per_s']:.3g} | {comp} |"
         )
-    lines += [
-        "",
-        "## Synthetic: textured plane under known homographies (20 frames, 320x240, blur 0.7 px, "
-        "noise 0.005)",
-        "",
-        "| tracker | window | features | median error (px) | 95% error (px) | kept in the last frame |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in syn:
+    if syn is not None:
+        lines += [
+            "",
+            "## Synthetic: textured plane under known homographies (20 frames, 320x240, blur 0.7 px, "
+            "noise 0.005)",
+            "",
+            "| tracker | window | features | median error (px) | 95% error (px) | kept in the last frame |",
+            "|---|---|---|---|---|---|",
+        ]
+    for r in syn or ():
         lines.append(
             f"| {r['tracker']} | {r['window']} | {r['features']} | {r['median_error_px']:.3f} | "
             f"{r['p95_error_px']:.3f} | {r['kept_last_frame']:.3f} |"
@@ -306,13 +307,21 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--no-turntable", action="store_true", help="skip the turntable part")
     parser.add_argument("--out", default="tracking", help="results file stem under benchmarks/results")
+    parser.add_argument("--no-synthetic", action="store_true", help="skip the synthetic accuracy part")
+    parser.add_argument(
+        "--settings",
+        nargs="*",
+        default=None,
+        help="hotel window/levels pairs, e.g. 15/3 21/3 (default: SETTINGS)",
+    )
     args = parser.parse_args(argv)
     import cv2
     import jax
 
     load_before = [round(x, 2) for x in os.getloadavg()]
-    hotel = bench_hotel(args.repeats)
-    syn = bench_synthetic()
+    settings = None if args.settings is None else [tuple(int(v) for v in x.split("/")) for x in args.settings]
+    hotel = bench_hotel(args.repeats, settings)
+    syn = None if args.no_synthetic else bench_synthetic()
     turn = None if args.no_turntable else bench_turntable()
     meta = {
         "machine": platform.processor() or platform.machine(),

@@ -101,7 +101,7 @@ def camera_gram(a, b, lay: Layout):
 
     One batched product per bucket of cameras with similar observation counts (``lay.cam_tabs``).
     """
-    N, r = a.shape[:2]
+    r = a.shape[1]
     ap, bp = pad_rows(a), pad_rows(b)
     out = jnp.zeros((lay.num_cameras, a.shape[-1], b.shape[-1]), jnp.result_type(a, b))
     for cams, tab in lay.cam_tabs:

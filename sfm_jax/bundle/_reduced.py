@@ -48,23 +48,24 @@ def reduced_matrix(b: Blocks, ne: Normal, lay: Layout, mu, diag, Binv, precision
 
     With ``W_i = Jc_i^T Jp_i`` and ``Y_i = W_i V_p^-1`` per observation, the camera-pair block
     ``(c, c')`` of ``W V^-1 W^T`` is ``sum Y_i W_j^T`` over the pairs of observations ``(i, j)`` of a
-    common point with ``cam[i] = c``, ``cam[j] = c'``. Diagonal blocks are one batched product per
-    camera over its observations (``cam_tab``); off-diagonal blocks one batched product per bucket of the
-    pair tables (``pair_tabs``; chunks of about ``PAIR_CHUNK`` pair slots in larger buckets), gathered from
-    ``Y`` and ``W``
-    materialised first (an optimisation barrier keeps XLA from fusing their computation into every
-    gathered pair slot). ``precision``: a dtype (e.g. ``"float32"``) for the off-diagonal camera-pair
-    products (their gathers and sums; nothing is added to them, so their rounding is relative to their own
-    size); the diagonal blocks, where ``U`` and ``W V^-1 W^T`` cancel, stay in the input dtype.
+    common point with ``cam[i] = c``, ``cam[j] = c'``. Diagonal blocks come from :func:`schur_diagonal`
+    (camera Gram products per bucket of cameras, ``cam_tabs``); off-diagonal blocks one batched product per
+    bucket of the pair tables (``pair_tabs``; chunks of about ``PAIR_CHUNK`` pair slots in larger buckets),
+    gathered from ``Y`` and ``W`` materialised first (an optimisation barrier keeps XLA from fusing their
+    computation into every gathered pair slot). ``precision``: a dtype (e.g. ``"float32"``) for the
+    off-diagonal camera-pair products (their gathers and sums; nothing is added to them, so their rounding
+    is relative to their own size); the diagonal blocks, where ``U`` and ``W V^-1 W^T`` cancel, stay in the
+    input dtype.
     """
     C, P = lay.num_cameras, lay.num_points
     dcd, _, dsd = diag
     dc_, ns = ne.U.shape[-1], ne.Uss.shape[0]
     N = b.Jc.shape[0]
     D = schur_diagonal(b, ne, lay, mu, dcd, Binv)
-    # the off-diagonal products' factors, in their precision from the blocks: W_i = Jc_i^T Jp_i and
-    # Y_i = W_i V_p^-1, materialised once (an optimisation barrier), so that the gathers below read Y and W
-    # rather than XLA fusing their computation into every gathered pair slot
+    # the off-diagonal products' factors W_i = Jc_i^T Jp_i and Y_i = W_i V_p^-1, formed in the blocks' dtype
+    # and then rounded to ``precision`` (forming them in float32 loses too much of V^-1 for weakly
+    # constrained points), materialised once (an optimisation barrier) so that the gathers below read Y and
+    # W rather than XLA fusing their computation into every gathered pair slot
     pdt = D.dtype if precision is None else jnp.dtype(precision)
     W = outer(b.Jc, b.Jp)  # (N, dc, 3)
     Y = mat_mul(W, Binv[lay.pt])

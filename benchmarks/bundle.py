@@ -177,7 +177,9 @@ def _scale_worker(num_obs):
 
 
 def _run(args, timeout=1800):
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    # no OPENBLAS_NUM_THREADS: Ceres runs in its default environment, and sfm_jax's workers opt in to one
+    # LAPACK thread through sfm_jax.runtime.limit_blas_threads, as the command line does
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
     out = subprocess.run(
         [sys.executable, __file__, *args], capture_output=True, text=True, env=env, timeout=timeout
     )

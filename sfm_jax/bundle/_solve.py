@@ -244,7 +244,10 @@ def bundle_adjust(
         xtol: relative step size that ends the solve (``parameter_tolerance``).
         linear_solver: ``"cholesky"`` (form and factor the reduced system), ``"pcg"`` (implicit, camera
             block-Jacobi / Ceres' SCHUR_JACOBI) or ``"auto"`` (Cholesky up to
-            ``AUTO_CHOLESKY_MAX_UNKNOWNS`` unknowns).
+            ``AUTO_CHOLESKY_MAX_UNKNOWNS`` unknowns). The factorisation runs through scipy's OpenBLAS, whose
+            threads compete with XLA's: on a small machine call
+            :func:`sfm_jax.runtime.limit_blas_threads` once first (as ``sfm-jax`` does; on 2 cores a
+            problem-49 Cholesky solve took 0.69 s with one OpenBLAS thread, 1.25 s with its default two).
         cg_rtol: PCG's forcing term (Ceres' ``eta``): CG stops when the relative decrease of the quadratic
             model in one iteration, times the iteration count, is below it (Nash and Sofer's test, the
             one Ceres' Levenberg-Marquardt uses).

@@ -89,13 +89,6 @@ def pad_rows(x):
     return jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)], axis=0)
 
 
-def per_camera(x, lay: Layout):
-    """``(C, m * r, d)``: the rows ``x`` ``(N, r, d)`` of each camera's observations, zero-padded."""
-    g = pad_rows(x)[lay.cam_tab]
-    C, m = lay.cam_tab.shape
-    return g.reshape(C, m * x.shape[1], x.shape[2])
-
-
 def camera_gram(a, b, lay: Layout):
     """``sum_{i in c} a_i^T b_i`` ``(C, da, db)`` for ``a`` ``(N, r, da)``, ``b`` ``(N, r, db)``.
 

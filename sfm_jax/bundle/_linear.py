@@ -35,7 +35,6 @@ from ._blockops import mat_mul_t_sym as mat_mul_t_sym
 from ._blockops import outer as outer
 from ._blockops import outer_sym as outer_sym
 from ._blockops import pad_rows as pad_rows
-from ._blockops import per_camera as per_camera
 from ._blockops import unpack_sym as unpack_sym
 from ._layout import Layout as Layout
 from ._linearize import Blocks as Blocks

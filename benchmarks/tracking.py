@@ -35,6 +35,33 @@ RESULTS = HERE / "results"
 SETTINGS = [(5, 2), (7, 1), (7, 2), (15, 3)]
 
 
+def load_now():
+    """The load averages (1, 5, 15 min), rounded: the ``load_before`` of :func:`run_meta`."""
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def run_meta(load_before, **extra):
+    """A tracking benchmark's JSON ``meta``: machine, versions, OpenCV's threads, load before and after.
+
+    Shared by ``tracking.py``, ``tracking_profile.py``, ``tracking_temple.py`` and
+    ``tracking_two_threads.py``; ``extra`` adds a script's own settings.
+    """
+    import cv2
+    import jax
+
+    return {
+        "machine": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "load_before": load_before,
+        "load_after": load_now(),
+        "jax": jax.__version__,
+        "opencv": cv2.__version__,
+        "opencv_threads": cv2.getNumThreads(),
+        "python": platform.python_version(),
+        **extra,
+    }
+
+
 def _hotel():
     import sfm_jax as sj
 
@@ -315,24 +342,12 @@ def main(argv=None):
         help="hotel window/levels pairs, e.g. 15/3 21/3 (default: SETTINGS)",
     )
     args = parser.parse_args(argv)
-    import cv2
-    import jax
-
-    load_before = [round(x, 2) for x in os.getloadavg()]
+    load_before = load_now()
     settings = None if args.settings is None else [tuple(int(v) for v in x.split("/")) for x in args.settings]
     hotel = bench_hotel(args.repeats, settings)
     syn = None if args.no_synthetic else bench_synthetic()
     turn = None if args.no_turntable else bench_turntable()
-    meta = {
-        "machine": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "load_before": load_before,
-        "load_after": [round(x, 2) for x in os.getloadavg()],
-        "jax": jax.__version__,
-        "opencv": cv2.__version__,
-        "opencv_threads": cv2.getNumThreads(),
-        "python": platform.python_version(),
-    }
+    meta = run_meta(load_before)
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / f"{args.out}.json").write_text(
         json.dumps({"meta": meta, "hotel": hotel, "synthetic": syn, "turntable": turn}, indent=2)

@@ -26,8 +26,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -215,12 +213,11 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
     import cv2
-    import jax
-    from tracking import _hotel, _opencv_track
+    from tracking import _hotel, _opencv_track, load_now, run_meta
 
     from sfm_jax import tracking
 
-    load_before = [round(x, 2) for x in os.getloadavg()]
+    load_before = load_now()
     frames, kp, *_ = _hotel()
     rows = []
     for win, lev in SETTINGS:
@@ -243,15 +240,7 @@ def main(argv=None):
         }
         rows.append(row)
         print(json.dumps(row, indent=1), flush=True)
-    meta = {
-        "machine": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "load_before": load_before,
-        "load_after": [round(x, 2) for x in os.getloadavg()],
-        "jax": jax.__version__,
-        "opencv": cv2.__version__,
-        "opencv_threads": cv2.getNumThreads(),
-    }
+    meta = run_meta(load_before)
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "tracking_profile.json").write_text(json.dumps({"meta": meta, "settings": rows}, indent=2))
     (RESULTS / "tracking_profile.md").write_text(_markdown(meta, rows))

@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -137,10 +135,11 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)  # the reconstruction in float64 (tracking stays float32)
     from helpers import load_temple_ring
+    from tracking import load_now, run_meta
 
     from sfm_jax import tracking
 
-    load_before = [round(x, 2) for x in os.getloadavg()]
+    load_before = load_now()
     images, cams = load_temple_ring()
     rows = []
     t0 = time.perf_counter()
@@ -159,15 +158,7 @@ def main(argv=None):
         for loss in args.losses.split(","):
             rows.append({**base, **_reconstruct(pix, mask, cams, loss)})
             print(rows[-1], flush=True)
-    meta = {
-        "machine": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "load_before": load_before,
-        "load_after": [round(x, 2) for x in os.getloadavg()],
-        "jax": jax.__version__,
-        "opencv": cv2.__version__,
-        "python": platform.python_version(),
-    }
+    meta = run_meta(load_before)
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "tracking_temple.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     lines = [

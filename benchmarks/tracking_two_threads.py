@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -48,12 +46,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
     sys.path.insert(0, str(HERE))
     import cv2
-    import jax
     import tracking as bench
 
     from sfm_jax import tracking
 
-    load0 = os.getloadavg()
+    load0 = bench.load_now()
     frames, kp, _, _, _ = bench._hotel()
     halves = [kp[: len(kp) // 2], kp[len(kp) // 2 :]]
     pool = ThreadPoolExecutor(2)
@@ -90,15 +87,7 @@ def main(argv=None):
             row[name] = {"wall_ms": 1e3 * wall, "cpu_ms": 1e3 * cpu}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    meta = {
-        "machine": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "jax": jax.__version__,
-        "opencv": cv2.__version__,
-        "load_before": load0,
-        "load_after": os.getloadavg(),
-        "repeats": args.repeats,
-    }
+    meta = bench.run_meta(load0, repeats=args.repeats)
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "tracking_two_threads.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     lines = [

@@ -6,9 +6,10 @@ adjuster's engine over the N observed entries), and what ``layout="auto"`` picks
 a camera moving past the scene, each point seen by a run of frames) from fully visible down to 5 %
 density. Steady state = best of ``REPEATS`` calls after a first (compiling) call, all in one process; the
 sparse times include the per-call host preparation (listing the observations, ``analyze``). Writes
-benchmarks/results/bundle_vs_refine.{json,md}.
+benchmarks/results/bundle_vs_refine.{json,md} (the layout table, and with ``--memory`` the peak-memory table;
+each run replaces its own part).
 
-    python benchmarks/bundle_vs_refine.py [--quick]
+    python benchmarks/bundle_vs_refine.py [--quick]   # --quick: three cases, printed only
     python benchmarks/bundle_vs_refine.py --memory   # peak RSS of each layout at 400 x 10,000, 1.5 %
 """
 
@@ -19,6 +20,7 @@ import json
 import os
 import platform
 import time
+from pathlib import Path
 
 import jax
 
@@ -133,30 +135,46 @@ def memory_rows():
     return rows
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="three cases only")
-    ap.add_argument("--memory", action="store_true", help="only the peak-memory comparison")
-    ap.add_argument("--memory-worker", help=argparse.SUPPRESS)
-    args = ap.parse_args()
-    if args.memory_worker:
-        return memory_worker(args.memory_worker)
-    if args.memory:
-        rows = memory_rows()
-        os.makedirs("benchmarks/results", exist_ok=True)
-        with open("benchmarks/results/bundle_vs_refine_memory.json", "w") as fh:
-            json.dump({"rows": rows, "loadavg": os.getloadavg()}, fh, indent=2)
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+
+
+def _markdown(data):
+    lines = [
+        "# sj.refine's layouts: dense (F, P) arrays vs the observation list (normalized, squared loss)",
+        "",
+    ]
+    rows, meta = data.get("rows"), data.get("meta", {})
+    if rows:
+        lines += [
+            "Synthetic sequences (sj.bundle.synthetic_sequence), 1e-3 noise, start perturbed by 1%, no mirror; "
+            f"steady state = best of {meta['repeats']} after a first (compiling) call, sparse times include the "
+            f"host preparation. `auto` uses the sparse layout up to density {meta['AUTO_SPARSE_MAX_DENSITY']}. "
+            f"{meta['cpu_count']} CPUs, jax {meta['jax']}; load average per row.",
+            "",
+            "| F x P | observations | density | dense s (steps, solver) | sparse s (steps, solver) | dense / sparse | auto picks (s) | compile dense / sparse s | rel. cost diff | load |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in rows:
+            d, s, a = r["dense"], r["sparse"], r["auto"]
+            lines.append(
+                f"| {r['F']} x {r['P']} | {r['observations']:,} | {r['density']:.2f} | {d['steady_s']:.3f} ({d['steps']}, {d['solver']}) | "
+                f"{s['steady_s']:.3f} ({s['steps']}, {s['solver']}) | {r['dense_over_sparse']:.2f} | {a['layout']} ({a['steady_s']:.3f}) | "
+                f"{d['compile_s']:.1f} / {s['compile_s']:.1f} | {r['relative_cost_difference']:.1e} | {r['loadavg'][0]:.1f} |"
+            )
+        lines.append("")
+    memory = data.get("memory")
+    if memory:
         F, P, tl = MEMORY_CASE
-        lines = [
-            f"# Peak memory of sj.refine's layouts: {F} x {P}, tracks of {tl[0]}-{tl[1]} frames, 5 LM steps",
+        lines += [
+            f"## Peak memory: {F} x {P}, tracks of {tl[0]}-{tl[1]} frames, 5 LM steps",
             "",
             "Each layout in a fresh process; RSS after building the inputs and the process's peak after the call "
-            "(compilation included). Shared machine.",
+            "(compilation included).",
             "",
             "| layout | observations | tracks MB | RSS with inputs MB | peak RSS MB | seconds (with compile) |",
             "|---|---|---|---|---|---|",
         ]
-        for r in rows:
+        for r in memory["rows"]:
             if "error" in r:
                 lines.append(f"| {r['layout']} | error |||||")
                 continue
@@ -164,8 +182,30 @@ def main():
                 f"| {r['layout']} | {r['observations']:,} | {r['tracks_mb']:.0f} | {r['rss_inputs_mb']:.0f} | "
                 f"{r['peak_rss_mb']:.0f} | {r['seconds_with_compile']:.1f} |"
             )
-        with open("benchmarks/results/bundle_vs_refine_memory.md", "w") as fh:
-            fh.write("\n".join(lines) + "\n")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write(part, value):
+    """Update one part (``rows`` with ``meta``, or ``memory``) of results/bundle_vs_refine.{json,md}."""
+    RESULTS_DIR.mkdir(exist_ok=True)
+    path = RESULTS_DIR / "bundle_vs_refine.json"
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data.update(value if part == "rows" else {"memory": value})
+    path.write_text(json.dumps(data, indent=2) + "\n")
+    (RESULTS_DIR / "bundle_vs_refine.md").write_text(_markdown(data))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="three cases only, printed (no results written)")
+    ap.add_argument("--memory", action="store_true", help="only the peak-memory comparison")
+    ap.add_argument("--memory-worker", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.memory_worker:
+        return memory_worker(args.memory_worker)
+    if args.memory:
+        write("memory", {"rows": memory_rows(), "loadavg": os.getloadavg()})
         return
     rows = []
     for F, P, tl in QUICK if args.quick else CASES:
@@ -205,6 +245,8 @@ def main():
         out["loadavg"] = os.getloadavg()
         print(json.dumps(out), flush=True)
         rows.append(out)
+    if args.quick:
+        return
     meta = {
         "platform": platform.platform(),
         "cpu_count": os.cpu_count(),
@@ -212,30 +254,7 @@ def main():
         "AUTO_SPARSE_MAX_DENSITY": AUTO_SPARSE_MAX_DENSITY,
         "repeats": REPEATS,
     }
-    os.makedirs("benchmarks/results", exist_ok=True)
-    name = "bundle_vs_refine_quick" if args.quick else "bundle_vs_refine"
-    with open(f"benchmarks/results/{name}.json", "w") as fh:
-        json.dump({"meta": meta, "rows": rows}, fh, indent=2)
-    lines = [
-        "# sj.refine's layouts: dense (F, P) arrays vs the observation list (normalized, squared loss)",
-        "",
-        "Synthetic sequences (sj.bundle.synthetic_sequence), 1e-3 noise, start perturbed by 1%, no mirror; steady "
-        f"state = best of {REPEATS} after a first (compiling) call, sparse times include the host preparation. "
-        f"`auto` uses the sparse layout up to density {AUTO_SPARSE_MAX_DENSITY}. {meta['cpu_count']} CPUs, "
-        f"jax {meta['jax']}; shared machine: load average per row.",
-        "",
-        "| F x P | observations | density | dense s (steps, solver) | sparse s (steps, solver) | dense / sparse | auto picks (s) | compile dense / sparse s | rel. cost diff | load |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        d, s, a = r["dense"], r["sparse"], r["auto"]
-        lines.append(
-            f"| {r['F']} x {r['P']} | {r['observations']:,} | {r['density']:.2f} | {d['steady_s']:.3f} ({d['steps']}, {d['solver']}) | "
-            f"{s['steady_s']:.3f} ({s['steps']}, {s['solver']}) | {r['dense_over_sparse']:.2f} | {a['layout']} ({a['steady_s']:.3f}) | "
-            f"{d['compile_s']:.1f} / {s['compile_s']:.1f} | {r['relative_cost_difference']:.1e} | {r['loadavg'][0]:.1f} |"
-        )
-    with open(f"benchmarks/results/{name}.md", "w") as fh:
-        fh.write("\n".join(lines) + "\n")
+    write("rows", {"meta": meta, "rows": rows})
 
 
 if __name__ == "__main__":

@@ -9,10 +9,9 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow", "tracking"]
-SCRIPTS += ["bundle_layouts", "bundle", "bundle_profile", "bundle_vs_refine", "bundle_ideas"]
-SCRIPTS += ["bundle_ideas_precision"]
-SCRIPTS += ["tracking_profile", "tracking_first_pass", "tracking_temple"]
+#: the benchmarks of benchmarks/README.md (the one-off measurements in experiments/ are run by hand)
+SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow", "tracking", "tracking_temple"]
+SCRIPTS += ["bundle", "bundle_scale", "bundle_vs_refine"]
 
 
 def main(argv: list[str]) -> int:

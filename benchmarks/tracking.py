@@ -43,8 +43,8 @@ def load_now():
 def run_meta(load_before, **extra):
     """A tracking benchmark's JSON ``meta``: machine, versions, OpenCV's threads, load before and after.
 
-    Shared by ``tracking.py``, ``tracking_profile.py``, ``tracking_temple.py`` and
-    ``tracking_two_threads.py``; ``extra`` adds a script's own settings.
+    Shared by ``tracking.py``, ``tracking_temple.py`` and ``experiments/tracking_two_threads.py``;
+    ``extra`` adds a script's own settings.
     """
     import cv2
     import jax

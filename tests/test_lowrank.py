@@ -324,7 +324,7 @@ def dino_success(res):
 def test_dino_twenty_starts_nearly_all_reach_the_optimum():
     """20 random starts on the real benchmark: at least 19 reach the known optimum, each certified.
 
-    (99 of 100 starts reached it in ``benchmarks/results/lowrank_dino_default.json``; the issue asks for 95.)
+    (99 of 100 starts reached it in ``benchmarks/results/lowrank.json``; the issue asks for 95.)
     """
     from sfm_jax.data import dino_matrix
 

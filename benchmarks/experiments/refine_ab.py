@@ -1,7 +1,7 @@
 """Interleaved A/B timing of the dense ``sj.refine`` against an older checkout, robust to machine load.
 
 Two worker processes, one per version (``PYTHONPATH`` = this tree, or ``--old`` = a checkout of an older
-commit, e.g. ``git worktree add /tmp/old a74de87``), each build the same Poelman & Kanade scene (section
+commit, e.g. ``git worktree add ../old COMMIT``), each build the same Poelman & Kanade scene (section
 6.1 motion, depth 5, 2 px noise, paraperspective start), compile, then time one call per round, in the
 order old, new, new, old, ...: ``full`` is the whole eager ``sj.refine(tracks, init, try_mirror=False)``
 (argument checks, layout choice, the compiled program), ``core`` the compiled dense program alone
@@ -12,10 +12,11 @@ limited to one thread in both (the old code did it inside ``refine``, the new on
 
 Usage::
 
-    git worktree add /tmp/old a74de87
-    python benchmarks/refine_ab.py --old /tmp/old --size 500x2000 --rounds 16
+    git worktree add ../old COMMIT
+    python benchmarks/experiments/refine_ab.py --old ../old --size 500x2000 --rounds 16
 
-Writes ``benchmarks/results/refine_ab.json`` and ``refine_ab.md`` (or ``--out``).
+Writes ``benchmarks/results/refine_ab.json`` and ``refine_ab.md``; the two versions are recorded by their
+commits, not by their paths.
 """
 
 from __future__ import annotations
@@ -30,6 +31,18 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+
+
+def _commit(root: str) -> str:
+    """The checked-out commit of ``root`` (``git describe --always --dirty``), or ``unknown``."""
+    try:
+        out = subprocess.run(
+            ["git", "-C", root, "describe", "--always", "--dirty"], capture_output=True, text=True, check=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return out.stdout.strip()
 
 
 def worker(F: int, P: int) -> None:
@@ -92,9 +105,7 @@ def worker(F: int, P: int) -> None:
         jax.block_until_ready(fn().points)
     rec = full()
     print(
-        json.dumps(
-            {"sfm_jax": sj.__file__, "steps": int(rec.stats.num_steps), "cost": float(rec.stats.final_cost)}
-        ),
+        json.dumps({"steps": int(rec.stats.num_steps), "cost": float(rec.stats.final_cost)}),
         flush=True,
     )
     for line in sys.stdin:
@@ -113,7 +124,6 @@ def main(argv=None) -> int:
     ap.add_argument("--old", required=False, help="root of the older checkout (holds sfm_jax/)")
     ap.add_argument("--size", default="500x2000")
     ap.add_argument("--rounds", type=int, default=16)
-    ap.add_argument("--out", default=str(HERE / "results" / "refine_ab"))
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     F, P = (int(x) for x in args.size.split("x"))
@@ -122,7 +132,8 @@ def main(argv=None) -> int:
         return 0
     if not args.old:
         ap.error("--old is required")
-    roots = {"old": str(Path(args.old).resolve()), "new": str(HERE.parent)}
+    roots = {"old": str(Path(args.old).resolve()), "new": str(ROOT)}
+    commits = {k: _commit(r) for k, r in roots.items()}
 
     def start(root):
         env = dict(os.environ, PYTHONPATH=root, OPENBLAS_NUM_THREADS="1")
@@ -162,12 +173,12 @@ def main(argv=None) -> int:
             "cpu_median": statistics.median(cpu),
             "wall_median": statistics.median(wall),
         }
-    out = Path(args.out)
+    out = ROOT / "benchmarks" / "results" / "refine_ab"
     out.parent.mkdir(parents=True, exist_ok=True)
     report = {
         "size": args.size,
         "rounds": args.rounds,
-        "roots": roots,
+        "commits": commits,
         "info": info,
         "loads": loads,
         "summary": summary,
@@ -175,9 +186,9 @@ def main(argv=None) -> int:
     }
     out.with_suffix(".json").write_text(json.dumps(report, indent=1) + "\n")
     lines = [
-        f"# refine A/B, {args.size}, {args.rounds} interleaved rounds (benchmarks/refine_ab.py)",
+        f"# refine A/B, {args.size}, {args.rounds} interleaved rounds (benchmarks/experiments/refine_ab.py)",
         "",
-        f"old = {roots['old']}, new = {roots['new']}; load average {loads[0]} before, {loads[-1]} after.",
+        f"old = {commits['old']}, new = {commits['new']}; load average {loads[0]} before, {loads[-1]} after.",
         "",
         "| part | version | CPU min s | CPU median s | wall min s | wall median s |",
         "|---|---|---|---|---|---|",

@@ -1,7 +1,7 @@
-"""An independent plain-NumPy reference of damped RW2 variable projection on the dinosaur (issue 14).
+"""An independent plain-NumPy reference of damped RW2 variable projection on the dinosaur.
 
-Written from the issue's description of its prototype and from Hong & Fitzgibbon, "Secrets of matrix
-factorization" (ICCV 2015, DRW2P), not from sfm_jax.lowrank: iterate U (m x r), eliminate V column by
+Written from Hong & Fitzgibbon, "Secrets of matrix factorization" (ICCV 2015, DRW2P), not from
+sfm_jax.lowrank, to check the package's engine against: iterate U (m x r), eliminate V column by
 column (per-column least squares), Gauss-Newton matrix RW2
 ``blockdiag_i(V^T D_i V) - sum_j P_j (x) v_j v_j^T`` with the projection constraint
 ``+ projw U U^T (x) I_r`` (the gauge directions ``U X``), Levenberg damping ``+ lam I``, trials until the
@@ -11,7 +11,7 @@ continuation: ``mu |V|^2`` added to the cost, ``mu = mu0 decay^k`` at iteration 
 
 Usage::
 
-    python benchmarks/lowrank_reference.py N "side=cams,lam=1e-4,down=10" "side=points,lam=1e-4,down=3" ...
+    python benchmarks/experiments/lowrank_reference.py N "side=cams,lam=1e-4,down=10" "side=points" ...
 
 Options: ``side`` (``cams``: U is the 72 x 4 image-row factor, as in Hong & Fitzgibbon's code where
 ``m = 72``; ``points``: the transpose, U is the 319 x 4 point factor), ``lam`` (initial damping), ``rel``
@@ -34,7 +34,7 @@ DINO_RMS = 1.084673
 
 def load():
     here = os.path.dirname(os.path.abspath(__file__))
-    W = np.loadtxt(os.path.join(here, "..", "sfm_jax", "data", "dino.txt"))
+    W = np.loadtxt(os.path.join(here, "..", "..", "sfm_jax", "data", "dino.txt"))
     return W, W != 0
 
 

@@ -9,9 +9,9 @@ Without redetection the halves are independent, so the tracks are the same as on
 
 Usage::
 
-    python benchmarks/tracking_two_threads.py [--repeats 3]
+    python benchmarks/experiments/tracking_two_threads.py [--repeats 3]
 
-Writes ``results/tracking_two_threads.json`` and ``.md``.
+Writes ``benchmarks/results/tracking_two_threads.json`` and ``.md``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-RESULTS = HERE / "results"
+RESULTS = HERE.parent / "results"
 SETTINGS = [(7, 2), (15, 3)]
 
 
@@ -44,7 +44,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(HERE))
+    sys.path.insert(0, str(HERE.parent))  # benchmarks/tracking.py
     import cv2
     import tracking as bench
 
@@ -91,7 +91,7 @@ def main(argv=None):
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "tracking_two_threads.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     lines = [
-        "# `track` on two halves of the hotel points in two threads (benchmarks/tracking_two_threads.py)",
+        "# `track` on two halves of the hotel points in two threads (benchmarks/experiments/tracking_two_threads.py)",
         "",
         f"{meta['cpus']} CPUs, load {load0[0]:.2f} before and {meta['load_after'][0]:.2f} after, jax "
         f"{meta['jax']}, OpenCV {meta['opencv']} (2 threads). 555 points, 51 frames, no checks; best of "

@@ -1,0 +1,54 @@
+"""The committed benchmark results: one current result per script, named after it, with no scratch paths.
+
+Benchmarks are not run here (no timing is asserted in the test suite); these tests check the files the docs
+site reads its figures from (docs/hooks.py).
+"""
+
+import importlib.util
+import json
+import re
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "benchmarks"
+RESULTS = BENCH / "results"
+
+# Paths of temporary folders on Linux, macOS and Windows, and the one of this machine.
+_TEMP = re.compile(r"(?:^|[\"'\s(=])(?:/tmp/|/var/tmp/|/var/folders/|/private/var/folders/)|\\Temp\\|\\tmp\\")
+
+
+def _scripts() -> set[str]:
+    folders = (BENCH, BENCH / "experiments")
+    return {p.stem for d in folders for p in d.glob("*.py") if not p.stem.startswith("_")}
+
+
+def test_every_result_is_named_after_a_script():
+    scripts = _scripts()
+    files = sorted(p for p in RESULTS.iterdir() if not p.name.startswith("."))
+    assert files, "benchmarks/results/ is empty"
+    orphans = [p.name for p in files if p.stem not in scripts or p.suffix not in (".json", ".md")]
+    assert not orphans, f"results without a benchmark script of that name: {orphans}"
+
+
+def test_results_hold_no_temporary_paths():
+    own = tempfile.gettempdir().rstrip("/\\")
+    for path in sorted(RESULTS.iterdir()):
+        text = path.read_text()
+        assert not _TEMP.search(text), f"{path.name} holds a temporary-folder path"
+        if own not in ("", "/tmp"):
+            assert own not in text, f"{path.name} holds this machine's temporary folder {own}"
+
+
+def test_results_json_parse():
+    for path in sorted(RESULTS.glob("*.json")):
+        assert isinstance(json.loads(path.read_text()), dict), path.name
+
+
+def test_run_all_lists_existing_scripts():
+    spec = importlib.util.spec_from_file_location("benchmarks_run_all", BENCH / "run_all.py")
+    assert spec is not None and spec.loader is not None
+    run_all = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_all)
+    missing = [n for n in run_all.SCRIPTS if not (BENCH / f"{n}.py").exists()]
+    assert run_all.SCRIPTS and not missing, missing

@@ -9,20 +9,34 @@
   theorem, lemma and section of the three papers that a public docstring of ``sfm_jax`` cites, with the
   objects that cite it (see :func:`equation_map`).
 
-Also used by tests/test_docs.py, which checks the map against the docstrings without building the site.
+* ``<!-- figure STEM:KEY -->`` becomes one figure of the committed benchmark results
+  ``benchmarks/results/STEM.json``, formatted (see :data:`FIGURES` for the keys of each file), and
+  ``<!-- results-table STEM -->`` that file's table (``STEM.md``). A key or a file that does not exist
+  fails the build, so no page can quote a number that the results do not hold, and no two pages can
+  disagree.
+
+Also used by tests/test_docs.py, which checks the map against the docstrings and the figures against
+the pages without building the site.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
 import inspect
 import io
+import json
+import math
 import re
+from collections.abc import Callable
 from contextlib import redirect_stdout
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
 _INCLUDE = re.compile(r"<!-- include (?P<path>\S+)(?: skip=(?P<skip>\d+))? -->")
+FIGURE = re.compile(r"<!-- figure (?P<stem>[\w-]+):(?P<key>[\w.,/+-]+) -->")
+RESULTS_TABLE = re.compile(r"<!-- results-table (?P<stem>[\w-]+) -->")
 
 # Public modules whose docstrings are scanned (the integrator adds new modules here, one name each; a name
 # that does not import yet is skipped).
@@ -230,9 +244,315 @@ def include(path: str, skip: int = 0) -> str:
     return "\n".join(out)
 
 
+# ---------------------------------------------------------------------------------------------------------
+# Benchmark figures: each results file's figures, by key, formatted as the pages quote them.
+
+
+class FigureError(KeyError):
+    """A page asks for a results file or a figure that does not exist (fails the build)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def num(x: float, digits: int = 3) -> str:
+    """``x`` to ``digits`` significant digits (no fewer integer digits), with thousands separators."""
+    if x == 0 or not math.isfinite(x):
+        return f"{x:g}"
+    decimals = max(digits - 1 - math.floor(math.log10(abs(x))), 0)
+    return f"{x:,.{decimals}f}"
+
+
+def times(x: float, digits: int = 2) -> str:
+    """A ratio as ``"3.1x"`` (``digits`` significant digits, at least one decimal below 100)."""
+    return num(x, digits) + "x" if x >= 10 else f"{x:.{max(digits - 1, 1)}f}x"
+
+
+def pct(x: float, digits: int = 3) -> str:
+    """A fraction as a percentage: ``0.0267`` -> ``"2.67%"``."""
+    return num(100 * x, digits) + "%"
+
+
+def _one(rows: list[dict], **match) -> dict:
+    found = [r for r in rows if all(r.get(k) == v for k, v in match.items())]
+    if len(found) != 1:
+        raise FigureError(f"{len(found)} rows match {match}")
+    return found[0]
+
+
+def _factorization(d: dict) -> dict[str, str]:
+    out = {}
+    for r in d["results"]:
+        m = r["model"]
+        out |= {
+            f"{m}.scenes_per_s": num(r["jax_scenes_per_s"], 4),
+            f"{m}.numpy_scenes_per_s": num(r["numpy_scenes_per_s"]),
+            f"{m}.speedup": times(r["speedup"]),
+            f"{m}.compile_s": num(r["jax_compile_s"], 2),
+            f"{m}.ms_per_scene": num(1e3 / r["jax_scenes_per_s"], 2),
+            f"{m}.numpy_ms_per_scene": num(1e3 / r["numpy_scenes_per_s"], 2),
+        }
+    return out
+
+
+def _refine(d: dict) -> dict[str, str]:
+    out = {}
+    runs = d["runs"]
+    for r in runs:
+        key = f"{r['size']}.{r['solver']}"
+        out[f"{key}.steady_s"] = num(r["steady_s"], 2)
+        out[f"{key}.iterations"] = str(r["iterations"])
+        if r["solver"] == "joint":
+            out[f"{key}.compile_s"] = num(r["compile_s"], 2)
+            out[f"{key}.one_shot_s"] = num(r["one_shot_s"], 2)
+            out[f"{key}.second_process_s"] = num(r["second_process"]["one_shot_s"], 2)
+            out[f"{key}.peak_rss_gb"] = num(r["peak_rss_mb"] / 1024, 2)
+    for size in {r["size"] for r in runs}:
+        joint = _one(runs, size=size, solver="joint")["steady_s"]
+        for base in ("ceres", "scipy", "alternating"):
+            rows = [r for r in runs if r["size"] == size and r["solver"] == base]
+            if rows:
+                out[f"{size}.{base}.ratio"] = times(rows[0]["steady_s"] / joint)
+    return out
+
+
+def _bundle(d: dict) -> dict[str, str]:
+    out = {}
+    rows = [r | {"steady_s": r.get("steady_s", r.get("ceres_total_s"))} for r in d["rows"]]
+    for problem in dict.fromkeys(r["problem"] for r in rows):
+        sel = [r for r in rows if r["problem"] == problem]
+        ours = [r for r in sel if r["solver"].startswith("sfm_jax")]
+        ceres = [r for r in sel if r["solver"].startswith("Ceres")]
+        best, best_ceres = min(ours, key=lambda r: r["steady_s"]), min(ceres, key=lambda r: r["steady_s"])
+        p = problem
+        out |= {
+            f"{p}.best": best["solver"].removeprefix("sfm_jax "),
+            f"{p}.best_s": num(best["steady_s"], 3),
+            f"{p}.best_ceres": best_ceres["solver"].removeprefix("Ceres ").split(" ")[0],
+            f"{p}.best_ceres_s": num(best_ceres["steady_s"], 3),
+            f"{p}.ratio": times(best_ceres["steady_s"] / best["steady_s"], 3),
+            f"{p}.best_cost": f"{best['final_cost']:,.2f}",
+            f"{p}.ceres_cost": f"{best_ceres['final_cost']:,.2f}",
+            f"{p}.initial_cost": f"{best['initial_cost']:,.0f}",
+            f"{p}.best_iterations": str(best["iterations"]),
+            f"{p}.best_ceres_iterations": str(best_ceres["iterations"]),
+        }
+        for r in sel:
+            name = r["solver"].removeprefix("sfm_jax ").removeprefix("Ceres ").split(" ")[0]
+            out[f"{p}.{name}.steady_s"] = num(r["steady_s"], 3)
+            out[f"{p}.{name}.iterations"] = str(r["iterations"])
+            out[f"{p}.{name}.final_cost"] = f"{r['final_cost']:,.2f}"
+            if r in ours:
+                out[f"{p}.{name}.ratio"] = times(best_ceres["steady_s"] / r["steady_s"], 3)
+                out[f"{p}.{name}.compile_s"] = num(r["compile_s"], 2)
+                out[f"{p}.{name}.second_process_s"] = num(r["second_process_s"], 2)
+        compiles = [r["compile_s"] for r in ours]
+        out[f"{p}.compile_range_s"] = f"{num(min(compiles), 2)}-{num(max(compiles), 2)}"
+    return out
+
+
+def _bundle_scale(d: dict) -> dict[str, str]:
+    rows = d["rows"]
+    last = rows[-1]
+    out = {
+        "slope": f"{d['slope']:.2f}",
+        "max_observations": num(last["observations"] / 1e6, 2) + " million",
+        "max_s_per_iteration": num(last["s_per_lm_iteration"], 3),
+        "max_peak_rss_gb": num(last["peak_rss_mb"] / 1024, 2),
+    }
+    for r in rows:
+        out[f"{round(r['requested'] / 1e3)}k.s_per_iteration"] = num(r["s_per_lm_iteration"], 2)
+    return out
+
+
+def _bundle_vs_refine(d: dict) -> dict[str, str]:
+    out = {"auto_density": str(d["meta"]["AUTO_SPARSE_MAX_DENSITY"])}
+    for r in d["rows"]:
+        key = f"{r['F']}x{r['P']}.{round(100 * r['density'])}"
+        out[f"{key}.dense_s"] = num(r["dense"]["steady_s"], 2)
+        out[f"{key}.sparse_s"] = num(r["sparse"]["steady_s"], 2)
+        ratio = r["dense_over_sparse"]
+        out[f"{key}.faster"] = ("sparse " + times(ratio)) if ratio >= 1 else ("dense " + times(1 / ratio))
+    for r in d.get("memory", {}).get("rows", []):
+        out[f"memory.{r['layout']}.peak_rss_mb"] = f"{r['peak_rss_mb']:,.0f}"
+    return out
+
+
+def _studies(d: dict) -> dict[str, str]:
+    out = {}
+    for name, st in d["studies"].items():
+        out |= {
+            f"{name}.steady_s": num(st["sfm_jax"]["steady_s"], 3),
+            f"{name}.compile_s": num(st["sfm_jax"]["compile_s"], 3),
+            f"{name}.numpy_s": num(st["numpy_scipy"]["estimated_total_s"], 3),
+            f"{name}.speedup": times(st["speedup"]),
+        }
+    return out
+
+
+def _lowrank(d: dict) -> dict[str, str]:
+    out = {}
+    for name, p in d["problems"].items():
+        out[f"{name}.best_rms"] = f"{p['best_rms']:.6f}"
+        if p.get("best_affine_rms"):
+            out[f"{name}.best_affine_rms"] = f"{p['best_affine_rms']:.6f}"
+        for r in p["rows"]:
+            m = r["method"]
+            key = (
+                "default"
+                if "default: DRW2P" in m
+                else "vmapped"
+                if "vmapped" in m
+                else "previous"
+                if "previous engine" in m
+                else "affine"
+                if "affine_low_rank" in m
+                else "als"
+                if "ALS" in m
+                else "scipy"
+            )
+            out |= {
+                f"{name}.{key}.reached": f"{r['reached']} of {r['starts']}",
+                f"{name}.{key}.per_start_s": num(r["per_start_s"], 2),
+            }
+            if "per_start_cpu_s" in r:
+                out[f"{name}.{key}.per_start_cpu_s"] = num(r["per_start_cpu_s"], 2)
+            if "compile_s" in r and r["compile_s"] is not None:
+                out[f"{name}.{key}.compile_s"] = num(r["compile_s"], 2)
+            if "median_iterations" in r:
+                out[f"{name}.{key}.median_iterations"] = f"{r['median_iterations']:.0f}"
+            if "best_rms" in r:
+                out[f"{name}.{key}.best_rms"] = f"{r['best_rms']:.4f}"
+    return out
+
+
+def _flow(d: dict) -> dict[str, str]:
+    out = {}
+    for r in d["rows"]:
+        key = r["task"].split(",")[0].split(" ")[0]
+        out[f"{key}.steady_ms"] = num(1e3 * r["steady_s"], 2)
+        if r.get("baseline_s"):
+            out[f"{key}.baseline_ms"] = num(1e3 * r["baseline_s"], 2)
+            out[f"{key}.speedup"] = times(r["baseline_s"] / r["steady_s"])
+    return out
+
+
+def _tracking(d: dict) -> dict[str, str]:
+    out = {}
+    hotel = d["hotel"]
+    for r in hotel:
+        key = f"{r['window']}/{r['levels']}"
+        who = "opencv" if r["tracker"] == "opencv" else ("sfm_jax" if r["checks"] == "none" else "sfm_jax_fb")
+        k = f"{key}.{who}"
+        out |= {
+            f"{k}.ms": num(1e3 * r["steady_s"], 3),
+            f"{k}.cpu_ms": num(1e3 * r["steady_cpu_s"], 3),
+            f"{k}.median_px": f"{r['median_px']:.3f}",
+            f"{k}.p95_px": f"{r['p95_px']:.3f}",
+            f"{k}.within_1px": pct(r["within_1px"]),
+        }
+        if r["tracker"] != "opencv":
+            out[f"{k}.ratio"] = times(r["ratio_to_opencv"])
+            out[f"{k}.cpu_ratio"] = times(r["cpu_ratio_to_opencv"])
+    compiles = [r["compile_s"] for r in hotel if r["compile_s"] is not None]
+    out["compile_range_s"] = f"{num(min(compiles), 2)}-{num(max(compiles), 2)}"
+    return out
+
+
+def _tracking_temple(d: dict) -> dict[str, str]:
+    out = {}
+    for r in d["rows"]:
+        k = f"{r['tracker'].lower()}.{r['loss']}"
+        out |= {
+            f"{k}.position": pct(r["refined_position"]),
+            f"{k}.position_max": pct(r["refined_position_max"], 2),
+            f"{k}.rotation_deg": f"{r['refined_rotation_deg']:.2f}",
+            f"{k}.factorization_position": pct(r["factorization_position"]),
+            f"{k}.rms_px": f"{r['rms_px']:.2f}",
+        }
+        t = r["tracker"].lower()
+        out |= {
+            f"{t}.tracks": f"{r['tracks']:,}",
+            f"{t}.median_length": f"{r['median_length']:.0f}",
+            f"{t}.sampson_median_px": f"{r['sampson_median_px']:.3f}",
+            f"{t}.sampson_p90_px": f"{r['sampson_p90_px']:.2f}",
+            f"{t}.track_s": num(r["track_s"], 3),
+        }
+    return out
+
+
+def _tracking_two_threads(d: dict) -> dict[str, str]:
+    out = {}
+    for r in d["rows"]:
+        k = f"{r['window']}/{r['levels']}"
+        one, two, cv = r["one call"]["wall_ms"], r["two threads"]["wall_ms"], r["opencv"]["wall_ms"]
+        out |= {
+            f"{k}.one_call_ms": num(one, 3),
+            f"{k}.two_threads_ms": num(two, 3),
+            f"{k}.opencv_ms": num(cv, 3),
+            f"{k}.ratio": times(two / cv),
+            f"{k}.cpu_over_wall": f"{r['one call']['cpu_ms'] / one:.1f}",
+        }
+    return out
+
+
+#: ``{results stem: function of its JSON -> {key: formatted figure}}``. A page quotes a figure as
+#: ``<!-- figure STEM:KEY -->``; ``python docs/hooks.py STEM`` lists the keys of a file.
+FIGURES: dict[str, Callable[[dict], dict[str, str]]] = {
+    "factorization": _factorization,
+    "refine": _refine,
+    "bundle": _bundle,
+    "bundle_scale": _bundle_scale,
+    "bundle_vs_refine": _bundle_vs_refine,
+    "studies": _studies,
+    "lowrank": _lowrank,
+    "flow": _flow,
+    "tracking": _tracking,
+    "tracking_temple": _tracking_temple,
+    "tracking_two_threads": _tracking_two_threads,
+}
+
+
+@functools.cache
+def figures(stem: str) -> dict[str, str]:
+    """Every figure of ``benchmarks/results/STEM.json``, by key."""
+    path = RESULTS / f"{stem}.json"
+    if stem not in FIGURES or not path.exists():
+        raise FigureError(f"no benchmark results {path.relative_to(ROOT)} in docs/hooks.py FIGURES")
+    return FIGURES[stem](json.loads(path.read_text()))
+
+
+def figure(stem: str, key: str) -> str:
+    """One figure; a :class:`FigureError` naming the known keys if ``key`` is not one."""
+    table = figures(stem)
+    if key not in table:
+        near = [k for k in table if k.split(".")[0] == key.split(".")[0]] or list(table)
+        raise FigureError(f"<!-- figure {stem}:{key} -->: no such figure; {stem} has {', '.join(near[:40])}")
+    return table[key]
+
+
+def results_table(stem: str) -> str:
+    """``benchmarks/results/STEM.md``, headings one level deeper."""
+    if not (RESULTS / f"{stem}.md").exists():
+        raise FigureError(f"<!-- results-table {stem} -->: no benchmarks/results/{stem}.md")
+    return include(f"benchmarks/results/{stem}.md")
+
+
+def fill_figures(markdown: str) -> str:
+    """Replace the figure and results-table placeholders of a page."""
+    markdown = RESULTS_TABLE.sub(lambda m: results_table(m["stem"]), markdown)
+    return FIGURE.sub(lambda m: figure(m["stem"], m["key"]), markdown)
+
+
 def on_page_markdown(markdown: str, page, config, files) -> str:
     """Fill the generated sections of a page."""
     markdown = _INCLUDE.sub(lambda m: include(m["path"], int(m["skip"] or 0)), markdown)
+    try:
+        markdown = fill_figures(markdown)
+    except FigureError as err:
+        from mkdocs.exceptions import PluginError
+
+        raise PluginError(f"{page.file.src_path}: {err}") from err
     if "<!-- cli-reference -->" in markdown:
         with redirect_stdout(io.StringIO()):
             markdown = markdown.replace("<!-- cli-reference -->", cli_reference_markdown())
@@ -247,3 +567,11 @@ _ROLE = re.compile(r":(?:func|class|meth|mod|attr|data|exc|obj):(?=<code>)")
 def on_page_content(html: str, page, config, files) -> str:
     """Drop the Sphinx roles (``:func:``, ``:class:``, ...) the docstrings use in front of code spans."""
     return _ROLE.sub("", html)
+
+
+if __name__ == "__main__":
+    import sys
+
+    for stem in sys.argv[1:] or FIGURES:
+        for key, value in figures(stem).items():
+            print(f"<!-- figure {stem}:{key} -->  {value}")

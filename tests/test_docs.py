@@ -53,3 +53,50 @@ def test_cli_reference_covers_every_command(hooks):
 def test_include_demotes_headings(hooks, tmp_path):
     text = hooks.include("benchmarks/results/refine.md")
     assert text.startswith("## ") and "\n# " not in text
+
+
+# ---- benchmark figures (docs/hooks.py FIGURES): generated from benchmarks/results/*.json at build time
+
+PAGES = sorted((ROOT / "docs").rglob("*.md")) + [ROOT / "README.md", ROOT / "benchmarks" / "README.md"]
+
+
+def test_every_results_file_has_figures_that_compute(hooks):
+    for stem in hooks.FIGURES:
+        table = hooks.figures(stem)
+        assert table and all(isinstance(v, str) and v for v in table.values()), stem
+
+
+def test_every_figure_placeholder_resolves(hooks):
+    used = 0
+    for page in PAGES:
+        text = page.read_text()
+        used += len(hooks.FIGURE.findall(text)) + len(hooks.RESULTS_TABLE.findall(text))
+        filled = hooks.fill_figures(text)  # raises FigureError on an unknown file or key
+        assert "<!-- figure" not in filled and "<!-- results-table" not in filled, page.name
+    assert used > 0
+
+
+def test_a_missing_figure_fails(hooks):
+    with pytest.raises(hooks.FigureError, match="no such figure"):
+        hooks.fill_figures("<!-- figure bundle:problem-49.no_such_key -->")
+    with pytest.raises(hooks.FigureError, match="no benchmark results"):
+        hooks.fill_figures("<!-- figure no_such_benchmark:x -->")
+    with pytest.raises(hooks.FigureError, match="results-table"):
+        hooks.fill_figures("<!-- results-table no_such_benchmark -->")
+
+
+def _specific(value: str) -> bool:
+    """A figure specific enough that finding it in a page means it was copied there by hand."""
+    digits = sum(c.isdigit() for c in value)
+    return digits >= 3 or (digits >= 2 and value[-1] in "x%")
+
+
+def test_no_page_hard_codes_a_benchmark_figure(hooks):
+    import re
+
+    values = {v for stem in hooks.FIGURES for v in hooks.figures(stem).values() if _specific(v)}
+    for page in PAGES:
+        text = hooks.FIGURE.sub("", page.read_text())
+        text = re.sub(r"<!--.*?-->", "", text, flags=re.S)
+        found = sorted(v for v in values if re.search(rf"(?<![\w.,]){re.escape(v)}(?![\w]|\.\d|,\d)", text))
+        assert not found, f"{page.relative_to(ROOT)} quotes benchmark figures by hand: {found}"

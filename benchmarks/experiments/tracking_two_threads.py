@@ -91,7 +91,8 @@ def main(argv=None):
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "tracking_two_threads.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     lines = [
-        "# `track` on two halves of the hotel points in two threads (benchmarks/experiments/tracking_two_threads.py)",
+        "# `track` on two halves of the hotel points in two threads "
+        "(benchmarks/experiments/tracking_two_threads.py)",
         "",
         f"{meta['cpus']} CPUs, load {load0[0]:.2f} before and {meta['load_after'][0]:.2f} after, jax "
         f"{meta['jax']}, OpenCV {meta['opencv']} (2 threads). 555 points, 51 frames, no checks; best of "

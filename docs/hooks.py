@@ -342,6 +342,7 @@ def _bundle(d: dict) -> dict[str, str]:
             out[f"{p}.{name}.steady_s"] = num(r["steady_s"], 3)
             out[f"{p}.{name}.iterations"] = str(r["iterations"])
             out[f"{p}.{name}.final_cost"] = f"{r['final_cost']:,.2f}"
+            out[f"{p}.{name}.above_ceres"] = f"{r['final_cost'] / best_ceres['final_cost'] - 1:.1e}"
             if r in ours:
                 out[f"{p}.{name}.ratio"] = times(best_ceres["steady_s"] / r["steady_s"], 3)
                 out[f"{p}.{name}.compile_s"] = num(r["compile_s"], 2)

@@ -85,18 +85,29 @@ def test_a_missing_figure_fails(hooks):
         hooks.fill_figures("<!-- results-table no_such_benchmark -->")
 
 
-def _specific(value: str) -> bool:
-    """A figure specific enough that finding it in a page means it was copied there by hand."""
+def _pattern(value: str) -> str | None:
+    """How a figure would read if a page copied it by hand, or None if it is too common to tell.
+
+    Decimals with 3+ digits, ratios and percentages as they are; integers (also sizes, counts and
+    iteration numbers) only with a unit of time, memory or throughput after them.
+    """
+    import re
+
     digits = sum(c.isdigit() for c in value)
-    return digits >= 3 or (digits >= 2 and value[-1] in "x%")
+    if re.fullmatch(r"[\d,]+", value):
+        return rf"(?<![\w.,]){re.escape(value)} (?:ms|MB|GB|s|scenes/s)\b"
+    if digits >= 3 or (digits >= 2 and value[-1] in "x%"):
+        return rf"(?<![\w.,]){re.escape(value)}(?![\w]|\.\d|,\d)"
+    return None
 
 
 def test_no_page_hard_codes_a_benchmark_figure(hooks):
     import re
 
-    values = {v for stem in hooks.FIGURES for v in hooks.figures(stem).values() if _specific(v)}
+    values = {v for stem in hooks.FIGURES for v in hooks.figures(stem).values()}
+    patterns = {v: p for v in values if (p := _pattern(v))}
     for page in PAGES:
         text = hooks.FIGURE.sub("", page.read_text())
         text = re.sub(r"<!--.*?-->", "", text, flags=re.S)
-        found = sorted(v for v in values if re.search(rf"(?<![\w.,]){re.escape(v)}(?![\w]|\.\d|,\d)", text))
+        found = sorted(v for v, p in patterns.items() if re.search(p, text))
         assert not found, f"{page.relative_to(ROOT)} quotes benchmark figures by hand: {found}"

@@ -22,6 +22,7 @@ hooks:
 
 exclude_docs: |
   hooks.py
+  assets/mathjax/README.md
   notebooks/.ipynb_checkpoints/
 
 markdown_extensions:
@@ -34,8 +35,9 @@ markdown_extensions:
   - pymdownx.arithmatex:
       generic: true
 
-extra_javascript:
-  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+extra_javascript:                 # MathJax is shipped in docs/assets/mathjax (its README): no network needed
+  - javascripts/mathjax.js
+  - assets/mathjax/tex-chtml.js
 
 plugins:
   - search

@@ -69,34 +69,37 @@ plugins:
 # their group (docs/api/*.md), and the module name in MODULES of docs/hooks.py for the equation map.
 nav:
   - Home: index.md
-  - Getting started: getting_started.md
-  - Conventions: conventions.md
-  - Guides:
-      - Command line: cli.md
-      - Files and shipped data: files.md
-      - Studies on many hosts: distributed.md
-      - Bundle adjustment and BAL: bundle_adjustment.md
-      - Feature tracking, images to cameras: tracking.md
-      - Missing data: missing_data.md
-      - Failures and readable results: failures.md
-      - Package layout: layout.md
-  - Examples:
+  - Tutorials:
+      - Getting started: getting_started.md
       - Experiment design by gradient descent: notebooks/experiment_design.ipynb
       - "Fig. 5: the factorization methods": notebooks/factorization_methods.ipynb
       - "Fig. 6 and first-order noise": notebooks/noise_study.ipynb
       - Mirror pair and uniqueness: notebooks/mirror_and_uniqueness.ipynb
       - Planar flow (Kanatani): notebooks/kanatani_flow.ipynb
       - The CMU hotel sequence: notebooks/hotel.ipynb
-  - API reference:
-      - api/index.md
-      - Core, cameras and rotations: api/core.md
-      - Factorization: api/factorization.md
-      - Refinement: api/refine.md
-      - Uniqueness: api/uniqueness.md
-      - Planar flow: api/flow.md
-      - Synthetic scenes and metrics: api/synthetic.md
-      - Sensitivity: api/sensitivity.md
-      - Studies: api/studies.md
-      - Files, data, plots, CLI: api/io.md
-  - Benchmarks: benchmarks.md
-  - Papers: papers.md
+  - Guides:
+      - Bundle adjustment and BAL: bundle_adjustment.md
+      - Feature tracking, images to cameras: tracking.md
+      - Missing data: missing_data.md
+      - Failures and readable results: failures.md
+      - Studies on many hosts: distributed.md
+  - Reference:
+      - API:
+          - api/index.md
+          - Core, cameras and rotations: api/core.md
+          - Factorization: api/factorization.md
+          - Refinement: api/refine.md
+          - Uniqueness: api/uniqueness.md
+          - Planar flow: api/flow.md
+          - Synthetic scenes and metrics: api/synthetic.md
+          - Sensitivity: api/sensitivity.md
+          - Studies: api/studies.md
+          - Files, data, plots, CLI: api/io.md
+      - Command line: cli.md
+      - Files and shipped data: files.md
+      - Conventions and equations: conventions.md
+      - Papers and the equation map: papers.md
+  - Development:
+      - Package layout: layout.md
+      - Benchmarks: benchmarks.md
+      - Test suite: testing.md

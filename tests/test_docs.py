@@ -85,29 +85,38 @@ def test_a_missing_figure_fails(hooks):
         hooks.fill_figures("<!-- results-table no_such_benchmark -->")
 
 
-def _pattern(value: str) -> str | None:
-    """How a figure would read if a page copied it by hand, or None if it is too common to tell.
+def _pattern(value: str) -> str:
+    """How a figure would read if a page copied it by hand.
 
-    Decimals with 3+ digits, ratios and percentages as they are; integers (also sizes, counts and
-    iteration numbers) only with a unit of time, memory or throughput after them.
+    Numbers of 3+ significant digits, ratios and percentages as they are; integers and shorter numbers
+    (also sizes, counts and iteration numbers) only with a unit of time, memory or throughput after them.
     """
     import re
 
-    digits = sum(c.isdigit() for c in value)
-    if re.fullmatch(r"[\d,]+", value):
-        return rf"(?<![\w.,]){re.escape(value)} (?:ms|MB|GB|s|scenes/s)\b"
-    if digits >= 3 or (digits >= 2 and value[-1] in "x%"):
+    significant = sum(c.isdigit() for c in re.sub(r"^[0.,]+", "", value))
+    if value[-1] in "x%" or (significant >= 3 and not re.fullmatch(r"[\d,]+", value)):
         return rf"(?<![\w.,]){re.escape(value)}(?![\w]|\.\d|,\d)"
-    return None
+    return rf"(?<![\w.,]){re.escape(value)} (?:ms|MB|GB|s|scenes/s)\b"
 
 
 def test_no_page_hard_codes_a_benchmark_figure(hooks):
     import re
 
     values = {v for stem in hooks.FIGURES for v in hooks.figures(stem).values()}
-    patterns = {v: p for v in values if (p := _pattern(v))}
+    patterns = {v: _pattern(v) for v in values}
     for page in PAGES:
         text = hooks.FIGURE.sub("", page.read_text())
         text = re.sub(r"<!--.*?-->", "", text, flags=re.S)
         found = sorted(v for v, p in patterns.items() if re.search(p, text))
         assert not found, f"{page.relative_to(ROOT)} quotes benchmark figures by hand: {found}"
+
+
+def test_hand_copied_figures_are_recognised():
+    import re
+
+    assert re.search(_pattern("0.389"), "problem-49 in 0.389 s")
+    assert re.search(_pattern("3.14x"), "that is 3.14x Ceres")
+    assert re.search(_pattern("351"), "sfm_jax 351 ms")
+    assert not re.search(_pattern("351"), "351 points")
+    assert not re.search(_pattern("0.20"), "the 0.20 m object")
+    assert not re.search(_pattern("0.389"), "13,308.3891")

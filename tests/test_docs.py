@@ -83,6 +83,14 @@ def test_a_missing_figure_fails(hooks):
         hooks.fill_figures("<!-- figure no_such_benchmark:x -->")
     with pytest.raises(hooks.FigureError, match="results-table"):
         hooks.fill_figures("<!-- results-table no_such_benchmark -->")
+    # in the build, the hook turns it into mkdocs' PluginError naming the page: mkdocs build stops
+    from types import SimpleNamespace
+
+    from mkdocs.exceptions import PluginError
+
+    page = SimpleNamespace(file=SimpleNamespace(src_path="x.md"))
+    with pytest.raises(PluginError, match="x.md"):
+        hooks.on_page_markdown("<!-- figure bundle:no_such_key -->", page, None, None)
 
 
 def _pattern(value: str) -> str:

@@ -53,3 +53,78 @@ def test_cli_reference_covers_every_command(hooks):
 def test_include_demotes_headings(hooks, tmp_path):
     text = hooks.include("benchmarks/results/refine.md")
     assert text.startswith("## ") and "\n# " not in text
+
+
+# ---- benchmark figures (docs/hooks.py FIGURES): generated from benchmarks/results/*.json at build time
+
+PAGES = sorted((ROOT / "docs").rglob("*.md")) + [ROOT / "README.md", ROOT / "benchmarks" / "README.md"]
+
+
+def test_every_results_file_has_figures_that_compute(hooks):
+    for stem in hooks.FIGURES:
+        table = hooks.figures(stem)
+        assert table and all(isinstance(v, str) and v for v in table.values()), stem
+
+
+def test_every_figure_placeholder_resolves(hooks):
+    used = 0
+    for page in PAGES:
+        text = page.read_text()
+        used += len(hooks.FIGURE.findall(text)) + len(hooks.RESULTS_TABLE.findall(text))
+        filled = hooks.fill_figures(text)  # raises FigureError on an unknown file or key
+        assert "<!-- figure" not in filled and "<!-- results-table" not in filled, page.name
+    assert used > 0
+
+
+def test_a_missing_figure_fails(hooks):
+    with pytest.raises(hooks.FigureError, match="no such figure"):
+        hooks.fill_figures("<!-- figure bundle:problem-49.no_such_key -->")
+    with pytest.raises(hooks.FigureError, match="no benchmark results"):
+        hooks.fill_figures("<!-- figure no_such_benchmark:x -->")
+    with pytest.raises(hooks.FigureError, match="results-table"):
+        hooks.fill_figures("<!-- results-table no_such_benchmark -->")
+    # in the build, the hook turns it into mkdocs' PluginError naming the page: mkdocs build stops
+    from types import SimpleNamespace
+
+    from mkdocs.exceptions import PluginError
+
+    page = SimpleNamespace(file=SimpleNamespace(src_path="x.md"))
+    with pytest.raises(PluginError, match="x.md"):
+        hooks.on_page_markdown("<!-- figure bundle:no_such_key -->", page, None, None)
+
+
+def _pattern(value: str) -> str:
+    """How a figure would read if a page copied it by hand.
+
+    Numbers of 3+ significant digits, ratios and percentages as they are; integers and shorter numbers
+    (also sizes, counts and iteration numbers) only with a unit of time, memory or throughput after them.
+    """
+    import re
+
+    significant = sum(c.isdigit() for c in re.sub(r"^[0.,]+", "", value))
+    if value[-1] in "x%" or (significant >= 3 and not re.fullmatch(r"[\d,]+", value)):
+        return rf"(?<![\w.,]){re.escape(value)}(?![\w]|\.\d|,\d)"
+    return rf"(?<![\w.,]){re.escape(value)} (?:ms|MB|GB|s|scenes/s)\b"
+
+
+def test_no_page_hard_codes_a_benchmark_figure(hooks):
+    import re
+
+    values = {v for stem in hooks.FIGURES for v in hooks.figures(stem).values()}
+    patterns = {v: _pattern(v) for v in values}
+    for page in PAGES:
+        text = hooks.FIGURE.sub("", page.read_text())
+        text = re.sub(r"<!--.*?-->", "", text, flags=re.S)
+        found = sorted(v for v, p in patterns.items() if re.search(p, text))
+        assert not found, f"{page.relative_to(ROOT)} quotes benchmark figures by hand: {found}"
+
+
+def test_hand_copied_figures_are_recognised():
+    import re
+
+    assert re.search(_pattern("0.389"), "problem-49 in 0.389 s")
+    assert re.search(_pattern("3.14x"), "that is 3.14x Ceres")
+    assert re.search(_pattern("351"), "sfm_jax 351 ms")
+    assert not re.search(_pattern("351"), "351 points")
+    assert not re.search(_pattern("0.20"), "the 0.20 m object")
+    assert not re.search(_pattern("0.389"), "13,308.3891")

@@ -46,7 +46,7 @@ def _setup():
     import sfm_jax as sj
     from sfm_jax.bundle import _linear as ln
     from sfm_jax.bundle import _solve as so
-    from sfm_jax.camera_models import get_model
+    from sfm_jax.intrinsics import get_model
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -49,7 +49,7 @@ MODULES = (
     "sfm_jax.cli",
     "sfm_jax.bundle",
     "sfm_jax.tracking",
-    "sfm_jax.camera_models",
+    "sfm_jax.intrinsics",
     "sfm_jax.runtime",
     "sfm_jax.gauge",
 )

@@ -12,12 +12,12 @@ from importlib.metadata import version as _version
 
 from . import bundle as bundle
 from . import calibration as calibration
-from . import camera_models as camera_models
 from . import cli as cli
 from . import data as data
 from . import factorization as factorization
 from . import flow as flow
 from . import gauge as gauge
+from . import intrinsics as intrinsics
 from . import io as io
 from . import lowrank as lowrank
 from . import metric as metric

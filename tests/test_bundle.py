@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import sfm_jax as sj
-from sfm_jax import camera_models
+from sfm_jax import intrinsics
 from sfm_jax._results import RESULTS
 from sfm_jax.bundle import (
     analyze,
@@ -53,10 +53,10 @@ def test_camera_models_match_their_formulas():
         "bal": ((f, k1, k2), np.stack([d * x, d * y], 1)),
     }
     for name, (k, want) in cases.items():
-        got = camera_models.project_points(name, X, jnp.asarray(k, float))
+        got = intrinsics.project_points(name, X, jnp.asarray(k, float))
         np.testing.assert_allclose(got, want, rtol=1e-13, err_msg=name)
     with pytest.raises(ValueError, match="must be one of"):
-        camera_models.get_model("fisheye")
+        intrinsics.get_model("fisheye")
 
 
 # --------------------------------------------------------------------------------------------- BAL / Ceres
@@ -380,7 +380,7 @@ def test_reduced_matrix_is_the_dense_schur_complement(monkeypatch, chunk):
     _, prob = synthetic_sequence(
         8, 60, track_length=(2, 6), camera_model="radial", shared=False, perturb=0.02, seed=5
     )
-    model = camera_models.get_model("radial")
+    model = intrinsics.get_model("radial")
     shared, free, base = so._intrinsics_layout(prob, model, False, ("cx", "cy", "k2"))
     spec = ln.Spec(project=model.project, num_intrinsics=5, free=free, shared=shared, loss="squared")
     lay = analyze(prob)

@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1] / "sfm_jax"
 LAYERS = [
     ["_results", "_numeric", "_checks", "runtime", "_adjoint"],
     ["_format", "rotations"],
-    ["camera", "camera_models"],
+    ["camera", "intrinsics"],
     ["reconstruction"],
     ["gauge", "synthetic", "metric", "lowrank"],
     ["factorization", "metrics", "uniqueness", "sensitivity"],

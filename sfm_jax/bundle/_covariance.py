@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float
 
-from ..camera_models import get_model
+from ..intrinsics import get_model
 from . import _linear as ln
 from ._problem import BundleProblem, check_problem
 from ._solve import _intrinsics_layout, analyze

@@ -11,7 +11,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._checks import is_concrete
-from ..camera_models import get_model
+from ..intrinsics import get_model
 from ..reconstruction import Reconstruction
 
 if TYPE_CHECKING:

@@ -21,7 +21,7 @@ from .._adjoint import default_adjoint
 from .._refine._losses import LOSSES
 from .._refine._problem import rotate
 from .._results import RESULTS, from_optimistix, raise_if_failed
-from ..camera_models import get_model
+from ..intrinsics import get_model
 from ..runtime import CPU_COMPILER_OPTIONS, jit_with_cpu_options
 from . import _linear as ln
 from ._layout import analyze as analyze

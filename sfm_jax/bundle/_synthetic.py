@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from ..camera_models import get_model
+from ..intrinsics import get_model
 from ._problem import BundleProblem, make_problem
 
 __all__ = ["synthetic_sequence"]

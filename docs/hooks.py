@@ -32,7 +32,7 @@ MODULES = (
     "sfm_jax.rotations",
     "sfm_jax.reconstruction",
     "sfm_jax.factorization",
-    "sfm_jax.metric",
+    "sfm_jax.factorization.metric",
     "sfm_jax.lowrank",
     "sfm_jax.refinement",
     "sfm_jax.outliers",

@@ -20,7 +20,6 @@ from . import gauge as gauge
 from . import intrinsics as intrinsics
 from . import io as io
 from . import lowrank as lowrank
-from . import metric as metric
 from . import metrics as metrics
 from . import pipeline as pipeline
 from . import plotting as plotting  # matplotlib is imported when a figure is first drawn

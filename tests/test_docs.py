@@ -35,7 +35,7 @@ def test_equation_map_reads_the_docstrings(hooks):
     assert "sfm_jax.flow.recover" in refs[("K", "Lemma", "1")]
     assert "sfm_jax.uniqueness.D_from_measurements" in refs[("HA", "eq.", "3.2")]
     # metric.D_matrix names Hu & Ahuja in its summary line: its Theorem 3.1 is theirs, not Poelman & Kanade's.
-    assert "sfm_jax.metric.D_matrix" in refs[("HA", "Theorem", "3.1")]
+    assert "sfm_jax.factorization.metric.D_matrix" in refs[("HA", "Theorem", "3.1")]
     assert ("PK", "Theorem", "3.1") not in refs
     table = hooks.equation_map_markdown()
     assert table.count("| reference | cited by |") == 3

@@ -9,10 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import sfm_jax as sj
-from sfm_jax import metric, metrics
+from sfm_jax import metrics
 from sfm_jax import synthetic as syn
 from sfm_jax._checks import PixelCoordinatesWarning
-from sfm_jax.factorization import factorize
+from sfm_jax.factorization import factorize, metric
 
 MODELS = ("orthographic", "scaled_orthographic", "paraperspective")
 F, P = 8, 12  # one shape for most tests: one compilation per model

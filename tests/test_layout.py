@@ -18,8 +18,9 @@ LAYERS = [
     ["_format", "rotations"],
     ["camera", "intrinsics"],
     ["reconstruction"],
-    ["gauge", "synthetic", "metric", "lowrank"],
-    ["factorization", "metrics", "uniqueness", "sensitivity"],
+    ["gauge", "synthetic", "lowrank"],
+    ["factorization", "metrics", "sensitivity"],
+    ["uniqueness"],
     ["_refine"],  # the kernels: _problem, _losses, _schur, _lm, _alternating, _stats
     ["bundle"],
     ["io", "_refine._solve"],

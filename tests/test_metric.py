@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 import sfm_jax as sj
-from sfm_jax import metric
 from sfm_jax import synthetic as syn
+from sfm_jax.factorization import metric
 
 MODELS = ("orthographic", "scaled_orthographic", "paraperspective")
 

@@ -8,7 +8,7 @@ with every step of the paper:
    recorded;
 3. the model's metric constraints, linear in the six entries of Q = A A^T (eqs. 10-11; 56-58; 29, 31, 32),
    solved by least squares; a Q that is not positive definite is replaced by the nearest positive
-   semi-definite one and reported (:mod:`sfm_jax.metric`);
+   semi-definite one and reported (:mod:`sfm_jax.factorization.metric`);
 4. A from Q's eigendecomposition, M = M̂ A, S = A^{-1} Ŝ (eq. 9);
 5. motion recovery (eq. 4; eq. 59; eqs. 35-39, the closest orthonormal pair and a Gauss-Newton fit of
    i_f, j_f, z_f to eq. 33);
@@ -26,7 +26,7 @@ is arbitrary.
 
 **Gradients.** ``jax.grad`` through :func:`factorize` is finite also when singular values of W* repeat
 (symmetric scenes) and when W* has exact rank 3 (noiseless data): the rank-3 truncated SVD has a custom
-JVP with safe denominators, and the eigendecomposition of Q another (see :mod:`sfm_jax.metric`).
+JVP with safe denominators, and the eigendecomposition of Q another (see :mod:`sfm_jax.factorization.metric`).
 
 The code is in private files, re-exported here: ``_svd`` (registration and the rank-3 factors, eqs. 25-27),
 ``_metric_step`` (metric constraints, motion recovery, the mirror pair, the result codes), ``_missing``
@@ -34,6 +34,7 @@ The code is in private files, re-exported here: ``_svd`` (registration and the r
 """
 
 from ..lowrank import low_rank as low_rank
+from . import metric as metric
 from ._api import _factorize_full as _factorize_full
 from ._api import factorize as factorize
 from ._metric_step import RANK_RTOL as RANK_RTOL

@@ -9,7 +9,6 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Float
 
-from .. import metric
 from .._checks import (
     MODELS_AFFINE,
     check_mask,
@@ -23,6 +22,7 @@ from .._checks import (
 from .._results import RESULTS, raise_if_failed
 from ..camera import measurement_matrix
 from ..reconstruction import Reconstruction
+from . import metric
 from ._metric_step import RANK_RTOL, UNIQUE_RTOL, _from_affine_factors
 from ._missing import _factorize_missing
 from ._svd import _rank3, register
@@ -75,7 +75,7 @@ def factorize(
             (:data:`RANK_RTOL`).
         unique_rtol: relative threshold on the smallest singular value of Hu & Ahuja's D for
             ``RESULTS.not_unique`` (:data:`UNIQUE_RTOL`).
-        psd_rtol: relative eigenvalue floor of Q (:data:`sfm_jax.metric.PSD_RTOL`).
+        psd_rtol: relative eigenvalue floor of Q (:data:`sfm_jax.factorization.metric.PSD_RTOL`).
         **lowrank_kwargs: passed to ``affine_low_rank`` on the missing-data path (``key``,
             ``num_starts`` (default 5: the start with the lowest weighted residual is used; one start
             can fall into a local minimum on real tracks), ``max_steps``, ``rtol``, ``damping``,

@@ -1,9 +1,10 @@
 """From affine factors to a metric reconstruction: the metric step, motion recovery, the mirror pair.
 
 :func:`_from_affine_factors` takes ``W ≈ M̂ Ŝ + T 1^T`` from any source (the SVD of complete data, the
-low-rank fit of missing data), solves the model's metric constraints (:mod:`sfm_jax.metric`), recovers the
-motion of both members of the mirror pair in one vmapped trace, scores them under full perspective and
-classifies the outcome (:data:`RANK_RTOL`, :data:`UNIQUE_RTOL`, :data:`SPREAD_RTOL`).
+low-rank fit of missing data), solves the model's metric constraints
+(:mod:`sfm_jax.factorization.metric`), recovers the motion of both members of the mirror pair in one
+vmapped trace, scores them under full perspective and classifies the outcome (:data:`RANK_RTOL`,
+:data:`UNIQUE_RTOL`, :data:`SPREAD_RTOL`).
 """
 
 from __future__ import annotations
@@ -13,10 +14,10 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from .. import metric
 from .._results import RESULTS
 from ..gauge import depth_scale
 from ..reconstruction import Reconstruction
+from . import metric
 
 __all__ = ["RANK_RTOL", "UNIQUE_RTOL", "SPREAD_RTOL"]
 

@@ -57,8 +57,8 @@ Layout: ``_matrices`` (registered W, D, A^f, C, d), ``_rank`` (the threshold rul
 
 Names: :func:`registered_matrix` (``register`` is its deprecated alias; ``sfm_jax.factorization.register``
 returns ``(T, W*)``); :func:`D_from_measurements` (``D_matrix`` is its deprecated alias) and
-:func:`D_from_factor` build D with the rows of :func:`sfm_jax.metric.quadratic_rows`, like
-``sfm_jax.metric.D_matrix`` (which takes the factor, rows block by block).
+:func:`D_from_factor` build D with the rows of :func:`sfm_jax.factorization.metric.quadratic_rows`, like
+``sfm_jax.factorization.metric.D_matrix`` (which takes the factor, rows block by block).
 
 Implementation notes (where this differs from, or makes precise, the paper's text):
 

@@ -12,7 +12,7 @@ from jaxtyping import Float
 
 from .._numeric import ArrayT
 from .._numeric import array_module as _xp
-from ..metric._common import quadratic_rows
+from ..factorization.metric import quadratic_rows
 
 __all__ = [
     "C_matrix",
@@ -44,8 +44,9 @@ def D_from_factor(L: Float[ArrayT, "2*F 3"]) -> Float[ArrayT, "3*F 6"]:
     ``L`` is in the package layout (u rows of all frames, then v rows). For each frame f the rows are
     ``[u1^2, 2u1u2, 2u1u3, u2^2, 2u2u3, u3^2]``, ``[v1^2, ...]`` and ``[u1v1, u1v2+u2v1, ...]`` so that
     ``D e(P) = B`` with B = [1, 1, 0, ...] expresses eq. (3.8), ``u^T P u = v^T P v = 1``, ``u^T P v = 0``.
-    The rows are :func:`sfm_jax.metric.quadratic_rows`, those of :func:`sfm_jax.metric.D_matrix` (the
-    orthographic metric constraints) ordered frame by frame instead of block by block.
+    The rows are :func:`sfm_jax.factorization.metric.quadratic_rows`, those of
+    :func:`sfm_jax.factorization.metric.D_matrix` (the orthographic metric constraints) ordered frame by
+    frame instead of block by block.
     """
     F = L.shape[0] // 2
     u, v = L[:F], L[F:]
@@ -71,8 +72,8 @@ def D_from_measurements(W_registered: Float[ArrayT, "2*F P"]) -> Float[ArrayT, "
 
 
 D_matrix = D_from_measurements
-"""Deprecated alias of :func:`D_from_measurements` (``sfm_jax.metric.D_matrix`` takes the factor L instead:
-that is :func:`D_from_factor`)."""
+"""Deprecated alias of :func:`D_from_measurements` (``sfm_jax.factorization.metric.D_matrix`` takes the
+factor L instead: that is :func:`D_from_factor`)."""
 
 
 def _frames(W: ArrayT) -> ArrayT:

@@ -6,8 +6,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._checks import MODELS_AFFINE, check_option
-from .._results import RESULTS
+from ..._checks import MODELS_AFFINE, check_option
+from ..._results import RESULTS
 from . import _orthographic, _paraperspective, _scaled_orthographic
 from ._common import MetricSolution, psd_factor, solve_least_squares, sym_from_vec
 

@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .._numeric import ArrayT, array_module
-from .._results import RESULTS
+from ..._numeric import ArrayT, array_module
+from ..._results import RESULTS
 
 __all__ = [
     "MetricSolution",

@@ -8,8 +8,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._numeric import safe_div
-from ..rotations import nearest_orthonormal_pair
+from ..._numeric import safe_div
+from ...rotations import nearest_orthonormal_pair
 from ._common import quadratic_rows
 
 __all__ = ["constraints", "recover_motion", "depths", "GAUSS_NEWTON_STEPS"]

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..rotations import nearest_orthonormal_pair
+from ...rotations import nearest_orthonormal_pair
 from ._common import D_matrix
 
 __all__ = ["constraints", "recover_motion"]

@@ -195,7 +195,7 @@ def _better(a, b):
 
 
 def np_trial(scene, methods):
-    """Every method on one scene; the better of the mirror pair is scored (as sfm_jax.metrics does)."""
+    """Every method on one scene; the better of the mirror pair is scored (as sfm_jax.evaluation does)."""
     tracks = np.asarray(scene.tracks)
     out = {}
     for model in ("orthographic", "scaled_orthographic", "paraperspective"):

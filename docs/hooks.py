@@ -40,7 +40,7 @@ MODULES = (
     "sfm_jax.uniqueness",
     "sfm_jax.flow",
     "sfm_jax.synthetic",
-    "sfm_jax.metrics",
+    "sfm_jax.evaluation",
     "sfm_jax.sensitivity",
     "sfm_jax.studies",
     "sfm_jax.plotting",

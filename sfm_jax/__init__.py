@@ -2,7 +2,7 @@
 
 Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the function
 :func:`sfm_jax.refinement.refine`), ``sj.reject_outliers``, ``sj.project``,
-``sj.measurement_matrix``, ``sj.normalize_tracks``; topic modules ``sj.synthetic``, ``sj.metrics``,
+``sj.measurement_matrix``, ``sj.normalize_tracks``; topic modules ``sj.synthetic``, ``sj.evaluation``,
 ``sj.uniqueness``, ``sj.flow``, ``sj.sensitivity``, ``sj.studies``, ``sj.plotting``, ``sj.io``,
 ``sj.runtime`` (opt-in process settings: compilation cache, BLAS threads).
 """
@@ -14,13 +14,13 @@ from . import bundle as bundle
 from . import calibration as calibration
 from . import cli as cli
 from . import data as data
+from . import evaluation as evaluation
 from . import factorization as factorization
 from . import flow as flow
 from . import gauge as gauge
 from . import intrinsics as intrinsics
 from . import io as io
 from . import lowrank as lowrank
-from . import metrics as metrics
 from . import pipeline as pipeline
 from . import plotting as plotting  # matplotlib is imported when a figure is first drawn
 

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import sfm_jax as sj
-from sfm_jax import metrics
+from sfm_jax import evaluation
 from sfm_jax import synthetic as syn
 from sfm_jax._checks import PixelCoordinatesWarning
 from sfm_jax.factorization import factorize, metric
@@ -95,8 +95,8 @@ def test_mirror_order_breaks_the_tie_at_close_range():
     # Perspective data at close range: the returned member is the true one, the mirror fits worse.
     s = syn.random_scene(jax.random.PRNGKey(5), "perspective", num_frames=F, num_points=P, depth=3.0)
     rec = factorize(s.tracks, "paraperspective", throw=False)
-    e_rec = metrics.errors(eqx_tree_without_mirror(rec), s)
-    e_mir = metrics.errors(rec.mirror, s)
+    e_rec = evaluation.errors(eqx_tree_without_mirror(rec), s)
+    e_mir = evaluation.errors(rec.mirror, s)
     assert e_rec.shape < e_mir.shape
 
 
@@ -113,7 +113,7 @@ def eqx_tree_without_mirror(rec):
 def _study(model, depths, keys, obj):
     def one(k, d):
         s = syn.poelman_kanade_scene(k, d, object=obj)
-        return metrics.errors(factorize(s.tracks, model, throw=False), s)
+        return evaluation.errors(factorize(s.tracks, model, throw=False), s)
 
     kk = jnp.repeat(keys, len(depths), axis=0)
     dd = jnp.tile(jnp.asarray(depths), len(keys))
@@ -150,7 +150,7 @@ def test_vmap_over_1000_scene_keys():
     def one(k):
         s = syn.random_scene(k, "perspective", num_frames=5, num_points=6, depth=10.0, noise=1e-3)
         rec = factorize(s.tracks, "paraperspective", throw=False)
-        return metrics.errors(rec, s), rec.result
+        return evaluation.errors(rec, s), rec.result
 
     keys = jax.random.split(jax.random.PRNGKey(0), 1000)
     e, res = jax.jit(jax.vmap(one))(keys)

@@ -19,7 +19,7 @@ LAYERS = [
     ["camera", "intrinsics"],
     ["reconstruction"],
     ["gauge", "synthetic", "lowrank"],
-    ["factorization", "metrics", "sensitivity"],
+    ["factorization", "evaluation", "sensitivity"],
     ["uniqueness"],
     ["_refine"],  # the kernels: _problem, _losses, _schur, _lm, _alternating, _stats
     ["bundle"],

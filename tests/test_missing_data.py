@@ -144,12 +144,12 @@ def test_reconstruct_robust_rejects_the_faulty_tracks():
     assert out.reconstruction.model == "perspective"
     assert is_success(out.reconstruction.result)
     np.testing.assert_array_equal(np.asarray(out.mask), np.asarray(ex.mask) & keep[None])
-    e = sj.metrics.errors(out.reconstruction, truth_scene(truth))
+    e = sj.evaluation.errors(out.reconstruction, truth_scene(truth))
     assert float(e.rotation) < 0.05
 
 
 def truth_scene(truth):
-    """The example's true scene as an object with rotations, positions and points (for sj.metrics)."""
+    """The example's true scene as an object with rotations, positions and points (for sj.evaluation)."""
 
     class Scene:
         rotations = truth["rotations"]

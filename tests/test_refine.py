@@ -15,7 +15,7 @@ import pytest
 from helpers import similarity_align
 
 import sfm_jax as sj
-from sfm_jax import metrics, synthetic
+from sfm_jax import evaluation, synthetic
 from sfm_jax._results import RESULTS
 from sfm_jax.reconstruction import Reconstruction
 from sfm_jax.refinement import canonical_gauge
@@ -57,7 +57,7 @@ def _perturbed(scene, sigma=0.03, seed=1):
 
 
 def _errors(rec, scene):
-    return metrics.errors(rec, scene)
+    return evaluation.errors(rec, scene)
 
 
 def _truth_in_gauge(scene):

@@ -77,7 +77,7 @@ def trial_pipeline(
 
     ``pipeline(key, depth, object_index, noise_px)`` draws a :func:`sfm_jax.synthetic.poelman_kanade_scene`
     (the object chosen by a traced index through ``lax.switch``, so one program serves every object), runs
-    each method with ``throw=False`` and scores it with :func:`sfm_jax.metrics.errors`.
+    each method with ``throw=False`` and scores it with :func:`sfm_jax.evaluation.errors`.
 
     Args:
         methods: a sub-tuple of :data:`METHODS`, in any order.
@@ -91,7 +91,7 @@ def trial_pipeline(
         each of shape ``(len(methods),)`` (``result`` the integer :class:`~sfm_jax.RESULTS` code,
         ``steps`` the refiner's iteration count, 0 for the factorizations).
     """
-    from .. import metrics, synthetic
+    from .. import evaluation, synthetic
     from ..factorization import factorize
 
     unknown = [m for m in methods if m not in METHODS]
@@ -141,7 +141,7 @@ def trial_pipeline(
                 rec = refine(tracks, _truth_reconstruction(scene), throw=False, **options)
             else:
                 rec = fact(m)
-            e = metrics.errors(rec, scene)
+            e = evaluation.errors(rec, scene)
             rows.append(
                 (
                     jnp.asarray(e.rotation, tracks.dtype),

@@ -36,7 +36,7 @@ MODULES = (
     "sfm_jax.lowrank",
     "sfm_jax.refinement",
     "sfm_jax.outliers",
-    "sfm_jax.pipeline",
+    "sfm_jax.robust",
     "sfm_jax.uniqueness",
     "sfm_jax.flow",
     "sfm_jax.synthetic",

@@ -21,13 +21,13 @@ from . import gauge as gauge
 from . import intrinsics as intrinsics
 from . import io as io
 from . import lowrank as lowrank
-from . import pipeline as pipeline
 from . import plotting as plotting  # matplotlib is imported when a figure is first drawn
 
 # The deprecated module sfm_jax.refine is imported first (binding the package attribute to it); the
 # attribute is rebound to the function below, and a later `import sfm_jax.refine` finds the module in
 # sys.modules and leaves the attribute alone.
 from . import refine as _refine_module  # noqa: F401, I001
+from . import robust as robust
 from . import rotations as rotations
 from . import runtime as runtime
 from . import sensitivity as sensitivity
@@ -48,12 +48,12 @@ from .camera import tracks_from_measurement_matrix as tracks_from_measurement_ma
 from .factorization import factorize as factorize
 from .outliers import OutlierRejection as OutlierRejection
 from .outliers import reject_outliers as reject_outliers
-from .pipeline import RobustReconstruction as RobustReconstruction
-from .pipeline import reconstruct_robust as reconstruct_robust
 from .reconstruction import Reconstruction as Reconstruction
 from .reconstruction import SolverStats as SolverStats
 from .refinement import RefineStats as RefineStats
 from .refinement import refine as refine
+from .robust import RobustReconstruction as RobustReconstruction
+from .robust import reconstruct_robust as reconstruct_robust
 
 try:
     __version__ = _version("sfm-jax")

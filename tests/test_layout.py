@@ -26,7 +26,7 @@ LAYERS = [
     ["io", "_refine._solve"],
     ["tracking", "_refine._sparse", "outliers"],
     ["refinement", "flow"],
-    ["refine", "pipeline", "calibration"],
+    ["refine", "robust", "calibration"],
     ["studies", "data"],
     ["plotting"],
     ["cli"],

@@ -156,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=2,
         metavar="N",
         help="rounds of reject, re-factorize (and refine) on the kept features, as in the paper's loop "
-        "(default 2; see sfm_jax.pipeline.reconstruct_robust)",
+        "(default 2; see sfm_jax.robust.reconstruct_robust)",
     )
     p.add_argument("--no-reject", action="store_true", help="skip the outlier rejection and re-solve")
     p.add_argument("--no-uniqueness", action="store_true", help="skip the uniqueness analysis")

@@ -35,7 +35,6 @@ MODULES = (
     "sfm_jax.factorization.metric",
     "sfm_jax.lowrank",
     "sfm_jax.refinement",
-    "sfm_jax.outliers",
     "sfm_jax.robust",
     "sfm_jax.uniqueness",
     "sfm_jax.flow",

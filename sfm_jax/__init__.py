@@ -46,14 +46,14 @@ from .camera import normalize_tracks as normalize_tracks
 from .camera import project as project
 from .camera import tracks_from_measurement_matrix as tracks_from_measurement_matrix
 from .factorization import factorize as factorize
-from .outliers import OutlierRejection as OutlierRejection
-from .outliers import reject_outliers as reject_outliers
 from .reconstruction import Reconstruction as Reconstruction
 from .reconstruction import SolverStats as SolverStats
 from .refinement import RefineStats as RefineStats
 from .refinement import refine as refine
+from .robust import OutlierRejection as OutlierRejection
 from .robust import RobustReconstruction as RobustReconstruction
 from .robust import reconstruct_robust as reconstruct_robust
+from .robust import reject_outliers as reject_outliers
 
 try:
     __version__ = _version("sfm-jax")

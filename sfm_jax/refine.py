@@ -29,8 +29,8 @@ MOVED = {
     "LINEAR_SOLVERS": "refinement",
     "PRECONDITIONERS": "refinement",
     "AUTO_CHOLESKY_MAX_FRAMES": "refinement",
-    "reject_outliers": "outliers",
-    "OutlierRejection": "outliers",
+    "reject_outliers": "robust",
+    "OutlierRejection": "robust",
     "enable_compilation_cache": "runtime",
     "limit_blas_threads": "runtime",
 }

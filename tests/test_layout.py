@@ -24,7 +24,7 @@ LAYERS = [
     ["_refine"],  # the kernels: _problem, _losses, _schur, _lm, _alternating, _stats
     ["bundle"],
     ["io", "_refine._solve"],
-    ["tracking", "_refine._sparse", "outliers"],
+    ["tracking", "_refine._sparse"],
     ["refinement", "flow"],
     ["refine", "robust", "calibration"],
     ["studies", "data"],

@@ -371,15 +371,15 @@ def test_implicit_gradient_matches_finite_differences():
 def test_public_names():
     import inspect
 
-    from sfm_jax import outliers, refinement, runtime
+    from sfm_jax import refinement, robust, runtime
 
     assert inspect.isfunction(sj.refine) and sj.refine is refinement.refine
     params = inspect.signature(sj.refine).parameters
     assert list(params)[:2] == ["tracks", "init"] and "throw" in params and "force" in params
     assert "Poelman & Kanade 1997 section 5" in sj.refine.__doc__
-    assert sj.reject_outliers is outliers.reject_outliers and sj.RefineStats is refinement.RefineStats
+    assert sj.reject_outliers is robust.reject_outliers and sj.RefineStats is refinement.RefineStats
     # deprecated spellings keep working: attributes of the function, and the module's names with a warning
-    assert sj.refine.reject_outliers is outliers.reject_outliers
+    assert sj.refine.reject_outliers is robust.reject_outliers
     assert sj.refine.enable_compilation_cache is runtime.enable_compilation_cache
     with pytest.warns(DeprecationWarning, match="sfm_jax.refinement.canonical_gauge"):
         from sfm_jax.refine import canonical_gauge as old

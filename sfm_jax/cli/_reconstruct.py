@@ -226,7 +226,7 @@ def _reconstruct(args, out: Path) -> int:
     stages = _solve(tracks, args, progress)
     describe(stages, tracks)
     final, used, keep = stages[-1][1], tracks, np.ones(tracks.num_points, dtype=bool)
-    from ..outliers import reject_outliers
+    from ..robust import reject_outliers
 
     # Reject, re-factorize, refine: the paper's loop (section 7.1). Rejected features are *masked* (their
     # observations set to missing), not dropped, so every round solves a problem of the same shape and

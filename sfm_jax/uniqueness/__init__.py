@@ -52,8 +52,9 @@ world origin at the points' centroid, rotations with rows i_f, j_f, k_f (package
 t_f)``). Positions put the centroid at depth 1 (orthography does not determine depth, Fact 2.2).
 
 Layout: ``_matrices`` (registered W, D, A^f, C, d), ``_rank`` (the threshold rule and the noise probes),
-``_report`` (the result types), ``_analyze`` (:func:`analyze`), ``_section3`` / ``_section4`` /
-``_section5`` (one file per section of the paper), ``_solutions`` (what the sections share).
+``_report`` (the result types), ``_analyze`` (:func:`analyze`), one file per case: ``_general`` (rank W =
+3, section 3), ``_planar`` (rank W = 2 with views not collinear, section 4), ``_collinear`` (section 5);
+``_solutions`` (what the cases share).
 
 Names: :func:`registered_matrix` (``register`` is its deprecated alias; ``sfm_jax.factorization.register``
 returns ``(T, W*)``); :func:`D_from_measurements` (``D_matrix`` is its deprecated alias) and

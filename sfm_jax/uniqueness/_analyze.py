@@ -11,12 +11,12 @@ from jaxtyping import ArrayLike, Float
 
 from .._checks import is_concrete
 from ..camera import measurement_matrix
+from ._collinear import _section5
+from ._general import _rank3
 from ._matrices import registered_matrix
+from ._planar import _section4
 from ._rank import DEFAULT_RTOL, _svals, _Tol
 from ._report import UniquenessReport
-from ._section3 import _rank3
-from ._section4 import _section4
-from ._section5 import _section5
 from ._solutions import _Ctx
 
 __all__ = ["analyze"]

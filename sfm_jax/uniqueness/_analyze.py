@@ -11,10 +11,10 @@ from jaxtyping import ArrayLike, Float
 
 from .._checks import is_concrete
 from ..camera import measurement_matrix
-from ._collinear import _section5
-from ._general import _rank3
+from ._collinear import _collinear_case
+from ._general import _general_case
 from ._matrices import registered_matrix
-from ._planar import _section4
+from ._planar import _planar_case
 from ._rank import DEFAULT_RTOL, _svals, _Tol
 from ._report import UniquenessReport
 from ._solutions import _Ctx
@@ -154,7 +154,7 @@ def _analyze(arr, dtype, noise, rtol, base, empty):
             "(perspective distortion, non-rigid motion or underestimated noise); treated as rank 3"
         )
     if rank_W >= 3:
-        case, nsol, nrot, sols, extra = _rank3(ctx)
+        case, nsol, nrot, sols, extra = _general_case(ctx)
     elif rank_W == 0:
         case, nsol, nrot, sols, extra = "undetermined", math.inf, None, None, {}
         notes.append("W is zero within the noise: the points cannot be told apart from a single point")
@@ -178,7 +178,7 @@ def _rank_le2(ctx, rank_W):
     if rank_W == 2 and max(rank_w) == 2:
         ref = int(np.argmax(sv[:, 1]))
         extra["reference_frame"] = ref
-        return _section4(ctx, w, ref, extra)
+        return _planar_case(ctx, w, ref, extra)
     ref = int(np.argmax(sv[:, 0]))
     extra["reference_frame"] = ref
-    return _section5(ctx, w, ref, extra)
+    return _collinear_case(ctx, w, ref, extra)

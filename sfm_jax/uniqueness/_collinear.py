@@ -1,4 +1,4 @@
-"""Section 5 of Hu & Ahuja 1994: collinear views, the 2-D problem with Psi (5.3) and d (5.6)."""
+"""The collinear case (Hu & Ahuja 1994 section 5): the 2-D problem with Psi (5.3) and d (5.6)."""
 
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ def _collinear_rotations(e, theta):
     return np.stack(Rs)
 
 
-def _section5(ctx, w, ref, extra):
+def _collinear_case(ctx, w, ref, extra):
     F = ctx.F
     ej, Psij = _line_frames(w, ref)
     e, Psi = np.asarray(ej), np.asarray(Psij)

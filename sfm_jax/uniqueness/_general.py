@@ -1,4 +1,4 @@
-"""Section 3 of Hu & Ahuja 1994: rank W = 3; rank D = 6 (Theorem 3.1, the mirror pair) or less (two views)."""
+"""The general case (Hu & Ahuja 1994 section 3): rank W = 3; rank D = 6 (Theorem 3.1) or less (two views)."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from ._solutions import (
 )
 
 
-def _rank3(ctx):
+def _general_case(ctx):
     F = ctx.F
     Lj, V3, sW = _factor3(ctx.Wj)
     s3 = sW[:3]

@@ -1,4 +1,4 @@
-"""Section 4 of Hu & Ahuja 1994: rank W = 2, views not collinear: rotation about the optical axis, planar."""
+"""The planar case of Hu & Ahuja 1994 (section 4): rank W = 2, also rotation about the optical axis."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from ._rank import _motion_test, _spectral_norms, _svals
 from ._solutions import _fit_points, _gauge_first, _kabsch, _solutions, _with_mirrors
 
 
-def _section4(ctx, w, ref, extra):
+def _planar_case(ctx, w, ref, extra):
     F, P, W = ctx.F, ctx.P, ctx.W
 
     def fn_motion(Wx):

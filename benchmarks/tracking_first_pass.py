@@ -1,6 +1,6 @@
 """Same-run A/B of two changes to track (issue 13): the LK cascade's first pass, and the donated scan carry.
 
-``sfm_jax.tracking._lk`` gives every feature of a batch ``FIRST_PASS_SMALL`` steps (windows of at most
+``sfm_jax.lucas_kanade`` gives every feature of a batch ``FIRST_PASS_SMALL`` steps (windows of at most
 ``SMALL_WINDOW`` px) or ``FIRST_PASS`` steps together before the features still iterating are compacted. This
 script times ``track`` on the hotel sequence (555 points, 50 steps, no checks and with the forward-backward
 check) with the small-window first pass at 3 (the previous default) and at 5, and with the chunk scans'
@@ -48,7 +48,8 @@ def main(argv=None):
     from tracking import _agreement, _hotel
 
     from sfm_jax import tracking
-    from sfm_jax.tracking import _lk, _scan, _track
+    from sfm_jax.lucas_kanade import _kernels as _lk
+    from sfm_jax.tracking import _scan, _track
 
     frames, kp, r, idx, good = _hotel()
     default = _lk.FIRST_PASS_SMALL

@@ -108,7 +108,8 @@ def _inside(frames, kp, win, lev, repeats):
     import jax
     import jax.numpy as jnp
 
-    from sfm_jax.tracking import _lk, _result, _scan
+    from sfm_jax.lucas_kanade import _kernels as _lk
+    from sfm_jax.tracking import _result, _scan
 
     m = _lk.margin_for(win, _result.TrackOptions(window=win, levels=lev).awin)  # the margin track uses
     fj = jnp.asarray(frames)

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1] / "sfm_jax"
 
 LAYERS = [
     ["_results", "_numeric", "_checks", "runtime", "_adjoint"],
-    ["_format", "rotations"],
+    ["_format", "rotations", "lucas_kanade"],
     ["camera", "intrinsics"],
     ["reconstruction"],
     ["gauge", "synthetic", "lowrank"],

@@ -151,7 +151,7 @@ def test_synthetic_accuracy_median_below_a_tenth_of_a_pixel(sequence):
 
 def test_cascade_gives_each_feature_the_steps_it_takes_alone(sequence):
     """The compacted cascade (default first pass, 5 at small windows, and 1) = one batch run to the end."""
-    from sfm_jax.tracking import _lk
+    from sfm_jax.lucas_kanade import _kernels as _lk
 
     window = 7
     m = _lk.margin_for(window, window)

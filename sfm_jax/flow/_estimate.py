@@ -141,7 +141,7 @@ def estimate(
 
 @functools.partial(jax.jit, static_argnums=(4, 5, 6, 7, 8, 9))
 def _estimate(i0, i1, pts, pp, window, levels, iterations, epsilon, fb_threshold, min_eigenvalue):
-    from ..tracking._lk import level_images, lk_batch, margin_for
+    from ..lucas_kanade import level_images, lk_batch, margin_for
 
     margin = margin_for(window, window)
     a = level_images(i0, levels, margin)

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
-from ._pyramid import _sep_filter
+from ..lucas_kanade._pyramid import _sep_filter
 
 __all__ = ["Corners", "detect", "min_eigenvalue", "select_corners"]
 

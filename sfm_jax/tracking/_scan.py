@@ -11,18 +11,18 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..runtime import jit_with_cpu_options
-from ._detect import eigen_score, select_corners
-from ._lk import (
+from ..lucas_kanade import (
     Levels,
     affine_dissimilarity,
     implicit_displacement,
     level_images,
     lk_batch_levels,
     margin_for,
+    window_patch,
     write_levels,
 )
-from ._pyramid import window_patch
+from ..runtime import jit_with_cpu_options
+from ._detect import eigen_score, select_corners
 from ._result import TrackStatus
 
 __all__: list[str] = []

@@ -34,6 +34,7 @@ from . import sensitivity as sensitivity
 from . import studies as studies
 from . import synthetic as synthetic
 from . import tracking as tracking
+from . import tracks as tracks
 from . import uniqueness as uniqueness
 from ._results import RESULTS as RESULTS
 from ._results import result_from_code as result_from_code
@@ -54,6 +55,7 @@ from .robust import OutlierRejection as OutlierRejection
 from .robust import RobustReconstruction as RobustReconstruction
 from .robust import reconstruct_robust as reconstruct_robust
 from .robust import reject_outliers as reject_outliers
+from .tracks import Tracks as Tracks
 
 try:
     __version__ = _version("sfm-jax")

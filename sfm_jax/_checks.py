@@ -14,6 +14,7 @@ One meaning for each input, in every module:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import jax
@@ -151,8 +152,61 @@ def warn_if_pixels(fn: str, tracks, mask=None) -> None:
         warnings.warn(
             f"`{fn}(tracks=...)` looks like pixels (|u|, |v| up to {largest:.4g}): it takes normalized "
             "image coordinates (unit focal length, principal point at 0). Convert with "
-            "sj.normalize_tracks(tracks_px, focal, principal_point) or sj.io.Tracks.normalized(); "
+            "sj.normalize_tracks(tracks_px, focal, principal_point) or sj.Tracks.normalized(); "
             "factorizing pixels typically gives RESULTS.not_positive_definite.",
             PixelCoordinatesWarning,
             stacklevel=3,
         )
+
+
+def check_focal(value, name: str) -> float:
+    """A focal length in pixels as a positive finite float; ``ValueError`` naming ``name`` otherwise."""
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be a positive number of pixels; got {value!r}") from None
+    if not (math.isfinite(f) and f > 0):
+        raise ValueError(f"`{name}` must be a positive number of pixels; got {value!r}")
+    return f
+
+
+def check_positive(value, name: str) -> float:
+    """``value`` as a positive finite float; ``ValueError`` naming ``name`` otherwise."""
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be a positive number; got {value!r}") from None
+    if not (math.isfinite(f) and f > 0):
+        raise ValueError(f"`{name}` must be a positive number; got {value!r}")
+    return f
+
+
+def check_principal_point(value) -> tuple[float, float]:
+    """A principal point ``(cx, cy)`` in pixels as two finite floats; ``ValueError`` otherwise."""
+    try:
+        cx, cy = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"`principal_point` must be two numbers (cx, cy) in pixels; got {value!r}") from None
+    if not (math.isfinite(cx) and math.isfinite(cy)):
+        raise ValueError(f"`principal_point` must be finite; got {value!r}")
+    return (cx, cy)
+
+
+_WARNED: set[str] = set()
+
+
+def warn_float32_once(what: str) -> None:
+    """Warn (once per ``what``) that float64 values become float32 because JAX's x64 mode is off."""
+    import jax
+
+    if jax.config.read("jax_enable_x64") or what in _WARNED:
+        return
+    _WARNED.add(what)
+    import warnings
+
+    warnings.warn(
+        f"{what}: the float64 values become float32 because JAX's x64 mode is off; call "
+        "jax.config.update('jax_enable_x64', True) first to keep full precision",
+        UserWarning,
+        stacklevel=3,
+    )

@@ -15,7 +15,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 if TYPE_CHECKING:
-    from .io import Tracks  # a higher layer: for the annotations only
+    from .tracks import Tracks
 
 __all__ = ["FocalEstimate", "estimate_focal", "FALLBACK_FOCAL_FACTOR", "DETERMINED_RELATIVE_STD"]
 

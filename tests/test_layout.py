@@ -17,7 +17,7 @@ LAYERS = [
     ["_results", "_numeric", "_checks", "runtime", "_adjoint"],
     ["_format", "rotations", "lucas_kanade"],
     ["camera", "intrinsics"],
-    ["reconstruction"],
+    ["reconstruction", "tracks"],
     ["gauge", "synthetic", "lowrank"],
     ["factorization", "evaluation", "sensitivity"],
     ["uniqueness"],

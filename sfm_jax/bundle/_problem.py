@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -13,9 +11,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .._checks import is_concrete
 from ..intrinsics import get_model
 from ..reconstruction import Reconstruction
-
-if TYPE_CHECKING:
-    from ..io import Tracks  # a higher layer: for the annotations only
+from ..tracks import Tracks
 
 __all__ = [
     "BundleProblem",

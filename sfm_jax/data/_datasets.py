@@ -4,10 +4,8 @@ from __future__ import annotations
 
 from importlib.resources import files
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from ..io import Tracks
+from ..tracks import Tracks
 
 __all__ = [
     "example_path",
@@ -50,7 +48,7 @@ def example_path() -> Path:
 
 
 def load_example():
-    """The synthetic example as :class:`sfm_jax.io.Tracks` (pixels, with the true intrinsics)."""
+    """The synthetic example as :class:`sfm_jax.Tracks` (pixels, with the true intrinsics)."""
     from ..io import load_tracks
 
     return load_tracks(example_path())
@@ -76,7 +74,7 @@ def hotel_path() -> Path:
 def load_hotel(
     focal: float = HOTEL_FOCAL_ASSUMED, principal_point: tuple[float, float] = HOTEL_PRINCIPAL_POINT
 ) -> Tracks:
-    """The CMU hotel tracks as :class:`sfm_jax.io.Tracks` with an assumed focal length.
+    """The CMU hotel tracks as :class:`sfm_jax.Tracks` with an assumed focal length.
 
     Args:
         focal: focal length in pixels (default :data:`HOTEL_FOCAL_ASSUMED`, an assumption: the sequence is
@@ -116,7 +114,7 @@ def dino_matrix():
 def load_dino(
     focal: float = DINO_FOCAL_NOMINAL, principal_point: tuple[float, float] = DINO_PRINCIPAL_POINT
 ) -> Tracks:
-    """The dinosaur tracks as :class:`sfm_jax.io.Tracks` (frame f: rows 2f, 2f + 1 of the matrix).
+    """The dinosaur tracks as :class:`sfm_jax.Tracks` (frame f: rows 2f, 2f + 1 of the matrix).
 
     Args:
         focal: focal length in pixels (default the nominal :data:`DINO_FOCAL_NOMINAL`: unknown).
@@ -124,7 +122,6 @@ def load_dino(
     """
     import numpy as np
 
-    from ..io import Tracks
 
     W, mask = dino_matrix()
     F, P = W.shape[0] // 2, W.shape[1]

@@ -34,6 +34,8 @@ Reconstructions
     frame order by edges); :func:`load_ply` reads it back.
 """
 
+from ..tracks import Tracks as Tracks  # the data type of the files below (sfm_jax.tracks)
+from ..tracks import tracks_from_normalized as tracks_from_normalized
 from ._bal import load_bal as load_bal  # BAL files (issue 15)
 from ._bal import save_bal as save_bal
 from ._images import load_images as load_images  # image sequences (issue 13)
@@ -47,10 +49,8 @@ from ._ply import save_ply as save_ply
 from ._reconstruction import load_reconstruction as load_reconstruction
 from ._reconstruction import save_reconstruction as save_reconstruction
 from ._track_formats import TRACK_FORMATS as TRACK_FORMATS
-from ._tracks import Tracks as Tracks
 from ._tracks import load_tracks as load_tracks
 from ._tracks import save_tracks as save_tracks
-from ._tracks import tracks_from_normalized as tracks_from_normalized
 
 __all__ = [
     "Tracks",

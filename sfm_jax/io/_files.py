@@ -6,7 +6,6 @@
 * :func:`read_text` decodes UTF-8 and says "not a text file" (naming PNG images) instead of ``'utf-8'
   codec can't decode byte 0x89``.
 * :func:`umask_mode` gives written files the mode ``open()`` would (``mkstemp`` makes them 0600).
-* :func:`warn_float32_once`: loading float64 files without x64 warns once instead of silently rounding.
 * :func:`atomic_write_text` / :func:`atomic_write_npz`: a failed save leaves no half-written file.
 """
 
@@ -89,26 +88,6 @@ def umask_mode() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return 0o666 & ~mask
-
-
-_WARNED: set[str] = set()
-
-
-def warn_float32_once(what: str) -> None:
-    """Warn (once per ``what``) that float64 values become float32 because JAX's x64 mode is off."""
-    import jax
-
-    if jax.config.read("jax_enable_x64") or what in _WARNED:
-        return
-    _WARNED.add(what)
-    import warnings
-
-    warnings.warn(
-        f"{what}: the float64 values become float32 because JAX's x64 mode is off; call "
-        "jax.config.update('jax_enable_x64', True) first to keep full precision",
-        UserWarning,
-        stacklevel=3,
-    )
 
 
 # --------------------------------------------------------------------------------------------------

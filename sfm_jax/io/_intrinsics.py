@@ -8,46 +8,16 @@ Kanade 1997 eq. 15); every key is optional. :func:`sfm_jax.io.load_tracks` reads
 from __future__ import annotations
 
 import json
-import math
 import os
 from pathlib import Path
 
+from .._checks import check_focal, check_positive, check_principal_point
 from ._files import atomic_write_text as _atomic_write_text
 from ._files import file_errors, read_text, require_file
 
 __all__ = ["sidecar_path", "load_intrinsics", "save_intrinsics"]
 
 _SIDECAR_KEYS = {"focal", "principal_point", "aspect", "note", "source"}
-
-
-def _check_focal(value, name) -> float:
-    try:
-        f = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"`{name}` must be a positive number of pixels; got {value!r}") from None
-    if not (math.isfinite(f) and f > 0):
-        raise ValueError(f"`{name}` must be a positive number of pixels; got {value!r}")
-    return f
-
-
-def _check_positive(value, name) -> float:
-    try:
-        f = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"`{name}` must be a positive number; got {value!r}") from None
-    if not (math.isfinite(f) and f > 0):
-        raise ValueError(f"`{name}` must be a positive number; got {value!r}")
-    return f
-
-
-def _check_pp(value) -> tuple[float, float]:
-    try:
-        cx, cy = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"`principal_point` must be two numbers (cx, cy) in pixels; got {value!r}") from None
-    if not (math.isfinite(cx) and math.isfinite(cy)):
-        raise ValueError(f"`principal_point` must be finite; got {value!r}")
-    return (cx, cy)
 
 
 def sidecar_path(path: str | os.PathLike[str]) -> Path:
@@ -86,11 +56,11 @@ def load_intrinsics(path: str | os.PathLike[str]) -> dict:
     out = {}
     try:
         if data.get("focal") is not None:
-            out["focal"] = _check_focal(data["focal"], "focal")
+            out["focal"] = check_focal(data["focal"], "focal")
         if data.get("principal_point") is not None:
-            out["principal_point"] = _check_pp(data["principal_point"])
+            out["principal_point"] = check_principal_point(data["principal_point"])
         if data.get("aspect") is not None:
-            out["aspect"] = _check_positive(data["aspect"], "aspect")
+            out["aspect"] = check_positive(data["aspect"], "aspect")
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
     return out
@@ -106,11 +76,11 @@ def save_intrinsics(
     """Write a JSON intrinsics sidecar (the keys that are not None); returns the path."""
     data = {}
     if focal is not None:
-        data["focal"] = _check_focal(focal, "focal")
+        data["focal"] = check_focal(focal, "focal")
     if principal_point is not None:
-        data["principal_point"] = list(_check_pp(principal_point))
+        data["principal_point"] = list(check_principal_point(principal_point))
     if aspect is not None:
-        data["aspect"] = _check_positive(aspect, "aspect")
+        data["aspect"] = check_positive(aspect, "aspect")
     if note is not None:
         data["note"] = str(note)
     path = Path(path)

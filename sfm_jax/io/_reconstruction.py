@@ -14,6 +14,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import warn_float32_once
 from .._results import RESULTS, result_from_code, result_from_name, result_name
 from ..reconstruction import Reconstruction, SolverStats
 from ._files import atomic_write_npz as _atomic_write_npz
@@ -22,7 +23,6 @@ from ._files import (
     file_errors,
     read_text,
     require_file,
-    warn_float32_once,
 )
 
 # --------------------------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 Each reader returns plain NumPy arrays ``(pixels (F, P, 2) with NaN where missing, mask (F, P), weights or
 None, frame_ids, point_ids, ...)`` after checking every line; :func:`sfm_jax.io.load_tracks` builds the
-:class:`~sfm_jax.io.Tracks` from them. The layouts are described in the :mod:`sfm_jax.io` docstring.
+:class:`~sfm_jax.Tracks` from them. The layouts are described in the :mod:`sfm_jax.io` docstring.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._checks import check_focal, check_positive, check_principal_point
 from ._files import read_text
-from ._intrinsics import _check_focal, _check_positive, _check_pp
 
 TRACK_FORMATS = ("csv", "npz", "matrix")
 _MATRIX_SUFFIXES = (".txt", ".dat", ".w", ".mat")
@@ -181,11 +181,11 @@ def _read_npz(path: Path):
     stored = {}
     try:
         if "focal" in data and np.isfinite(data["focal"]):
-            stored["focal"] = _check_focal(data["focal"], "focal")
+            stored["focal"] = check_focal(data["focal"], "focal")
         if "principal_point" in data:
-            stored["principal_point"] = _check_pp(np.asarray(data["principal_point"]).tolist())
+            stored["principal_point"] = check_principal_point(np.asarray(data["principal_point"]).tolist())
         if "aspect" in data:
-            stored["aspect"] = _check_positive(data["aspect"], "aspect")
+            stored["aspect"] = check_positive(data["aspect"], "aspect")
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
     return pixels, mask, weights, fids, pids, stored

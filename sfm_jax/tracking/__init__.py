@@ -3,7 +3,7 @@
 * :func:`detect`: Shi-Tomasi corners (minimum eigenvalue of the structure tensor, CVPR 1994);
 * :func:`track`: pyramidal Lucas-Kanade frame to frame (Bouguet 2000) with the forward-backward check
   (Kalal et al. 2010), Shi & Tomasi's affine dissimilarity check and redetection; returns a
-  :class:`TrackResult` whose ``pixels`` / ``mask`` mean what :class:`sfm_jax.io.Tracks`' do;
+  :class:`TrackResult` whose ``pixels`` / ``mask`` mean what :class:`sfm_jax.Tracks`' do;
 * :func:`turntable_sequence`, :func:`homography_sequence`: rendered test sequences with ground truth (a
   textured box seen from orbiting cameras; a textured plane under homographies), and
   :func:`camera_errors` to score recovered cameras after a similarity alignment;

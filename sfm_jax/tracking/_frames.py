@@ -25,7 +25,7 @@ def as_frames(
     if isinstance(images, str | os.PathLike) or (
         isinstance(images, list | tuple) and images and isinstance(images[0], str | os.PathLike)
     ):
-        from ..io._images import load_images
+        from ..io import load_images
 
         images = load_images(images)
     if isinstance(images, list | tuple):

@@ -106,7 +106,7 @@ class TrackOptions:
 
 
 class TrackResult(eqx.Module):
-    """Result of :func:`track`: feature tracks in the meaning of :class:`sfm_jax.io.Tracks`.
+    """Result of :func:`track`: feature tracks in the meaning of :class:`sfm_jax.Tracks`.
 
     Columns are tracks: the given start points first, in their order, then the detected tracks in the
     order in which they start (frame, then strength). Convert with :meth:`to_tracks` for
@@ -164,7 +164,7 @@ class TrackResult(eqx.Module):
         )
 
     def to_tracks(self, *, focal=None, principal_point=None, aspect=1.0, min_length: int = 2):
-        """The tracks as :class:`sfm_jax.io.Tracks` (pixels, mask; ``point_ids`` are column indices).
+        """The tracks as :class:`sfm_jax.Tracks` (pixels, mask; ``point_ids`` are column indices).
 
         Args:
             focal: focal length in pixels (optional; needed by ``Tracks.normalized``).
@@ -172,7 +172,7 @@ class TrackResult(eqx.Module):
             aspect: aspect ratio.
             min_length: drop tracks observed in fewer frames (factorization needs 2).
         """
-        from ..io import Tracks
+        from ..tracks import Tracks
 
         keep = self.lengths >= min_length
         w, h = self.image_size

@@ -174,12 +174,17 @@ def _reconstruct(args, out: Path) -> int:
         tracks = _load(args, allow_unknown_focal=True)
         _check_size(tracks, "reconstruct")
     calibration = None
-    if tracks.focal is None:  # estimate one shared focal length (sfm_jax/cli/_calibrate.py)
-        from ._calibrate import self_calibrate
+    if tracks.focal is None:
+        # One focal length for all frames (principal point fixed) by sj.calibration.estimate_focal: the
+        # bundle-adjustment estimate when its first-order standard deviation is below 10 % of it, else the
+        # documented fallback; its message says which.
+        from ..calibration import estimate_focal
 
         progress.total += 1
         with progress("self-calibration"):
-            tracks, calibration = self_calibrate(tracks)
+            est = estimate_focal(tracks)
+            tracks = tracks.with_intrinsics(focal=est.focal, principal_point=est.principal_point)
+            calibration = est.message
     lines.append(
         f"tracks      {args.tracks}: {tracks.num_frames} frames x {tracks.num_points} points, "
         f"{int(tracks.mask.sum())} observations, {100 * tracks.missing_fraction:.1f}% missing"

@@ -22,6 +22,7 @@ from ._pyramid import pyr_down as pyr_down
 from ._pyramid import pyramid as pyramid
 from ._pyramid import sample_points as sample_points
 from ._pyramid import scharr as scharr
+from ._pyramid import separable_filter as separable_filter
 from ._pyramid import window_patch as window_patch
 
 __all__ = [
@@ -34,6 +35,7 @@ __all__ = [
     "lk_batch_levels",
     "implicit_displacement",
     "affine_dissimilarity",
+    "separable_filter",
     "pyr_down",
     "pyramid",
     "scharr",

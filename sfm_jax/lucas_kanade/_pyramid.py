@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["pyr_down", "pyramid", "scharr", "pad", "window_patch", "sample_points"]
+__all__ = ["separable_filter", "pyr_down", "pyramid", "scharr", "pad", "window_patch", "sample_points"]
 
 _BINOMIAL = (1.0, 4.0, 6.0, 4.0, 1.0)
 
@@ -27,7 +27,7 @@ def _total(terms) -> jax.Array:
     return out
 
 
-def _sep_filter(img: jax.Array, kx, ky) -> jax.Array:
+def separable_filter(img: jax.Array, kx, ky) -> jax.Array:
     """Separable correlation with odd taps ``kx`` (along u) and ``ky`` (along v); border reflect-101."""
     rx, ry = len(kx) // 2, len(ky) // 2
     h, w = img.shape
@@ -63,7 +63,7 @@ def scharr(img: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Image derivatives ``(dI/du, dI/dv)`` per pixel with the 3x3 Scharr operator (Scharr 3x3)."""
     d = (-0.5, 0.0, 0.5)
     s = (3.0 / 16.0, 10.0 / 16.0, 3.0 / 16.0)
-    return _sep_filter(img, d, s), _sep_filter(img, s, d)
+    return separable_filter(img, d, s), separable_filter(img, s, d)
 
 
 def pad(img: jax.Array, margin: int) -> jax.Array:

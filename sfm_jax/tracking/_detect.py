@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
-from ..lucas_kanade._pyramid import _sep_filter
+from ..lucas_kanade import separable_filter
 
 __all__ = ["Corners", "detect", "min_eigenvalue", "select_corners"]
 
@@ -33,12 +33,12 @@ def min_eigenvalue(image: Float[Array, "H W"], block_size: int = 3) -> Float[Arr
     """
     d = (-0.5, 0.0, 0.5)
     s = (0.25, 0.5, 0.25)
-    gu = _sep_filter(image, d, s)
-    gv = _sep_filter(image, s, d)
+    gu = separable_filter(image, d, s)
+    gv = separable_filter(image, s, d)
     box = (1.0 / block_size,) * block_size
-    a = _sep_filter(gu * gu, box, box)
-    b = _sep_filter(gu * gv, box, box)
-    c = _sep_filter(gv * gv, box, box)
+    a = separable_filter(gu * gu, box, box)
+    b = separable_filter(gu * gv, box, box)
+    c = separable_filter(gv * gv, box, box)
     return 0.5 * ((a + c) - jnp.sqrt((a - c) ** 2 + 4.0 * b * b))
 
 

@@ -7,9 +7,6 @@ Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the fun
 ``sj.runtime`` (opt-in process settings: compilation cache, BLAS threads).
 """
 
-from importlib.metadata import PackageNotFoundError as _PackageNotFoundError
-from importlib.metadata import version as _version
-
 from . import bundle as bundle
 from . import calibration as calibration
 from . import cli as cli
@@ -40,6 +37,7 @@ from ._results import RESULTS as RESULTS
 from ._results import result_from_code as result_from_code
 from ._results import result_from_name as result_from_name
 from ._results import result_name as result_name
+from ._version import __version__ as __version__
 from .bundle import bundle_adjust as bundle_adjust
 from .camera import denormalize_tracks as denormalize_tracks
 from .camera import measurement_matrix as measurement_matrix
@@ -56,8 +54,3 @@ from .robust import RobustReconstruction as RobustReconstruction
 from .robust import reconstruct_robust as reconstruct_robust
 from .robust import reject_outliers as reject_outliers
 from .tracks import Tracks as Tracks
-
-try:
-    __version__ = _version("sfm-jax")
-except _PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0.0.0"

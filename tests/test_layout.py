@@ -1,9 +1,8 @@
-"""The package's layering rule (docs/layout.md): every import inside sfm_jax points to a lower layer.
+"""The package's layering rules (docs/layout.md): no import cycles, and every import points to a lower layer.
 
-The imports are read from the source (``ast``), lazy ones inside functions included; an import under
-``if TYPE_CHECKING:`` (an annotation only) is exempt. Modules of one unit (a top-level module, or a package
-with its private files) may import each other; ``_refine`` is split in three units, its shared kernels below
-the bundle engine, the dense solve beside ``io`` and the sparse layout above the bundle engine.
+Imports are read from the source (``ast``): top-level ones, lazy ones inside functions and annotations under
+``if TYPE_CHECKING:`` alike. A *unit* is a top-level module or package of ``sfm_jax`` (a package with all
+its files and subpackages); the modules of one unit may import each other, the units of a layer may not.
 """
 
 import ast
@@ -14,17 +13,18 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "sfm_jax"
 
 LAYERS = [
-    ["_results", "_numeric", "_checks", "runtime", "_adjoint"],
+    ["_version", "_results", "_numeric", "_checks", "runtime", "_adjoint"],
     ["_format", "rotations", "lucas_kanade"],
     ["camera", "intrinsics"],
     ["reconstruction", "tracks"],
     ["gauge", "synthetic", "lowrank"],
     ["factorization", "evaluation", "sensitivity"],
     ["uniqueness"],
-    ["_refine"],  # the kernels: _problem, _losses, _schur, _lm, _alternating, _stats
+    ["solve"],
+    ["_refine"],
     ["bundle"],
-    ["io", "_refine._solve"],
-    ["tracking", "_refine._sparse"],
+    ["io"],
+    ["tracking"],
     ["refinement", "flow"],
     ["refine", "robust", "calibration"],
     ["studies", "data"],
@@ -35,54 +35,129 @@ LAYERS = [
 RANK = {unit: i for i, layer in enumerate(LAYERS) for unit in layer}
 
 
-def _unit(module: str) -> str:
-    parts = module.split(".")
-    if len(parts) == 1:
-        return "sfm_jax"
-    if parts[1] == "_refine" and len(parts) > 2 and parts[2] in ("_solve", "_sparse"):
-        return "_refine." + parts[2]
-    return parts[1]
-
-
 def _module(path: Path) -> str:
     """``sfm_jax/io/_bal.py`` -> ``sfm_jax.io._bal``; a package's ``__init__.py`` is the package."""
     return ".".join(path.relative_to(ROOT.parent).with_suffix("").parts).removesuffix(".__init__")
 
 
-def _imports(path: Path):
-    """``(line, target module)`` of every relative import in the file, TYPE_CHECKING blocks left out."""
-    package = list(path.relative_to(ROOT.parent).parts[:-1])  # what `from .` means in this file
-    tree = ast.parse(path.read_text())
-    exempt = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            exempt.update(id(n) for n in ast.walk(node))
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom) and node.level and id(node) not in exempt:
-            base = package[: len(package) - node.level + 1]
-            if node.module:
-                yield node.lineno, ".".join([*base, node.module])
-            else:
-                for alias in node.names:
-                    yield node.lineno, ".".join([*base, alias.name])
-
-
 FILES = sorted(ROOT.rglob("*.py"))
+MODULES = {_module(p): p for p in FILES}
+
+
+def _unit(module: str) -> str:
+    """``sfm_jax.io._bal`` -> ``io``; the package ``sfm_jax`` itself is the unit ``sfm_jax``."""
+    parts = module.split(".")
+    return "sfm_jax" if len(parts) == 1 else parts[1]
+
+
+def _imports(path: Path):
+    """``(line, module)`` of every import of a module of ``sfm_jax`` in the file."""
+    package = list(path.relative_to(ROOT.parent).parts[:-1])  # what `from .` means in this file
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names if a.name.split(".")[0] == "sfm_jax"]
+        elif isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").startswith("sfm_jax")):
+            base = package[: len(package) - node.level + 1] if node.level else []
+            parent = ".".join([*base, *([node.module] if node.module else [])])
+            # `from pkg import name`: the submodule pkg.name when there is one, else pkg itself
+            names = [f"{parent}.{a.name}" if f"{parent}.{a.name}" in MODULES else parent for a in node.names]
+        else:
+            continue
+        for name in names:
+            yield node.lineno, name
 
 
 def test_every_unit_has_a_layer():
-    units = {_unit(_module(p)) for p in FILES}
+    units = {_unit(m) for m in MODULES}
     assert units - set(RANK) == set(), "add the new module to LAYERS (and docs/layout.md)"
 
 
-@pytest.mark.parametrize("path", FILES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_import_resolves_to_a_module():
+    bad = [f"{p.relative_to(ROOT)}:{line} {m}" for p in FILES for line, m in _imports(p) if m not in MODULES]
+    assert not bad, "imports of missing modules:\n" + "\n".join(bad)
+
+
+# _refine/_sparse.py runs the dense refiner's problem on the bundle engine above it: it goes when the two
+# engines become one (sfm_jax.solve), and this mark with it.
+_BRIDGE = pytest.mark.xfail(reason="_refine/_sparse.py imports the bundle engine above it", strict=True)
+
+
+@pytest.mark.parametrize(
+    "path",
+    [pytest.param(p, marks=_BRIDGE) if p == ROOT / "_refine" / "_sparse.py" else p for p in FILES],
+    ids=lambda p: str(p.relative_to(ROOT)),
+)
 def test_imports_only_look_down(path):
     me = _unit(_module(path))
     bad = []
     for line, target in _imports(path):
         unit = _unit(target)
-        if unit == "__version__" or unit == me:  # `from .. import __version__`; a unit's own files
-            continue
-        if unit not in RANK or RANK[unit] >= RANK[me]:
-            bad.append(f"line {line}: {me} (layer {RANK[me]}) imports {target} (layer {RANK.get(unit)})")
+        if unit != me and RANK[unit] >= RANK[me]:
+            bad.append(f"line {line}: {me} (layer {RANK[me]}) imports {target} (layer {RANK[unit]})")
     assert not bad, "upward or sideways imports:\n" + "\n".join(bad)
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one node (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out = []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(sorted(component))
+
+    for v in graph:
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_cycles():
+    """No cycle among modules, counting that importing ``a.b.c`` from outside ``a`` runs ``a/__init__.py``.
+
+    A package's own files do not count its ``__init__.py`` (Python has started it before they run).
+    """
+    graph = {}
+    for module, path in MODULES.items():
+        edges = set()
+        for _, target in _imports(path):
+            parts = target.split(".")
+            for k in range(2, len(parts) + 1):  # the target and the packages it runs, below sfm_jax
+                name = ".".join(parts[:k])
+                if name == target or not module.startswith(name + "."):
+                    edges.add(name)
+        graph[module] = edges - {module}
+    cycles = _cycles(graph)
+    assert not cycles, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
+
+
+def test_the_test_reads_imports():
+    """The reader finds relative, absolute, lazy and annotation-only imports (a check of the checker)."""
+    found = dict((m, line) for line, m in _imports(ROOT / "bundle" / "_problem.py"))
+    assert "sfm_jax.tracks" in found and "sfm_jax.intrinsics" in found
+    assert "sfm_jax.bundle._problem" in {m for _, m in _imports(ROOT / "io" / "_bal.py")}  # TYPE_CHECKING
+
+
+def test_the_cycle_finder():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": set()}
+    assert _cycles(graph) == [["a", "b", "c"]] and _cycles({"a": {"b"}, "b": set()}) == []

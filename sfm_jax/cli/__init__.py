@@ -49,7 +49,7 @@ __all__ = ["main", "build_parser"]
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``sfm-jax`` argument parser (every option documented in ``--help``)."""
-    from .. import __version__
+    from .._version import __version__
 
     parser = _Parser(
         prog="sfm-jax",

@@ -311,8 +311,8 @@ def test_rtol_mode_and_summary():
 def test_jittable_helpers():
     X, Rs = general_scene(seed=7, F=5)
     tracks, _, _ = observe(X, Rs, "exact")
-    W = U.register(sj.measurement_matrix(jnp.asarray(tracks)))
-    D = jax.jit(U.D_matrix)(W)
+    W = U.registered_matrix(sj.measurement_matrix(jnp.asarray(tracks)))
+    D = jax.jit(U.D_from_measurements)(W)
     assert D.shape == (15, 6)
     s = jnp.linalg.svd(D, compute_uv=False)
     assert int(jax.jit(lambda s: U.numerical_rank(s, rtol=1e-8))(s)) == 6

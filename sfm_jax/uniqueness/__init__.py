@@ -56,10 +56,10 @@ Layout: ``_matrices`` (registered W, D, A^f, C, d), ``_rank`` (the threshold rul
 3, section 3), ``_planar`` (rank W = 2 with views not collinear, section 4), ``_collinear`` (section 5);
 ``_solutions`` (what the cases share).
 
-Names: :func:`registered_matrix` (``register`` is its deprecated alias; ``sfm_jax.factorization.register``
-returns ``(T, W*)``); :func:`D_from_measurements` (``D_matrix`` is its deprecated alias) and
-:func:`D_from_factor` build D with the rows of :func:`sfm_jax.factorization.metric.quadratic_rows`, like
-``sfm_jax.factorization.metric.D_matrix`` (which takes the factor, rows block by block).
+Names: :func:`registered_matrix` gives W* (``sfm_jax.factorization.register`` returns ``(T, W*)``);
+:func:`D_from_measurements` and :func:`D_from_factor` build D with the rows of
+:func:`sfm_jax.factorization.metric.quadratic_rows`, like ``sfm_jax.factorization.metric.D_matrix`` (which
+takes the factor, rows block by block).
 
 Implementation notes (where this differs from, or makes precise, the paper's text):
 
@@ -85,9 +85,7 @@ from ._analyze import analyze as analyze
 from ._matrices import C_matrix as C_matrix
 from ._matrices import D_from_factor as D_from_factor
 from ._matrices import D_from_measurements as D_from_measurements
-from ._matrices import D_matrix as D_matrix  # deprecated alias of D_from_measurements
 from ._matrices import d_matrix as d_matrix
-from ._matrices import register as register  # deprecated alias of registered_matrix
 from ._matrices import registered_matrix as registered_matrix
 from ._rank import DEFAULT_RTOL as DEFAULT_RTOL
 from ._rank import NOISE_FACTOR as NOISE_FACTOR

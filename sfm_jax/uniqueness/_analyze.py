@@ -28,8 +28,8 @@ def analyze(
     """Decide what orthographic tracks determine, and return every solution they allow (Hu & Ahuja 1994).
 
     Host-level function: it reads ranks from concrete singular values and branches in Python, so it cannot be
-    traced (``jit``/``vmap``); the jittable pieces are :func:`D_matrix`, :func:`C_matrix`, :func:`d_matrix`
-    and :func:`numerical_rank`.
+    traced (``jit``/``vmap``); the jittable pieces are :func:`D_from_measurements`, :func:`C_matrix`,
+    :func:`d_matrix` and :func:`numerical_rank`.
 
     Args:
         tracks: ``(F, P, 2)`` image coordinates in normalized units, orthographic (any F >= 1, P >= 1;

@@ -18,9 +18,7 @@ __all__ = [
     "C_matrix",
     "D_from_factor",
     "D_from_measurements",
-    "D_matrix",
     "d_matrix",
-    "register",
     "registered_matrix",
 ]
 
@@ -32,10 +30,6 @@ def registered_matrix(W: Float[ArrayT, "2*F P"]) -> Float[ArrayT, "2*F P"]:
     NumPy out (host-level analysis).
     """
     return W - _xp(W).mean(W, axis=-1, keepdims=True)
-
-
-register = registered_matrix
-"""Deprecated alias of :func:`registered_matrix` (``sfm_jax.factorization.register`` returns ``(T, W*)``)."""
 
 
 def D_from_factor(L: Float[ArrayT, "2*F 3"]) -> Float[ArrayT, "3*F 6"]:
@@ -69,11 +63,6 @@ def D_from_measurements(W_registered: Float[ArrayT, "2*F P"]) -> Float[ArrayT, "
     """
     L, _, _ = _factor3(W_registered)
     return D_from_factor(L)
-
-
-D_matrix = D_from_measurements
-"""Deprecated alias of :func:`D_from_measurements` (``sfm_jax.factorization.metric.D_matrix`` takes the
-factor L instead: that is :func:`D_from_factor`)."""
 
 
 def _frames(W: ArrayT) -> ArrayT:

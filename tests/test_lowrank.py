@@ -75,16 +75,11 @@ def test_affine_full_data_is_registration_plus_svd():
     np.testing.assert_allclose(res.rms, np.sqrt(np.sum(s[3:] ** 2) / W.size), rtol=1e-8)
 
 
-def test_affine_weights_by_position_is_deprecated_and_means_the_same():
+def test_affine_weights_are_keyword_only():
     W, _, mask = low_rank_problem(16, 25, 3, 0.05, 0.0, 1)
     weights = np.random.default_rng(3).uniform(0.5, 2.0, W.shape)
-    by_keyword = affine_low_rank(W, mask, weights=weights, num_starts=2)
-    with pytest.warns(DeprecationWarning, match="pass weights by keyword"):
-        by_position = affine_low_rank(W, mask, weights, num_starts=2)
-    np.testing.assert_array_equal(by_position.T, by_keyword.T)
-    np.testing.assert_array_equal(by_position.Mhat @ by_position.Shat, by_keyword.Mhat @ by_keyword.Shat)
-    with pytest.raises(ValueError, match="positional"):
-        affine_low_rank(W, mask, weights, weights=weights)
+    with pytest.raises(TypeError):
+        affine_low_rank(W, mask, weights)  # pyright: ignore[reportCallIssue]
 
 
 # ---------------------------------------------------------------------------------------------

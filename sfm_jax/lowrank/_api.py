@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import warnings
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -212,7 +210,7 @@ def low_rank(
 def affine_low_rank(
     W: Float[ArrayLike, "m n"],
     mask: Bool[ArrayLike, "m n"] | None,
-    *deprecated_weights: ArrayLike | None,
+    *,
     weights: Float[ArrayLike, "m n"] | None = None,
     key: PRNGKeyArray | int | None = None,
     num_starts: int = NUM_STARTS,
@@ -236,8 +234,6 @@ def affine_low_rank(
         W: ``(2F, P)`` measurement matrix (eq. 5 layout; any ``(m, n)`` with m >= 4, n >= 4 works).
         mask: ``(2F, P)`` boolean, true where observed (a point missing in frame f is false in both its u
             and v rows), or ``None`` for "where W is finite".
-        *deprecated_weights: ``weights`` given by position (the third argument, as before): still accepted,
-            with a ``DeprecationWarning``. ``weights`` is keyword-only, as in :func:`low_rank`.
         weights: optional ``(2F, P)`` confidence weights multiplying the squared residuals,
             ``weight = 1 / sigma**2``.
         key: a ``jax.random`` key (or an integer seed) for the random starts (default
@@ -265,19 +261,6 @@ def affine_low_rank(
             shape, bad weights, or a bad ``num_starts`` / ``max_steps`` / ``max_trials`` / ``damping``.
     """
     fn = "affine_low_rank"
-    if len(deprecated_weights) == 1 and weights is None:
-        warnings.warn(
-            f"`{fn}(W, mask, weights)`: pass weights by keyword (`weights=`), as in `low_rank`; the third "
-            "positional argument is deprecated",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        weights = deprecated_weights[0]
-    elif deprecated_weights:
-        raise ValueError(
-            f"`{fn}` takes W, mask and keyword options; got {2 + len(deprecated_weights)} positional "
-            "arguments" + (" and weights=" if weights is not None else "")
-        )
     _check_options(fn, num_starts, max_steps, max_trials, damping)
     W, D, Wc, obs = _prepare(fn, W, mask, weights, 4, 4)
     m, n = W.shape

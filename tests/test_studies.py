@@ -38,13 +38,11 @@ def test_run_matches_plain_vmap_and_records_failures():
     assert len(table) == 13
 
 
-def test_run_default_chunking_and_int_keys():
-    with pytest.warns(DeprecationWarning, match="trial_keys"):
-        out = studies.run(lambda k: jax.random.uniform(k), 5, progress=False)
+def test_run_default_chunking_and_key_arrays():
+    with pytest.raises(ValueError, match="trial_keys"):
+        studies.run(lambda k: jax.random.uniform(k), 5, progress=False)
+    out = studies.run(lambda k: jax.random.uniform(k), studies.trial_keys(5), progress=False)
     assert out.shape == (5,)
-    np.testing.assert_array_equal(
-        out, studies.run(lambda k: jax.random.uniform(k), studies.trial_keys(5), progress=False)
-    )
     raw = jax.random.key_data(jax.random.split(jax.random.key(0), 5))
     out_raw = studies.run(lambda k: jax.random.uniform(jax.random.wrap_key_data(k)), raw, progress=False)
     np.testing.assert_array_equal(out, out_raw)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 import os
 import time
-import warnings
 import weakref
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -85,10 +84,7 @@ def run(
         pipeline: ``(key, *per_trial_args) -> pytree`` of arrays for ONE trial (unbatched). Use
             ``throw=False`` in the solvers and return their ``result``; never raise on numerical failure.
             Pass the same function object again to reuse the compiled program.
-        keys: ``(N,)`` PRNG keys (typed or raw ``uint32 (N, 2)``), e.g. :func:`trial_keys`. Deprecated:
-            an int N, still a count of keys split from ``jax.random.key(0)`` but with a
-            ``DeprecationWarning`` (an integer key is a seed elsewhere in sfm_jax): pass ``trial_keys(N)``,
-            the same keys.
+        keys: ``(N,)`` PRNG keys (typed or raw ``uint32 (N, 2)``), e.g. :func:`trial_keys`.
         *args: per-trial arguments, arrays with leading axis N (e.g. depth, noise level, object index).
         chunk_size: trials per compiled call (rounded up to a multiple of the device count). Default: as
             many as fit in ``memory_fraction`` of each device's memory (bounded by the sum of the sizes of
@@ -108,18 +104,16 @@ def run(
         Convert it with :meth:`Table.from_arrays`.
 
     Raises:
-        ValueError: when ``keys`` or ``args`` do not share a leading axis N >= 1.
+        ValueError: when ``keys`` is not an array of keys (an int is a seed elsewhere in sfm_jax, not a
+            count: pass ``trial_keys(N)``), or ``keys`` and ``args`` do not share a leading axis N >= 1.
     """
     from tqdm import tqdm
 
-    if isinstance(keys, int):
-        warnings.warn(
-            "`sj.studies.run(keys=N)` with an int N is deprecated: an integer key is a seed elsewhere in "
-            "sfm_jax. Pass `sj.studies.trial_keys(N)` (the same keys, split from jax.random.key(0)).",
-            DeprecationWarning,
-            stacklevel=2,
+    if isinstance(keys, int | np.integer):
+        raise ValueError(
+            f"`sj.studies.run(keys=...)` must be (N,) PRNG keys, e.g. sj.studies.trial_keys(N); got the int "
+            f"{keys!r}"
         )
-        keys = trial_keys(keys)
     keys = jnp.asarray(keys) if not isinstance(keys, jax.Array) else keys
     typed = jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)
     key_data = np.asarray(jax.random.key_data(keys) if typed else keys)

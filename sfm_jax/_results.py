@@ -174,11 +174,6 @@ def jit_throw(result_of=None, static_argnames=()):
         def wrapper(*args, **kwargs):
             throw = kwargs.pop("throw", default)
             traced = _is_traced((args, kwargs))
-            if throw is None:  # the deprecated default of sj.flow: False, with a warning on a failure
-                out = jitted(*args, throw=False, **kwargs)
-                if not traced:
-                    _warn_default_throw(fn.__name__, get(out))
-                return out
             if not throw or traced:
                 return jitted(*args, throw=throw, **kwargs)
             out = jitted(*args, throw=False, **kwargs)
@@ -189,22 +184,6 @@ def jit_throw(result_of=None, static_argnames=()):
         return wrapper
 
     return deco
-
-
-def _warn_default_throw(name: str, result: RESULTS) -> None:
-    """FutureWarning for a failed result under the deprecated ``throw=None`` default (``sj.flow``)."""
-    import warnings
-
-    failed = _failed_codes(result)
-    if not failed.size:
-        return
-    warnings.warn(
-        f"`{name}` returned result {_names()[int(failed[0])]!r} and did not raise, because "
-        "its `throw` default is still False; it will become True, as everywhere else in sfm_jax. Pass "
-        "throw=False to keep reading `result`, or throw=True to raise.",
-        FutureWarning,
-        stacklevel=3,
-    )
 
 
 def _any_failed(result: RESULTS) -> jnp.ndarray:

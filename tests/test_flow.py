@@ -1,6 +1,5 @@
 """Tests of sfm_jax.flow (Kanatani 1987, planar structure and motion from optical flow)."""
 
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -275,7 +274,7 @@ def test_fit_degenerate_and_bad_input():
     with pytest.raises(ValueError, match="weights"):
         fl.fit(xy, uv, weights=np.ones(4))
     # gradients of the fit are finite even for a degenerate configuration
-    g = jax.grad(lambda v: jnp.sum(fl.fit(line, v).params.as_array()))(fl.flow_field(fp, line))
+    g = jax.grad(lambda v: jnp.sum(fl.fit(line, v, throw=False).params.as_array()))(fl.flow_field(fp, line))
     assert np.all(np.isfinite(g))
 
 
@@ -392,7 +391,10 @@ def test_recover_gradient_matches_finite_differences():
 
 
 def _grad_finite(fn, x):
-    g = jax.grad(lambda v: jnp.sum(fn(fl.FlowParameters.from_array(v), 2.0).as_array() ** 2))(jnp.asarray(x))
+    def loss(v):
+        return jnp.sum(fn(fl.FlowParameters.from_array(v), 2.0, throw=False).as_array() ** 2)
+
+    g = jax.grad(loss)(jnp.asarray(x))
     return bool(np.all(np.isfinite(g)))
 
 
@@ -430,16 +432,12 @@ def test_lemma1_c_zero_unique_solution():
     assert abs(float(sols.p[1])) > 100 and np.all(np.isfinite(sols.as_array()))
 
 
-def test_default_throw_warns_on_an_eager_failure_only():
+def test_default_throw_raises_on_an_eager_failure():
     line = np.stack([np.linspace(-1, 1, 10), np.zeros(10)], axis=-1)  # collinear: degenerate
     fp = _fp(EX2)
-    with pytest.warns(FutureWarning, match="throw=False to keep reading"):
-        res = fl.fit(line, fl.flow_field(fp, line))
-    assert res.result == RESULTS.degenerate
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        fl.fit(line, fl.flow_field(fp, line), throw=False)  # explicit: no warning
-        jax.vmap(lambda v: fl.fit(line, v).result._value)(jnp.stack([fl.flow_field(fp, line)] * 2))
+    with pytest.raises(sj.ResultError):
+        fl.fit(line, fl.flow_field(fp, line))
+    assert fl.fit(line, fl.flow_field(fp, line), throw=False).result == RESULTS.degenerate
 
 
 def test_nonfinite_input_and_throw():

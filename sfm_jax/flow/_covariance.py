@@ -92,18 +92,18 @@ def covariance(
     solve = recover if projection == "perspective" else pseudo_orthographic
 
     def params_of(v):
-        return fit(xy, v, weights).params.as_array()
+        return fit(xy, v, weights, throw=False).params.as_array()
 
     def motion_of(v):
-        return solve(fit(xy, v, weights).params, focal).as_array()
+        return solve(fit(xy, v, weights, throw=False).params, focal, throw=False).as_array()
 
     Jp = jax.jacfwd(params_of)(uv).reshape(8, -1)
     Jm = jax.jacfwd(motion_of)(uv)
     Jm = Jm.reshape(*Jm.shape[: Jm.ndim - 2], -1)
     cov = jnp.einsum("...ik,k,...jk->...ij", Jm, var, Jm)
     cov_p = jnp.einsum("ik,k,jk->ij", Jp, var, Jp)
-    f = fit(xy, uv, weights)
-    m = solve(f.params, focal)
+    f = fit(xy, uv, weights, throw=False)
+    m = solve(f.params, focal, throw=False)
     fit_ok = f.result == RESULTS.successful
     result = RESULTS.where(fit_ok, m.result, f.result)
     return MotionCovariance(m.as_array(), cov, cov_p, m.pseudo_orthographic_index, result)

@@ -79,7 +79,7 @@ def fit(
     uv: Float[ArrayLike, "*batch 2"],
     weights: Float[ArrayLike, "*batch"] | None = None,
     *,
-    throw: bool | None = None,
+    throw: bool = True,
 ) -> FlowFit:
     """Fit the flow parameters of eq. (2.2) to observed velocities by least squares (eq. 2.6).
 
@@ -88,9 +88,8 @@ def fit(
         uv: velocities at ``xy``, same shape.
         weights: optional non-negative weights of the shape ``xy.shape[:-1]`` (0 excludes a point; masks
             of a dense field select a patch this way).
-        throw: raise at run time unless the result is successful. The default ``None`` acts as
-            ``False`` and warns (``FutureWarning``) when an eager call fails: it will become ``True``,
-            as in the rest of the package (docs/conventions.md).
+        throw: raise at run time unless the result is successful (``False``: read ``result``; under
+            ``vmap`` and in studies).
 
     Returns:
         A :class:`FlowFit`; ``.residual`` is the planarity criterion M (a patch is planar when it is below

@@ -140,7 +140,7 @@ def _finite_params(params: FlowParameters):
 
 @jit_throw()
 def pseudo_orthographic(
-    params: FlowParameters, focal: ScalarLike, *, rtol: ScalarLike | None = None, throw: bool | None = None
+    params: FlowParameters, focal: ScalarLike, *, rtol: ScalarLike | None = None, throw: bool = True
 ) -> PlanarMotion:
     """The unique pseudo-orthographic solution (Kanatani 1987, Theorem 1, eqs. 4.6-4.7).
 
@@ -154,9 +154,8 @@ def pseudo_orthographic(
         focal: focal length f.
         rtol: relative tolerance (to the flow's rate scale) below which |S| and |fK - U0/f| count as zero;
             default sqrt(eps).
-        throw: raise at run time unless the result is successful. The default ``None`` acts as
-            ``False`` and warns (``FutureWarning``) when an eager call fails: it will become ``True``,
-            as in the rest of the package (docs/conventions.md).
+        throw: raise at run time unless the result is successful (``False``: read ``result``; under
+            ``vmap`` and in studies).
 
     Returns:
         A :class:`PlanarMotion` without leading axis. ``result`` is ``uninformative`` when S = 0 and
@@ -199,7 +198,7 @@ def recover(
     *,
     lemma1_rtol: ScalarLike | None = None,
     rtol: ScalarLike | None = None,
-    throw: bool | None = None,
+    throw: bool = True,
 ) -> PlanarMotion:
     """Both perspective solutions of a planar flow (Kanatani 1987, Lemma 1 and Theorem 2).
 
@@ -231,8 +230,7 @@ def recover(
             sqrt(T^2 + R^2 + |S|^2 + |L|^2); default sqrt(eps).
         rtol: relative tolerance for the degenerate cases; default sqrt(eps).
         throw: raise at run time when the pseudo-orthographic solution, or the other one (unless it is
-            merely ``no_second_solution``), is not successful. The default ``None`` acts as ``False`` and
-            warns (``FutureWarning``) when an eager call fails: it will become ``True`` (docs/conventions.md).
+            merely ``no_second_solution``), is not successful (``False``: read ``result``).
 
     Returns:
         A :class:`PlanarMotion` with a leading axis of 2 on every field. ``result`` per solution:

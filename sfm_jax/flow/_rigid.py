@@ -72,7 +72,7 @@ def rigid_interpretation(
     adjacency_rtol: ScalarLike | None = None,
     lemma1_rtol: ScalarLike | None = None,
     recover_rtol: ScalarLike | None = None,
-    throw: bool | None = None,
+    throw: bool = True,
 ) -> RigidInterpretation:
     """Interpret n >= 2 planar patches as faces of one rigid object (Kanatani 1987, section 6).
 
@@ -87,9 +87,8 @@ def rigid_interpretation(
         focal: focal length f.
         rtol: threshold on ``omega_spread`` (and on the translation residual) for rigidity.
         adjacency_rtol: threshold on the adjacency residual; default ``rtol``.
-        throw: raise at run time unless the result is successful. The default ``None`` acts as
-            ``False`` and warns (``FutureWarning``) when an eager call fails: it will become ``True``,
-            as in the rest of the package (docs/conventions.md).
+        throw: raise at run time unless the result is successful (``False``: read ``result``; under
+            ``vmap`` and in studies).
         lemma1_rtol: ``recover``'s ``lemma1_rtol``.
         recover_rtol: ``recover``'s ``rtol``.
 
@@ -105,7 +104,7 @@ def rigid_interpretation(
     adj_tol = rtol if adjacency_rtol is None else adjacency_rtol
     dt = real_dtype(u0)
     f = jnp.asarray(focal, dt)
-    sols = jax.vmap(lambda fp: recover(fp, f, lemma1_rtol=lemma1_rtol, rtol=recover_rtol))(
+    sols = jax.vmap(lambda fp: recover(fp, f, lemma1_rtol=lemma1_rtol, rtol=recover_rtol, throw=False))(
         params
     )  # fields (n, 2, ...)
     om = sols.omega  # (n, 2, 3)

@@ -209,7 +209,7 @@ def segment(
     inside = jnp.stack([shifted(jnp.ones((H, W), bool), di, dj, False) for di, dj in offs], axis=-1)
     wxy = jnp.stack([shifted(xs, di, dj, 0.0) for di, dj in offs], axis=-2)  # (H, W, k, 2)
     wuv = jnp.stack([shifted(us, di, dj, 0.0) for di, dj in offs], axis=-2)
-    local = jax.vmap(jax.vmap(lambda a, b, m: fit(a, b, m.astype(dt))))(wxy, wuv, inside)
+    local = jax.vmap(jax.vmap(lambda a, b, m: fit(a, b, m.astype(dt), throw=False)))(wxy, wuv, inside)
     ok_local = (local.result == RESULTS.successful) & jnp.all(inside, -1)
     quality = jnp.where(ok_local & jnp.isfinite(local.rms), local.rms, jnp.inf)
     ii, jj = jnp.meshgrid(jnp.arange(H), jnp.arange(W), indexing="ij")
@@ -232,7 +232,7 @@ def segment(
         one_region, -jnp.ones((H, W), jnp.int32), jnp.arange(max_regions, dtype=jnp.int32)
     )
     masks = labels[None] == jnp.arange(max_regions)[:, None, None]
-    fits = jax.vmap(lambda m: fit(xy, uv, m.astype(dt)))(masks)
+    fits = jax.vmap(lambda m: fit(xy, uv, m.astype(dt), throw=False))(masks)
     size = jnp.sum(masks, axis=(1, 2))
     result = jax.vmap(lambda n, r: RESULTS.where(n > 0, r, RESULTS.insufficient_data))(size, fits.result)
     return Segmentation(labels, fits.params, fits.residual, fits.rms, size, result)

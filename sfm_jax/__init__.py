@@ -35,7 +35,9 @@ from . import tracks as tracks
 from . import uniqueness as uniqueness
 from ._checks import PixelCoordinatesWarning as PixelCoordinatesWarning
 from ._results import RESULTS as RESULTS
+from ._results import SOFT_FAILURES as SOFT_FAILURES
 from ._results import ResultError as ResultError
+from ._results import is_hard_failure as is_hard_failure
 from ._results import result_from_code as result_from_code
 from ._results import result_from_name as result_from_name
 from ._results import result_name as result_name

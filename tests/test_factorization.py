@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 import sfm_jax as sj
 from sfm_jax import evaluation
 from sfm_jax import synthetic as syn
-from sfm_jax._checks import PixelCoordinatesWarning
 from sfm_jax.factorization import factorize, metric
 
 MODELS = ("orthographic", "scaled_orthographic", "paraperspective")
@@ -38,7 +37,7 @@ def test_noiseless_recovery_is_exact(model, seed, depth, rotation_scale, offset_
     s = _scene(seed, model, depth=depth, rotation_scale=rotation_scale, offset_scale=offset_scale)
     with warnings.catch_warnings():
         # orthographic tracks do not shrink with depth: far, offset scenes reach |u| > 10, the pixel heuristic
-        warnings.simplefilter("ignore", PixelCoordinatesWarning)
+        warnings.simplefilter("ignore", sj.PixelCoordinatesWarning)
         rec = factorize(s.tracks, model, throw=False)
     assert rec.result == sj.RESULTS.successful
     assert rec.model == model and rec.mirror is not None and rec.mirror.mirror is None

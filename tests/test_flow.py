@@ -667,7 +667,7 @@ def test_throw_outside_jit_is_one_plain_exception():
     """Eager throw=True raises a ResultError whose message is the result's text (not JAX's CpuCallback)."""
     import jax
 
-    from sfm_jax._results import ResultError
+    ResultError = sj.ResultError
 
     xy = np.array([[0.1, 0.2], [0.3, -0.1], [-0.2, 0.05], [0.4, 0.4]])
     w = np.array([1.0, 1.0, 1.0, 0.0])  # 3 weighted points: fewer than the 4 needed

@@ -398,3 +398,19 @@ def test_points_outside_and_constant_images_get_a_status_not_nan(sequence):
     assert not np.any(np.isnan(res.fb_error[1, :-3]) & ~np.isnan(res.min_eigenvalue[1, :-3]))
     res = tracking.track(flat, **SYN, max_features=60)  # no corners: no tracks, no crash
     assert res.num_points == 0
+
+
+def test_options_object_and_fields_mean_the_same(sequence):
+    pts = np.array([[40.0, 40.0], [80.0, 60.0]])
+    images = sequence.images[:3].astype(np.float32)
+    opts = tracking.TrackOptions(window=11, levels=1, fb_threshold=None)
+    by_object = tracking.track(images, pts, options=opts)
+    by_fields = tracking.track(images, pts, window=11, levels=1, fb_threshold=None)
+    np.testing.assert_array_equal(by_object.pixels, by_fields.pixels)
+    assert by_object.options == by_fields.options
+    replaced = tracking.track(images, pts, options=opts, window=9)  # a field replaces the object's
+    assert replaced.options.window == 9 and replaced.options.levels == 1
+    with pytest.raises(ValueError, match="unknown options"):
+        tracking.track(images, pts, windw=11)
+    with pytest.raises(ValueError, match="TrackOptions"):
+        tracking.track(images, pts, options={"window": 11})

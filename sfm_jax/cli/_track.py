@@ -145,10 +145,7 @@ def run(args) -> int:
         raise ValueError(f"{args.images[0]}: need at least 2 frames to track; got {frames.shape[0]}")
     points = None if args.points is None else _read_points(args.points)
     # uint8 frames: the tracker runs in float32 even with x64 on
-    res = tracking.track(
-        frames,
-        points,
-        progress=not args.quiet,
+    options = tracking.TrackOptions(
         window=args.window,
         levels=args.levels,
         iterations=args.iterations,
@@ -159,6 +156,7 @@ def run(args) -> int:
         min_distance=args.min_distance,
         redetect=not args.no_redetect,
     )
+    res = tracking.track(frames, points, options=options, progress=not args.quiet)
     w, h = res.image_size
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
 from jaxtyping import Array, ArrayLike, Float, Int8, Real
 
 from ._frames import _check_points, as_frames
@@ -24,21 +25,27 @@ __all__ = ["TrackStatus", "TrackOptions", "TrackResult", "track", "track_points"
 
 
 def track_points(
-    images: Float[ArrayLike, "F H W"], points: Float[ArrayLike, "P 2"], **options
+    images: Float[ArrayLike, "F H W"],
+    points: Float[ArrayLike, "P 2"],
+    *,
+    options: TrackOptions | None = None,
+    **fields,
 ) -> tuple[Float[Array, "F P 2"], Int8[Array, "F P"]]:
     """Differentiable core of :func:`track`: the given points only, no redetection, JAX arrays out.
 
     Args:
         images: ``(F, H, W)`` float array in [0, 1] (a JAX or numpy array; its dtype is used).
         points: ``(P, 2)`` start points in frame 0.
-        **options: as for :func:`track` (``redetect`` is ignored).
+        options: a :class:`TrackOptions` (default: the defaults); ``redetect`` is ignored.
+        **fields: single :class:`TrackOptions` fields, replacing those of ``options``.
 
     Returns:
         ``(pixels (F, P, 2), status (F, P))``: NaN where not observed; ``pixels`` is differentiable with
         respect to ``images`` (and ``points``) by the implicit function theorem at each LK optimum
         (reverse mode, ``jax.grad``/``jax.vjp``).
     """
-    opts = TrackOptions(**{**options, "redetect": False}).checked()
+    opts = _options("track_points", options, fields)
+    opts = dataclasses.replace(opts, redetect=False).checked()
     images = jnp.asarray(images)
     if images.ndim != 3 or images.shape[0] < 2:
         raise ValueError(
@@ -64,8 +71,10 @@ def track(
     images: Real[ArrayLike, "F H W"] | str | os.PathLike | Sequence,
     points: Float[ArrayLike, "P0 2"] | None = None,
     *,
+    options: TrackOptions | None = None,
     progress: bool | Callable[[int, int], object] = False,
-    **options,
+    dtype: DTypeLike | None = None,
+    **fields,
 ) -> TrackResult:
     """Track features through a sequence by pyramidal Lucas-Kanade, frame to frame (Bouguet 2000).
 
@@ -91,16 +100,17 @@ def track(
             (:func:`sfm_jax.io.load_images`).
         points: ``(P0, 2)`` start points ``(u, v)`` in frame 0 (0-based pixel centres), or None to detect
             ``max_features`` corners.
+        options: a :class:`TrackOptions` holding every setting below (default: the defaults); what a
+            program passes on to ``track``.
         progress: True for a tqdm progress bar, or a callable ``f(frames_done, frames_total)``.
-        **options: the fields of :class:`TrackOptions`: ``window`` (15, the side of the square window in
-            pixels), ``levels`` (3, pyramid levels above full resolution, OpenCV's maxLevel),
-            ``iterations`` (30), ``epsilon`` (0.01 px), ``min_eigenvalue`` (1e-5), ``fb_threshold``
-            (1.0 px), ``max_dissimilarity`` (0.7), ``affine_window`` (15 px; None = ``window``),
-            ``affine_iterations`` (4),
-            ``max_features`` (500), ``quality`` (0.01), ``min_distance`` (7 px), ``block_size`` (3),
-            ``border`` (3 px), ``redetect`` (default: True when ``points`` is None), ``redetect_every``
-            (1), ``chunk`` (16 frames per compiled scan), ``dtype`` (default float32; float64 input
-            arrays keep float64).
+        dtype: the working dtype of float frames (default float32; float64 input arrays keep float64).
+        **fields: single fields of :class:`TrackOptions`, replacing those of ``options``: ``window``
+            (15, the side of the square window in pixels), ``levels`` (3, pyramid levels above full
+            resolution, OpenCV's maxLevel), ``iterations`` (30), ``epsilon`` (0.01 px), ``min_eigenvalue``
+            (1e-5), ``fb_threshold`` (1.0 px), ``max_dissimilarity`` (0.7), ``affine_window`` (15 px;
+            None = ``window``), ``affine_iterations`` (4), ``max_features`` (500), ``quality`` (0.01),
+            ``min_distance`` (7 px), ``block_size`` (3), ``border`` (3 px), ``redetect`` (default: True
+            when ``points`` is None), ``redetect_every`` (1), ``chunk`` (16 frames per compiled scan).
 
     Returns:
         :class:`TrackResult`; the given points are its first ``P0`` columns, in order.
@@ -108,8 +118,7 @@ def track(
     Raises:
         ValueError: for empty or malformed image inputs, mixed sizes, bad points or options.
     """
-    dtype = options.pop("dtype", None)
-    opts = TrackOptions(**options)
+    opts = _options("track", options, fields)
     if opts.redetect is None:
         opts = dataclasses.replace(opts, redetect=points is None)
     opts = opts.checked()
@@ -163,6 +172,18 @@ def track(
     bar(None, f)
     cat = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     return _assemble(cat, opts, p0, (w, h))
+
+
+def _options(fn: str, options: TrackOptions | None, fields: dict) -> TrackOptions:
+    """``options`` (default :class:`TrackOptions()`) with ``fields`` replaced; unknown names raise."""
+    if options is None:
+        options = TrackOptions()
+    elif not isinstance(options, TrackOptions):
+        raise ValueError(f"`{fn}(options=...)` must be a TrackOptions; got {type(options).__name__}")
+    unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(TrackOptions)})
+    if unknown:
+        raise ValueError(f"`{fn}` got unknown options {unknown}: the fields of TrackOptions are accepted")
+    return dataclasses.replace(options, **fields)
 
 
 def _progress_bar(progress, total):

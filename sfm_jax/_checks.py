@@ -16,14 +16,19 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Literal, get_args
 
 import jax
 import jax.core
 import jax.numpy as jnp
 import numpy as np
 
-MODELS_AFFINE = ("orthographic", "scaled_orthographic", "paraperspective")
-MODELS_ALL = (*MODELS_AFFINE, "perspective")
+AffineModel = Literal["orthographic", "scaled_orthographic", "paraperspective"]
+"""The affine camera models of factorization (Poelman & Kanade 1997 sections 2-3)."""
+Model = Literal["orthographic", "scaled_orthographic", "paraperspective", "perspective"]
+"""Every camera model: the affine ones and full perspective."""
+MODELS_AFFINE: tuple[AffineModel, ...] = get_args(AffineModel)
+MODELS_ALL: tuple[Model, ...] = get_args(Model)
 
 
 def check_option(fn: str, name: str, value, allowed: Sequence[str]) -> None:

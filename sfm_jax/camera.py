@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, ScalarLike
 
-from ._checks import MODELS_ALL, check_option
+from ._checks import MODELS_ALL, Model, check_option
 from ._numeric import array_module
 
 __all__ = [
@@ -39,7 +39,7 @@ def _dot3(d, r):
     return d[:, 0] * r[0] + d[:, 1] * r[1] + d[:, 2] * r[2]
 
 
-def _project_one(points, R, t, c, model: str):
+def _project_one(points, R, t, c, model: Model):
     d = points - t[None, :]  # (P, 3): s_p - t_f
     x = _dot3(d, R[0])
     y = _dot3(d, R[1])
@@ -65,7 +65,7 @@ def project(
     points: Float[ArrayLike, "P 3"],
     rotations: Float[ArrayLike, "F 3 3"],
     positions: Float[ArrayLike, "F 3"],
-    model: str,
+    model: Model,
 ) -> Float[Array, "F P 2"]:
     """Project world points into every frame under one of the four camera models.
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 
+from ._checks import Model
 from ._results import RESULTS
 
 __all__ = ["Reconstruction", "SolverStats"]
@@ -59,7 +60,7 @@ class Reconstruction(eqx.Module):
     it with the gauge z_1 = 1 (Q -> Q / z_1^2), so that M = M̂ A holds for the returned :attr:`M`."""
     result: RESULTS
     """Outcome: ``RESULTS.successful``, or why the reconstruction should not be trusted."""
-    model: str = eqx.field(static=True, default="paraperspective")
+    model: Model = eqx.field(static=True, default="paraperspective")
     """The projection model: ``"orthographic"``, ``"scaled_orthographic"``, ``"paraperspective"`` or
     ``"perspective"`` (after refinement)."""
     mirror: Reconstruction | None = None

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Bool, Float
 
-from ._checks import check_tracks
+from ._checks import AffineModel, check_tracks
 from .camera import project
 from .factorization import factorize
 from .reconstruction import Reconstruction
@@ -165,7 +165,7 @@ class RobustReconstruction(eqx.Module):
 
 def reconstruct_robust(
     tracks: Float[ArrayLike, "F P 2"],
-    model: str = "paraperspective",
+    model: AffineModel = "paraperspective",
     *,
     mask: Bool[ArrayLike, "F P"] | None = None,
     weights: Float[ArrayLike, "F P"] | None = None,

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import equinox as eqx
 import jax
@@ -204,6 +204,8 @@ def _noise_std(name: str, tracks: jax.Array, noise, mask, weights=None) -> tuple
     std = jnp.where(jnp.isfinite(tracks), std, jnp.zeros_like(std))  # the mask means "observed and finite"
     return std, noise
 
+JacobianMode = Literal["auto", "fwd", "rev"]
+"""How the Jacobian is taken: forward mode, reverse mode, or chosen by the output size (``"auto"``)."""
 
 _REV_RATIO = 16
 """``mode="auto"`` uses reverse mode only when the output is at least this many times smaller than the
@@ -237,7 +239,7 @@ def _cached_program(fn: Callable, key, build: Callable[[Callable[[], Callable]],
     return programs[key]
 
 
-def _jacobian_program(fn: Callable[[jax.Array], Any], mode: str):
+def _jacobian_program(fn: Callable[[jax.Array], Any], mode: JacobianMode):
     """The jitted ``tracks -> (J, flat outputs)`` for ``fn``, cached per ``fn`` object.
 
     Calling :func:`covariance` again with the same ``fn`` and shapes reuses the compiled program.
@@ -245,7 +247,7 @@ def _jacobian_program(fn: Callable[[jax.Array], Any], mode: str):
     return _cached_program(fn, ("jacobian", mode), lambda get_fn: _build_jacobian_program(get_fn, mode))
 
 
-def _build_jacobian_program(get_fn, mode: str):
+def _build_jacobian_program(get_fn, mode: JacobianMode):
     def program(tracks):
         g = _prepare(get_fn())
         flat = tracks.reshape(-1)
@@ -261,7 +263,7 @@ def _build_jacobian_program(get_fn, mode: str):
     return jax.jit(program)
 
 
-def _jacobian(fn: Callable[[jax.Array], Any], tracks: jax.Array, n_out: int, mode: str):
+def _jacobian(fn: Callable[[jax.Array], Any], tracks: jax.Array, n_out: int, mode: JacobianMode):
     """Dense Jacobian ``(n_out, tracks.size)`` of the flattened output and its value, one compiled program."""
     if mode == "auto":
         mode = "rev" if n_out * _REV_RATIO <= tracks.size else "fwd"
@@ -283,7 +285,7 @@ def covariance(
     *,
     weights: Float[ArrayLike, ""] | Float[ArrayLike, "F P"] | Float[ArrayLike, "F P 2"] | None = None,
     mask: Bool[ArrayLike, "F P"] | Bool[ArrayLike, "F P 2"] | None = None,
-    mode: str = "auto",
+    mode: JacobianMode = "auto",
 ) -> Covariance:
     """First-order covariance of ``fn(tracks)`` under independent isotropic Gaussian image noise.
 
@@ -340,7 +342,7 @@ def noise_gain(
     tracks: Float[ArrayLike, "F P 2"],
     *,
     mask: Bool[ArrayLike, "F P"] | Bool[ArrayLike, "F P 2"] | None = None,
-    mode: str = "auto",
+    mode: JacobianMode = "auto",
 ) -> Any:
     """Per output, the amplification of image noise: ``sqrt(diag Cov)`` per unit noise standard deviation.
 

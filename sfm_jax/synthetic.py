@@ -20,19 +20,22 @@ k_f, positions ``(F, 3)`` the focal points t_f, camera coordinates ``X_c = R_f (
 from __future__ import annotations
 
 import functools
+from typing import Literal, get_args
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, DTypeLike, Float, PRNGKeyArray, ScalarLike
 
-from ._checks import MODELS_ALL, check_option
+from ._checks import MODELS_ALL, Model, check_option
 from .camera import project
 from .rotations import rotation_from_axis_angle, rotation_from_euler
 
 __all__ = ["Scene", "OBJECTS", "object_points", "poelman_kanade_scene", "random_scene"]
 
-OBJECTS = ("cube", "cloud", "sphere")
+ObjectName = Literal["cube", "cloud", "sphere"]
+"""The three unit-size objects of section 6.1."""
+OBJECTS: tuple[ObjectName, ...] = get_args(ObjectName)
 """The three object shapes of :func:`poelman_kanade_scene` (the paper tested three, unnamed):
 
 * ``"cube"``: points drawn uniformly on the surface of a unit cube (side 1);
@@ -73,12 +76,12 @@ class Scene(eqx.Module):
     """Scalar depth parameter of the scene: for :func:`poelman_kanade_scene` the distance from the focal
     point to the object's front (nearest point) in the first frame, in object sizes; for
     :func:`random_scene` the depth of the centroid in the first frame."""
-    model: str = eqx.field(static=True, default="perspective")
+    model: Model = eqx.field(static=True, default="perspective")
     """The projection model that produced :attr:`tracks` (``"perspective"`` for the paper's scenes)."""
 
 
 def object_points(
-    key: PRNGKeyArray, object: str = "cube", num_points: int = 60, dtype: DTypeLike | None = None
+    key: PRNGKeyArray, object: ObjectName = "cube", num_points: int = 60, dtype: DTypeLike | None = None
 ) -> Float[Array, "P 3"]:
     """Draw one of the three unit-size objects of section 6.1 (see :data:`OBJECTS`).
 
@@ -123,7 +126,7 @@ def poelman_kanade_scene(
     noise_px: ScalarLike = 2.0,
     num_frames: int = 60,
     num_points: int = 60,
-    object: str = "cube",
+    object: ObjectName = "cube",
 ) -> Scene:
     """The synthetic sequence of Poelman & Kanade 1997 section 6.1.
 
@@ -196,7 +199,7 @@ def _poelman_kanade_scene(key, depth, noise_px, num_frames, num_points, object):
 
 def random_scene(
     key: PRNGKeyArray,
-    model: str = "perspective",
+    model: Model = "perspective",
     num_frames: int = 8,
     num_points: int = 12,
     depth: ScalarLike = 5.0,

@@ -11,6 +11,7 @@ from jaxtyping import ArrayLike, Bool, Float
 
 from .._checks import (
     MODELS_AFFINE,
+    AffineModel,
     check_mask,
     check_option,
     check_tracks,
@@ -45,7 +46,7 @@ def _factorize_full(tracks, model, rank_rtol, unique_rtol, psd_rtol):
 
 def factorize(
     tracks: Float[ArrayLike, "F P 2"],
-    model: str = "paraperspective",
+    model: AffineModel = "paraperspective",
     *,
     mask: Bool[ArrayLike, "F P"] | None = None,
     weights: Float[ArrayLike, "F P"] | None = None,

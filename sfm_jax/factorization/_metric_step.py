@@ -14,6 +14,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from .._checks import AffineModel
 from .._results import RESULTS
 from ..gauge import depth_scale
 from ..reconstruction import Reconstruction
@@ -54,7 +55,7 @@ def _row_sums(x):
     return x @ jnp.ones((x.shape[-1],), x.dtype)
 
 
-def _recover(Mhat, Shat, T, A, model: str):
+def _recover(Mhat, Shat, T, A, model: AffineModel):
     """Motion recovery with a given A, the first-frame gauge, depths, translations; z_1 = 1."""
     F = Mhat.shape[0] // 2
     M = Mhat @ A
@@ -112,7 +113,7 @@ def _all_finite(tree) -> jax.Array:
 
 
 def _from_affine_factors(
-    Mhat, Shat, T, singular_values, W, obs, model: str, result0, rank_rtol, unique_rtol, psd_rtol
+    Mhat, Shat, T, singular_values, W, obs, model: AffineModel, result0, rank_rtol, unique_rtol, psd_rtol
 ) -> Reconstruction:
     """The metric step and motion recovery from affine factors ``W ≈ M̂ Ŝ + T 1^T`` (any source).
 

@@ -13,6 +13,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from .._checks import Model
 from ..camera import _project_one, measurement_matrix
 from ..reconstruction import Reconstruction
 from ..rotations import rotation_from_axis_angle
@@ -43,7 +44,7 @@ POLISH_ROUNDS = 5
 """Rounds of camera re-fit and point re-fit after the metric step of ``factorize(..., mask=)``."""
 
 
-def _affine_maps(rotations, positions, model: str):
+def _affine_maps(rotations, positions, model: Model):
     """Each camera's projection as an affine map about the origin: ``(J (F, 2, 3), c (F, 2))``.
 
     With the reference point of paraperspective at the origin (the points' centroid), every affine model

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from typing import Literal
 
 import equinox as eqx
 import jax
@@ -52,7 +53,7 @@ def covariance(
     focal: ScalarLike,
     *,
     weights: Float[ArrayLike, " N"] | None = None,
-    projection: str = "perspective",
+    projection: Literal["perspective", "pseudo_orthographic"] = "perspective",
 ) -> MotionCovariance:
     """First-order covariance of (p, q, omega, translation ratios) given noise on the velocity samples.
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
@@ -13,7 +14,9 @@ from ._types import FlowParameters, PlanarMotion
 
 __all__ = ["flow_parameters", "flow_parameters_from_motion", "flow_field", "image_velocity"]
 
-PROJECTIONS = ("perspective", "pseudo_orthographic", "orthographic")
+Projection = Literal["perspective", "pseudo_orthographic", "orthographic"]
+"""The projections of the flow model (Kanatani 1988: perspective, and its two approximations)."""
+PROJECTIONS: tuple[Projection, ...] = get_args(Projection)
 
 
 def _check_omega(fn: str, omega) -> jax.Array:
@@ -34,7 +37,7 @@ def flow_parameters(
     omega: Float[ArrayLike, "*batch 3"],
     focal: ScalarLike,
     *,
-    projection: str = "perspective",
+    projection: Projection = "perspective",
 ) -> FlowParameters:
     """Flow parameters of the plane z = p x + q y + r moving rigidly (Kanatani 1987, eqs. 2.3-2.5).
 

@@ -8,7 +8,7 @@ import json
 import os
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -183,7 +183,7 @@ def _json_default(x):
 
 
 def save_reconstruction(
-    path: str | os.PathLike[str], recon: Reconstruction, *, format: str | None = None
+    path: str | os.PathLike[str], recon: Reconstruction, *, format: Literal["npz", "json"] | None = None
 ) -> Path:
     """Save a :class:`~sfm_jax.reconstruction.Reconstruction` (with mirror and stats) as NPZ or JSON.
 
@@ -224,7 +224,9 @@ def save_reconstruction(
 
 
 @file_errors
-def load_reconstruction(path: str | os.PathLike[str], *, format: str | None = None) -> Reconstruction:
+def load_reconstruction(
+    path: str | os.PathLike[str], *, format: Literal["npz", "json"] | None = None
+) -> Reconstruction:
     """Load a reconstruction written by :func:`save_reconstruction` (NPZ or JSON).
 
     Raises:

@@ -10,17 +10,20 @@ from __future__ import annotations
 import io as _io
 import math
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 
 from .._checks import check_focal, check_positive, check_principal_point
 from ._files import read_text
 
-TRACK_FORMATS = ("csv", "npz", "matrix")
+TrackFormat = Literal["csv", "npz", "matrix"]
+"""The layouts of a tracks file (see :mod:`sfm_jax.io`)."""
+TRACK_FORMATS: tuple[TrackFormat, ...] = get_args(TrackFormat)
 _MATRIX_SUFFIXES = (".txt", ".dat", ".w", ".mat")
 
 
-def _detect_format(path: Path, format: str | None, fn: str) -> str:
+def _detect_format(path: Path, format: TrackFormat | None, fn: str) -> TrackFormat:
     if format is not None:
         if format not in TRACK_FORMATS:
             raise ValueError(f"`{fn}(format=...)` must be one of {TRACK_FORMATS}; got {format!r}")

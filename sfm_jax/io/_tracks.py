@@ -20,7 +20,14 @@ from ._files import atomic_write_text as _atomic_write_text
 from ._files import file_errors, require_file
 from ._intrinsics import load_intrinsics, save_intrinsics, sidecar_path
 from ._track_formats import TRACK_FORMATS as TRACK_FORMATS
-from ._track_formats import _check_observations, _detect_format, _read_csv, _read_matrix, _read_npz
+from ._track_formats import (
+    TrackFormat,
+    _check_observations,
+    _detect_format,
+    _read_csv,
+    _read_matrix,
+    _read_npz,
+)
 
 
 @file_errors
@@ -30,7 +37,7 @@ def load_tracks(
     focal: float | None = None,
     principal_point: tuple[float, float] | None = None,
     aspect: float | None = None,
-    format: str | None = None,
+    format: TrackFormat | None = None,
     missing: float | None = None,
     sidecar: bool = True,
 ) -> Tracks:
@@ -93,7 +100,7 @@ def save_tracks(
     path: str | os.PathLike[str],
     tracks: Tracks,
     *,
-    format: str | None = None,
+    format: TrackFormat | None = None,
     missing: float | None = None,
     sidecar: bool = True,
 ) -> Path:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -116,7 +118,7 @@ def low_rank(
     damping: float = 1e-4,
     max_trials: int = 50,
     vmap_starts: bool = False,
-    side: str = "auto",
+    side: Literal["auto", "rows", "columns"] = "auto",
 ) -> LowRankResult:
     """Weighted rank-``rank`` factorization ``W ≈ U Vᵀ`` on the observed entries (damped RW2 VarPro).
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Literal, get_args
 
 import equinox as eqx
 import jax
@@ -10,7 +11,7 @@ import numpy as np
 
 __all__ = ["CASES", "Solutions", "UniquenessReport"]
 
-CASES = (
+Case = Literal[
     "general",
     "two_distinct_views",
     "rotation_about_optical_axis",
@@ -19,7 +20,9 @@ CASES = (
     "no_motion",
     "undetermined",
     "insufficient_data",
-)
+]
+"""The cases of Hu & Ahuja 1994 that :func:`sfm_jax.uniqueness.analyze` tells apart."""
+CASES: tuple[Case, ...] = get_args(Case)
 
 
 class Solutions(eqx.Module):
@@ -67,7 +70,7 @@ class UniquenessReport(eqx.Module):
     ``summary()`` formats it.
     """
 
-    case: str = eqx.field(static=True)
+    case: Case = eqx.field(static=True)
     """One of :data:`CASES` (see the module docstring)."""
     num_solutions: float = eqx.field(static=True)
     """Number of solutions: 2 (a mirror pair), 4 (planar, C of rank 2), or ``math.inf`` (not determined,

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..._checks import MODELS_AFFINE, check_option
+from ..._checks import MODELS_AFFINE, AffineModel, check_option
 from ..._results import RESULTS
 from . import _orthographic, _paraperspective, _scaled_orthographic
 from ._common import MetricSolution, psd_factor, solve_least_squares, sym_from_vec
@@ -29,7 +29,7 @@ _MODULES = {
 
 
 def constraints(
-    Mhat: Float[Array, "2*F 3"], T: Float[Array, " 2*F"], model: str
+    Mhat: Float[Array, "2*F 3"], T: Float[Array, " 2*F"], model: AffineModel
 ) -> tuple[Float[Array, "n 6"], Float[Array, " n"]]:
     """The model's metric constraints as a linear system ``C q = b`` in ``q = vec_from_sym(Q)``.
 
@@ -46,7 +46,7 @@ def constraints(
 
 
 def solve(
-    Mhat: Float[Array, "2*F 3"], T: Float[Array, " 2*F"], model: str, *, psd_rtol: float = PSD_RTOL
+    Mhat: Float[Array, "2*F 3"], T: Float[Array, " 2*F"], model: AffineModel, *, psd_rtol: float = PSD_RTOL
 ) -> MetricSolution:
     """Solve the metric constraints for Q by least squares and factor it as Q = A A^T (section 4.3).
 
@@ -80,7 +80,7 @@ def solve(
 
 
 def recover_motion(
-    M: Float[Array, "2*F 3"], T: Float[Array, " 2*F"], model: str
+    M: Float[Array, "2*F 3"], T: Float[Array, " 2*F"], model: AffineModel
 ) -> tuple[Float[Array, "F 3 3"], Float[Array, " F"]]:
     """Camera rotations and depths from the metric motion matrix ``M = M̂ A`` (world frame of M).
 
@@ -97,7 +97,7 @@ def recover_motion(
     return _MODULES[model].recover_motion(M, T)
 
 
-def depths(M: Float[Array, "2*F 3"], T: Float[Array, " 2*F"], model: str) -> Float[Array, " F"]:
+def depths(M: Float[Array, "2*F 3"], T: Float[Array, " 2*F"], model: AffineModel) -> Float[Array, " F"]:
     """Depths z_f of the centroid from M: eq. (29) (paraperspective), (55) (scaled), ones (orthographic)."""
     check_option("metric.depths", "model", model, MODELS)
     if model == "orthographic":

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Bool, Float
 
-from ._checks import AffineModel, check_tracks
+from ._checks import AffineModel, check_tracks, observed_mask
 from .camera import project
 from .factorization import factorize
 from .reconstruction import Reconstruction
@@ -110,20 +110,8 @@ def reject_outliers(
     Returns:
         An :class:`OutlierRejection`.
     """
-    tracks = jnp.asarray(tracks)
-    if tracks.ndim != 3 or tracks.shape[-1] != 2:
-        raise ValueError(
-            f"`reject_outliers(tracks=...)` must have shape (F, P, 2); got {tuple(tracks.shape)}"
-        )
-    F, P = tracks.shape[:2]
-    observed = jnp.all(jnp.isfinite(tracks), axis=-1)
-    if mask is not None:
-        mask = jnp.asarray(mask)
-        if mask.shape != (F, P):
-            raise ValueError(
-                f"`reject_outliers(mask=...)` must have shape ({F}, {P}); got {tuple(mask.shape)}"
-            )
-        observed = observed & mask.astype(bool)
+    tracks = check_tracks("reject_outliers", tracks, min_frames=1, min_points=1, check_values=False)
+    observed = observed_mask("reject_outliers", tracks, mask)
     recon = project(
         reconstruction.points, reconstruction.rotations, reconstruction.positions, reconstruction.model
     )
@@ -203,15 +191,8 @@ def reconstruct_robust(
     if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 0:
         raise ValueError(f"`reconstruct_robust(rounds=...)` must be an integer >= 0; got {rounds!r}")
     arr = check_tracks("reconstruct_robust", tracks, check_values=False)
-    F, P = arr.shape[:2]
-    observed = jnp.all(jnp.isfinite(arr), axis=-1)
-    if mask is not None:
-        mask = jnp.asarray(mask)
-        if mask.shape != (F, P):
-            raise ValueError(
-                f"`reconstruct_robust(mask=...)` must have shape ({F}, {P}); got {tuple(mask.shape)}"
-            )
-        observed = observed & mask.astype(bool)
+    P = arr.shape[1]
+    observed = observed_mask("reconstruct_robust", arr, mask)
     filled = jnp.where(observed[..., None], arr, 0.0)
     refine_kwargs = dict(refine_kwargs or {})
     refine_kwargs.setdefault("throw", False)

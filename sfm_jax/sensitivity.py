@@ -43,7 +43,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
-from ._checks import as_key, is_concrete
+from ._checks import as_key, check_mask, is_concrete
 from .gauge import gauge_fixed as gauge_fixed
 from .reconstruction import Reconstruction
 from .rotations import axis_angle_from_rotation
@@ -195,12 +195,7 @@ def _noise_std(name: str, tracks: jax.Array, noise, mask, weights=None) -> tuple
             f"got {noise.shape}"
         )
     if mask is not None:
-        mask = jnp.asarray(mask)
-        if mask.shape == (F, P):
-            mask = mask[:, :, None]
-        elif mask.shape != (F, P, 2):
-            raise ValueError(f"`{name}(mask=...)` must have shape {(F, P)} or {(F, P, 2)}; got {mask.shape}")
-        std = jnp.where(mask.astype(bool), std, jnp.zeros_like(std))
+        std = jnp.where(check_mask(name, mask, (F, P))[:, :, None], std, jnp.zeros_like(std))
     std = jnp.where(jnp.isfinite(tracks), std, jnp.zeros_like(std))  # the mask means "observed and finite"
     return std, noise
 
@@ -284,7 +279,7 @@ def covariance(
     noise: Float[ArrayLike, ""] | Float[ArrayLike, "F P"] | Float[ArrayLike, "F P 2"] | None = None,
     *,
     weights: Float[ArrayLike, ""] | Float[ArrayLike, "F P"] | Float[ArrayLike, "F P 2"] | None = None,
-    mask: Bool[ArrayLike, "F P"] | Bool[ArrayLike, "F P 2"] | None = None,
+    mask: Bool[ArrayLike, "F P"] | None = None,
     mode: JacobianMode = "auto",
 ) -> Covariance:
     """First-order covariance of ``fn(tracks)`` under independent isotropic Gaussian image noise.
@@ -305,9 +300,8 @@ def covariance(
         weights: instead of ``noise``, the inverse variances ``1 / sigma^2`` of the coordinates (the
             package's meaning of weights, as in ``factorize`` and ``refine``), of the same shapes; a
             weight of 0 is an unobserved coordinate. Give exactly one of ``noise`` and ``weights``.
-        mask: optional ``(F, P)`` or ``(F, P, 2)`` boolean, True where a coordinate is observed (and
-            noisy); unobserved coordinates, and non-finite ones whatever the mask says, contribute no
-            noise.
+        mask: optional ``(F, P)`` boolean, True where a point is observed (and noisy); unobserved points,
+            and non-finite coordinates whatever the mask says, contribute no noise.
         mode: ``"auto"`` (reverse mode when the output is at least 16 times smaller than the input, else
             forward mode, which compiles faster), ``"rev"`` or ``"fwd"``. Reverse mode falls back to
             forward mode for pipelines that use a loop without an implicit adjoint. The compiled
@@ -341,7 +335,7 @@ def noise_gain(
     fn: Callable[[Array], Any],
     tracks: Float[ArrayLike, "F P 2"],
     *,
-    mask: Bool[ArrayLike, "F P"] | Bool[ArrayLike, "F P 2"] | None = None,
+    mask: Bool[ArrayLike, "F P"] | None = None,
     mode: JacobianMode = "auto",
 ) -> Any:
     """Per output, the amplification of image noise: ``sqrt(diag Cov)`` per unit noise standard deviation.
@@ -369,7 +363,7 @@ def monte_carlo(
     num_samples: int = 1000,
     *,
     weights: Float[ArrayLike, ""] | Float[ArrayLike, "F P"] | Float[ArrayLike, "F P 2"] | None = None,
-    mask: Bool[ArrayLike, "F P"] | Bool[ArrayLike, "F P 2"] | None = None,
+    mask: Bool[ArrayLike, "F P"] | None = None,
     batch_size: int | None = 256,
 ) -> Covariance:
     """Monte Carlo estimate of the same covariance, for checking :func:`covariance`.

@@ -153,6 +153,8 @@ def test_bad_input():
         sens.covariance(fn, jnp.zeros((1, 4, 2)), jnp.ones(3))
     with pytest.raises(ValueError, match="mask"):
         sens.covariance(fn, jnp.zeros((1, 4, 2)), 1.0, mask=jnp.ones(3, bool))
+    with pytest.raises(ValueError, match=r"mask=\.\.\.\)` must have shape \(1, 4\)"):  # masks are (F, P)
+        sens.covariance(fn, jnp.zeros((1, 4, 2)), 1.0, mask=jnp.ones((1, 4, 2), bool))
     with pytest.raises(ValueError, match="mode"):
         sens.covariance(fn, jnp.zeros((1, 4, 2)), 1.0, mode="central")
     with pytest.raises(ValueError, match="floating"):

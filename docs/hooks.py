@@ -48,6 +48,8 @@ MODULES = (
     "sfm_jax.cli",
     "sfm_jax.bundle",
     "sfm_jax.tracking",
+    "sfm_jax.lucas_kanade",
+    "sfm_jax.tracks",
     "sfm_jax.intrinsics",
     "sfm_jax.runtime",
     "sfm_jax.gauge",

@@ -18,6 +18,7 @@ from . import gauge as gauge
 from . import intrinsics as intrinsics
 from . import io as io
 from . import lowrank as lowrank
+from . import lucas_kanade as lucas_kanade
 from . import plotting as plotting  # matplotlib is imported when a figure is first drawn
 
 # The deprecated module sfm_jax.refine is imported first (binding the package attribute to it); the
@@ -58,3 +59,52 @@ from .robust import RobustReconstruction as RobustReconstruction
 from .robust import reconstruct_robust as reconstruct_robust
 from .robust import reject_outliers as reject_outliers
 from .tracks import Tracks as Tracks
+
+__all__ = [
+    "bundle",
+    "calibration",
+    "cli",
+    "data",
+    "evaluation",
+    "factorization",
+    "flow",
+    "gauge",
+    "intrinsics",
+    "io",
+    "lowrank",
+    "lucas_kanade",
+    "plotting",
+    "robust",
+    "rotations",
+    "runtime",
+    "sensitivity",
+    "studies",
+    "synthetic",
+    "tracking",
+    "tracks",
+    "uniqueness",
+    "PixelCoordinatesWarning",
+    "RESULTS",
+    "SOFT_FAILURES",
+    "ResultError",
+    "is_hard_failure",
+    "result_from_code",
+    "result_from_name",
+    "result_name",
+    "bundle_adjust",
+    "denormalize_tracks",
+    "measurement_matrix",
+    "normalize_tracks",
+    "project",
+    "tracks_from_measurement_matrix",
+    "factorize",
+    "Reconstruction",
+    "SolverStats",
+    "RefineStats",
+    "refine",
+    "OutlierRejection",
+    "RobustReconstruction",
+    "reconstruct_robust",
+    "reject_outliers",
+    "Tracks",
+]

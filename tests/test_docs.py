@@ -4,7 +4,10 @@
 equation map is read from the docstrings correctly and that the CLI reference covers every command.
 """
 
+import importlib
 import importlib.util
+import inspect
+import re
 from pathlib import Path
 
 import pytest
@@ -53,3 +56,105 @@ def test_cli_reference_covers_every_command(hooks):
 def test_include_demotes_headings(hooks, tmp_path):
     text = hooks.include("benchmarks/results/refine.md")
     assert text.startswith("## ") and "\n# " not in text
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The API reference covers every public name
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _api_entries():
+    """``(target, members)`` of every ``::: target`` line of docs/api/*.md.
+
+    ``members`` is the entry's ``members:`` option: None (absent: the page shows the module's public
+    members), False (none) or the list of names shown.
+    """
+    entries = []
+    for page in sorted((ROOT / "docs" / "api").glob("*.md")):
+        lines = page.read_text().splitlines()
+        for i, line in enumerate(lines):
+            m = re.match(r"^::: (\S+)\s*$", line)
+            if not m:
+                continue
+            members = None
+            for j in range(i + 1, len(lines)):
+                if lines[j].startswith(":::") or (lines[j].strip() and not lines[j].startswith(" ")):
+                    break
+                option = re.match(r"^\s+members:\s*(.*)$", lines[j])
+                if option is None:
+                    continue
+                value = option.group(1).strip()
+                if value == "false":
+                    members = False
+                elif value.startswith("["):
+                    members = [v.strip(" '\"") for v in value.strip("[]").split(",") if v.strip()]
+                else:  # a YAML list on the following lines
+                    members = []
+                    for k in range(j + 1, len(lines)):
+                        item = re.match(r"^\s+- (\S+)\s*$", lines[k])
+                        if item is None:
+                            break
+                        members.append(item.group(1).strip("'\""))
+            entries.append((m.group(1), members))
+    return entries
+
+
+def _resolve(path: str):
+    """The object at a dotted path: the longest importable module prefix, then attributes."""
+    parts = path.split(".")
+    for k in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:k]))
+        except ImportError:
+            continue
+        for name in parts[k:]:
+            obj = getattr(obj, name)
+        return obj
+    raise ImportError(path)
+
+
+def _shown(module) -> list[str]:
+    """The members a module entry shows by default: its ``__all__``, else its names without an underscore."""
+    return list(getattr(module, "__all__", [n for n in vars(module) if not n.startswith("_")]))
+
+
+def _public_modules():
+    import pkgutil
+
+    import sfm_jax
+
+    out = [sfm_jax]
+    for info in pkgutil.walk_packages(sfm_jax.__path__, "sfm_jax."):
+        if not any(part.startswith("_") for part in info.name.split(".")):
+            out.append(importlib.import_module(info.name))
+    return out
+
+
+def test_every_public_package_has_all():
+    missing = [m.__name__ for m in _public_modules() if hasattr(m, "__path__") and not hasattr(m, "__all__")]
+    assert not missing, f"public packages without __all__: {missing}"
+
+
+def test_every_public_name_has_an_api_reference_entry():
+    """Every name in the ``__all__`` of sfm_jax and of each public module is shown by some docs/api entry.
+
+    An entry ``::: a.b.name`` documents that object; an entry of a module documents the members it shows
+    (its ``__all__``, or the names of ``members:``), none with ``members: false``.
+    """
+    documented = set()
+    for target, members in _api_entries():
+        obj = _resolve(target)
+        documented.add((target.rsplit(".", 1)[-1], id(obj)))
+        if inspect.ismodule(obj) and members is not False:
+            for name in _shown(obj) if members is None else members:
+                documented.add((name, id(getattr(obj, name))))
+    missing = []
+    for module in _public_modules():
+        for name in getattr(module, "__all__", ()):
+            obj = getattr(module, name)
+            key = (obj.__name__.rsplit(".", 1)[-1], id(obj)) if inspect.ismodule(obj) else (name, id(obj))
+            if key not in documented:
+                missing.append(f"{module.__name__}.{name}")
+            elif (inspect.isfunction(obj) or inspect.isclass(obj)) and not (obj.__doc__ or "").strip():
+                missing.append(f"{module.__name__}.{name} (no docstring: the page leaves it out)")
+    assert not missing, "public names without an entry in docs/api/*.md:\n" + "\n".join(missing)

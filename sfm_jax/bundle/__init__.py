@@ -33,6 +33,23 @@ from ._solve import analyze as analyze
 from ._solve import bundle_adjust as bundle_adjust
 from ._synthetic import synthetic_sequence as synthetic_sequence
 
+__all__ = [
+    "IntrinsicsCovariance",
+    "intrinsics_covariance",
+    "BundleProblem",
+    "cost",
+    "count_behind",
+    "make_problem",
+    "problem_from_reconstruction",
+    "problem_from_tracks",
+    "reprojection_errors",
+    "BundleResult",
+    "BundleStats",
+    "analyze",
+    "bundle_adjust",
+    "synthetic_sequence",
+]
+
 _MOVED = {
     "refine_sparse": ("sfm_jax.refinement", "sj.refine(..., layout='sparse')"),
     "estimate_focal": ("sfm_jax.calibration", "sj.calibration.estimate_focal"),

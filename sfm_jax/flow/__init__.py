@@ -57,3 +57,36 @@ from ._segment import grow_region as grow_region
 from ._segment import segment as segment
 from ._types import FlowParameters as FlowParameters
 from ._types import PlanarMotion as PlanarMotion
+
+__all__ = [
+    "Adjacency",
+    "adjacency",
+    "relative_depth",
+    "MotionCovariance",
+    "covariance",
+    "FlowEstimate",
+    "estimate",
+    "FlowFit",
+    "fit",
+    "flow_field",
+    "flow_parameters",
+    "flow_parameters_from_motion",
+    "image_velocity",
+    "Invariants",
+    "flow_parameters_from_invariants",
+    "invariants",
+    "rotate",
+    "rotate_invariants",
+    "Bounds",
+    "bounds",
+    "cubic_middle_root",
+    "pseudo_orthographic",
+    "recover",
+    "RigidInterpretation",
+    "rigid_interpretation",
+    "Segmentation",
+    "grow_region",
+    "segment",
+    "FlowParameters",
+    "PlanarMotion",
+]

@@ -13,3 +13,12 @@ from ._reconstruction import plot_views as plot_views
 from ._reconstruction import rotation_angles_deg as rotation_angles_deg
 from ._studies import fig5 as fig5
 from ._studies import fig6 as fig6
+
+__all__ = [
+    "plot_rotation_angles",
+    "plot_top_views",
+    "plot_views",
+    "rotation_angles_deg",
+    "fig5",
+    "fig6",
+]

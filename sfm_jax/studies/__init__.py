@@ -55,3 +55,17 @@ from ._runner import run as run
 from ._runner import trial_keys as trial_keys
 from ._table import Table as Table
 from ._table import result_names as result_names
+
+__all__ = [
+    "ERRORS",
+    "METHODS",
+    "demo",
+    "fig5",
+    "fig6",
+    "summarize",
+    "trial_pipeline",
+    "run",
+    "trial_keys",
+    "Table",
+    "result_names",
+]

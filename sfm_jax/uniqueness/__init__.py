@@ -95,3 +95,20 @@ from ._rank import rank_threshold as rank_threshold
 from ._report import CASES as CASES
 from ._report import Solutions as Solutions
 from ._report import UniquenessReport as UniquenessReport
+
+__all__ = [
+    "analyze",
+    "C_matrix",
+    "D_from_factor",
+    "D_from_measurements",
+    "d_matrix",
+    "registered_matrix",
+    "DEFAULT_RTOL",
+    "NOISE_FACTOR",
+    "PROBE_FACTOR",
+    "numerical_rank",
+    "rank_threshold",
+    "CASES",
+    "Solutions",
+    "UniquenessReport",
+]

@@ -27,3 +27,19 @@ from ._models import constraints as constraints
 from ._models import depths as depths
 from ._models import recover_motion as recover_motion
 from ._models import solve as solve
+
+__all__ = [
+    "D_matrix",
+    "MetricSolution",
+    "psd_factor",
+    "quadratic_rows",
+    "solve_least_squares",
+    "sym_from_vec",
+    "vec_from_sym",
+    "MODELS",
+    "PSD_RTOL",
+    "constraints",
+    "depths",
+    "recover_motion",
+    "solve",
+]

@@ -85,7 +85,7 @@ def main():
     # recover: batched Theorem 2
     B = 10_000
     fps, truth, f = random_scenes(B, rng)
-    rec = jax.jit(jax.vmap(lambda fp: fl.recover(fp, f).as_array()))
+    rec = jax.jit(jax.vmap(lambda fp: fl.recover(fp, f, throw=False).as_array()))
     comp, steady = time_jax(rec, fps)
     vals = np.asarray(rec(fps))
     err = np.max(np.min(np.max(np.abs(vals - truth[:, None]), axis=2), axis=1))
@@ -108,7 +108,7 @@ def main():
     fp = jax.tree.map(lambda v: v[0], fps)
     xy = rng.uniform(-1, 1, (N, 2))
     uv = np.asarray(fl.flow_field(fp, xy)) + 1e-3 * rng.normal(size=(N, 2))
-    fit = jax.jit(lambda a, b: fl.fit(a, b).params.as_array())
+    fit = jax.jit(lambda a, b: fl.fit(a, b, throw=False).params.as_array())
     comp, steady = time_jax(fit, xy, uv)
     Ju, Jv = (np.asarray(m) for m in fl._fit.design_rows(jnp.asarray(xy)))
     J = np.concatenate([Ju, Jv])
@@ -136,7 +136,8 @@ def main():
 
     def mc(keys):
         def trial(k):
-            return fl.recover(fl.fit(xy, uv + sigma * jax.random.normal(k, uv.shape)).params, f).as_array()
+            noisy = uv + sigma * jax.random.normal(k, uv.shape)
+            return fl.recover(fl.fit(xy, noisy, throw=False).params, f, throw=False).as_array()
 
         return jax.vmap(trial)(keys)
 

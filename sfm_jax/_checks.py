@@ -75,8 +75,11 @@ def check_tracks(
     return arr
 
 
-def check_mask(fn: str, mask, shape: tuple[int, int], *, name: str = "mask") -> jax.Array:
-    """``mask`` as a boolean JAX array of ``shape`` (F, P); ``ValueError`` naming ``fn`` otherwise."""
+def check_mask(fn: str, mask, shape: tuple[int, ...], *, name: str = "mask") -> jax.Array:
+    """``mask`` as a boolean JAX array of ``shape`` ((F, P) for tracks); ``ValueError`` naming ``fn``.
+
+    Nonzero values are True. The one mask check of the package: every function that takes a mask calls it.
+    """
     arr = jnp.asarray(mask)
     if arr.shape != tuple(shape):
         raise ValueError(f"`{fn}({name}=...)` must have shape {tuple(shape)}; got {tuple(arr.shape)}")
@@ -96,13 +99,30 @@ def observed_mask(fn: str, tracks: jax.Array, mask=None) -> jax.Array:
     return check_mask(fn, mask, (F, P)) & finite
 
 
-def check_weights(fn: str, weights, shape: tuple[int, ...], dtype) -> jax.Array:
-    """``weights`` (inverse variances) as a ``dtype`` array of ``shape``; negative concrete values raise."""
+def check_weights(fn: str, weights, shape: tuple[int, ...] | None, dtype, *, where=None) -> jax.Array:
+    """``weights`` (inverse variances) as a ``dtype`` array of ``shape`` (None: any shape).
+
+    Concrete values must be non-negative; with ``where`` (a boolean array of the same shape) they must
+    be finite and non-negative where it is True, and are not looked at elsewhere (unobserved entries).
+    """
     arr = jnp.asarray(weights, dtype)
-    if arr.shape != tuple(shape):
+    if shape is not None and arr.shape != tuple(shape):
         raise ValueError(f"`{fn}(weights=...)` must have shape {tuple(shape)}; got {tuple(arr.shape)}")
-    if is_concrete(arr) and bool(np.any(np.asarray(arr) < 0)):
-        raise ValueError(f"`{fn}(weights=...)` must be non-negative (inverse variances); got negative values")
+    if not is_concrete(arr) or (where is not None and not is_concrete(where)):
+        return arr
+    values = np.asarray(arr)
+    if where is None:
+        if bool(np.any(values < 0)):
+            raise ValueError(
+                f"`{fn}(weights=...)` must be non-negative (inverse variances); got negative values"
+            )
+        return arr
+    values = values[np.asarray(where, bool)]
+    bad = int(np.sum(~(np.isfinite(values) & (values >= 0))))
+    if bad:
+        raise ValueError(
+            f"`{fn}(weights=...)` must be finite and >= 0 on the observed entries; got {bad} bad values"
+        )
     return arr
 
 

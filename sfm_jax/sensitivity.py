@@ -39,11 +39,10 @@ from typing import Any, Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
-from ._checks import as_key, check_mask, is_concrete
+from ._checks import as_key, check_mask, check_weights
 from .gauge import gauge_fixed as gauge_fixed
 from .reconstruction import Reconstruction
 from .rotations import axis_angle_from_rotation
@@ -174,9 +173,7 @@ def _noise_std(name: str, tracks: jax.Array, noise, mask, weights=None) -> tuple
             f"weights: inverse variances); got {'both' if noise is not None else 'neither'}"
         )
     if weights is not None:
-        w = jnp.asarray(weights, dtype=tracks.dtype)
-        if is_concrete(w) and bool(np.any(np.asarray(w) < 0)):
-            raise ValueError(f"`{name}(weights=...)` must be non-negative (inverse variances); got negatives")
+        w = check_weights(name, weights, None, tracks.dtype)
         ok = w > 0
         noise = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, w, 1.0)), 0.0)
         name_noise = "weights"

@@ -17,7 +17,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Float
 
-from ._checks import check_focal, check_positive, check_principal_point, warn_float32_once
+from ._checks import (
+    check_focal,
+    check_mask,
+    check_positive,
+    check_principal_point,
+    check_weights,
+    warn_float32_once,
+)
 from .camera import denormalize_tracks, normalize_tracks
 
 __all__ = ["Tracks", "tracks_from_normalized"]
@@ -142,18 +149,16 @@ def tracks_from_normalized(
     focal = check_focal(focal, "focal")
     pp = check_principal_point(principal_point)
     aspect = check_positive(aspect, "aspect")
-    m = np.all(np.isfinite(t), axis=-1) if mask is None else np.asarray(mask, dtype=bool)
-    if m.shape != t.shape[:2]:
-        raise ValueError(f"`tracks_from_normalized(mask=...)` must have shape {t.shape[:2]}; got {m.shape}")
+    if mask is None:
+        m = np.all(np.isfinite(t), axis=-1)
+    else:
+        m = np.asarray(check_mask("tracks_from_normalized", mask, t.shape[:2]))
     px = np.asarray(t) * np.array([focal, focal * aspect]) + np.array(pp)
     px = np.where(m[..., None], px, np.nan)
     w = None
     if weights is not None:
         w = np.asarray(weights, dtype=np.float64)
-        if w.shape != m.shape:
-            raise ValueError(
-                f"`tracks_from_normalized(weights=...)` must have shape {m.shape}; got {w.shape}"
-            )
+        check_weights("tracks_from_normalized", w, m.shape, None, where=m)
         w = np.where(m, w, 0.0)
     return Tracks(
         pixels=px,

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .._checks import is_concrete
+from .._checks import check_weights
 from .._results import RESULTS, jit_throw, raise_if_failed
 from ._safe import real_dtype, safe_div, safe_sqrt
 from ._types import FlowParameters
@@ -105,6 +105,7 @@ def fit(
             f"`fit(xy=..., uv=...)` must both have shape (..., 2) with at least one point axis and equal "
             f"shapes; got xy {xy.shape} and uv {uv.shape}"
         )
+    shape = xy.shape
     dt = jnp.result_type(xy.dtype, uv.dtype, float)
     xy = xy.reshape(-1, 2).astype(dt)
     uv = uv.reshape(-1, 2).astype(dt)
@@ -114,12 +115,7 @@ def fit(
     if weights is None:
         w = jnp.ones((n,), dt)
     else:
-        w = jnp.asarray(weights)
-        if w.size != n:
-            raise ValueError(f"`fit(weights=...)` must have {n} entries (one per point); got {w.shape}")
-        w = w.reshape(n).astype(dt)
-        if is_concrete(w) and bool(jnp.any(w < 0)):
-            raise ValueError("`fit(weights=...)` must be non-negative; got negative weights")
+        w = check_weights("fit", weights, shape[:-1], dt).reshape(n)
     finite = jnp.all(jnp.isfinite(xy), axis=-1) & jnp.all(jnp.isfinite(uv), axis=-1) & jnp.isfinite(w)
     all_finite = jnp.all(finite | (w == 0))
     w = jnp.where(finite, w, 0.0)

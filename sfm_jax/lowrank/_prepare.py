@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import is_concrete
+from .._checks import check_mask, check_weights, is_concrete
 
 
 def _prepare(fn: str, W, mask, weights, min_rows: int, min_cols: int):
@@ -25,28 +25,11 @@ def _prepare(fn: str, W, mask, weights, min_rows: int, min_cols: int):
     if mask is None:
         obs = jnp.isfinite(W)
     else:
-        mask = jnp.asarray(mask)
-        if mask.shape != W.shape:
-            raise ValueError(
-                f"`{fn}(mask=...)` must have the shape of W, {tuple(W.shape)}; got {tuple(mask.shape)}"
-            )
-        obs = (mask != 0) & jnp.isfinite(W)
+        obs = check_mask(fn, mask, W.shape) & jnp.isfinite(W)
     if weights is None:
         D = obs.astype(dtype)
     else:
-        weights = jnp.asarray(weights)
-        if weights.shape != W.shape:
-            raise ValueError(
-                f"`{fn}(weights=...)` must have the shape of W, {tuple(W.shape)}; got {tuple(weights.shape)}"
-            )
-        weights = weights.astype(dtype)
-        if is_concrete(weights):
-            wv = np.asarray(weights)[np.asarray(obs)]
-            if not np.all(np.isfinite(wv)) or np.any(wv < 0):
-                raise ValueError(
-                    f"`{fn}(weights=...)` must be finite and >= 0 on the observed entries; got "
-                    f"{int(np.sum(~(np.isfinite(wv) & (wv >= 0))))} bad values"
-                )
+        weights = check_weights(fn, weights, W.shape, dtype, where=obs)
         good = jnp.isfinite(weights) & (weights > 0)
         obs = obs & good
         D = jnp.where(obs, weights, 0).astype(dtype)

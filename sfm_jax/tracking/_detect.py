@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
+from .._checks import check_mask
 from ..lucas_kanade import separable_filter
 
 __all__ = ["Corners", "detect", "min_eigenvalue", "select_corners"]
@@ -104,10 +105,8 @@ def _check_detect_args(image, max_features, quality, min_distance, block_size, m
         raise ValueError(f"`detect(min_distance=...)` must be >= 0; got {min_distance!r}")
     if not (isinstance(block_size, int) and block_size >= 1 and block_size % 2 == 1):
         raise ValueError(f"`detect(block_size=...)` must be an odd positive int; got {block_size!r}")
-    if mask is not None and tuple(jnp.shape(mask)) != tuple(image.shape):
-        raise ValueError(
-            f"`detect(mask=...)` must have the image's shape {image.shape}; got {jnp.shape(mask)}"
-        )
+    if mask is not None:
+        check_mask("detect", mask, image.shape)
 
 
 def detect(

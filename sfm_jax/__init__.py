@@ -1,10 +1,13 @@
 """sfm_jax: differentiable structure from motion in JAX.
 
 Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the function
-:func:`sfm_jax.refinement.refine`), ``sj.reject_outliers``, ``sj.project``,
-``sj.measurement_matrix``, ``sj.normalize_tracks``; topic modules ``sj.synthetic``, ``sj.evaluation``,
+:func:`sfm_jax.refinement.refine`), ``sj.bundle_adjust``, ``sj.reject_outliers``, ``sj.project``,
+``sj.measurement_matrix``, ``sj.normalize_tracks``, the data types ``sj.Tracks`` and
+``sj.Reconstruction``, the result codes ``sj.RESULTS`` with ``sj.ResultError`` (what ``throw=True``
+raises) and ``sj.PixelCoordinatesWarning``; topic modules ``sj.synthetic``, ``sj.evaluation``,
 ``sj.uniqueness``, ``sj.flow``, ``sj.sensitivity``, ``sj.studies``, ``sj.plotting``, ``sj.io``,
-``sj.runtime`` (opt-in process settings: compilation cache, BLAS threads).
+``sj.tracking``, ``sj.lucas_kanade``, ``sj.runtime`` (opt-in process settings: compilation cache, BLAS
+threads). ``__all__`` lists every public name.
 """
 
 from . import bundle as bundle

@@ -1,45 +1,51 @@
 """sfm_jax: differentiable structure from motion in JAX.
 
 Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the function
-:func:`sfm_jax.refinement.refine`), ``sj.reject_outliers``, ``sj.project``,
-``sj.measurement_matrix``, ``sj.normalize_tracks``; topic modules ``sj.synthetic``, ``sj.metrics``,
+:func:`sfm_jax.refinement.refine`), ``sj.bundle_adjust``, ``sj.reject_outliers``, ``sj.project``,
+``sj.measurement_matrix``, ``sj.normalize_tracks``, the data types ``sj.Tracks`` and
+``sj.Reconstruction``, the result codes ``sj.RESULTS`` with ``sj.ResultError`` (what ``throw=True``
+raises) and ``sj.PixelCoordinatesWarning``; topic modules ``sj.synthetic``, ``sj.evaluation``,
 ``sj.uniqueness``, ``sj.flow``, ``sj.sensitivity``, ``sj.studies``, ``sj.plotting``, ``sj.io``,
-``sj.runtime`` (opt-in process settings: compilation cache, BLAS threads).
+``sj.tracking``, ``sj.lucas_kanade``, ``sj.runtime`` (opt-in process settings: compilation cache, BLAS
+threads). ``__all__`` lists every public name.
 """
-
-from importlib.metadata import PackageNotFoundError as _PackageNotFoundError
-from importlib.metadata import version as _version
 
 from . import bundle as bundle
 from . import calibration as calibration
-from . import camera_models as camera_models
 from . import cli as cli
 from . import data as data
+from . import evaluation as evaluation
 from . import factorization as factorization
 from . import flow as flow
 from . import gauge as gauge
+from . import intrinsics as intrinsics
 from . import io as io
 from . import lowrank as lowrank
-from . import metric as metric
-from . import metrics as metrics
-from . import pipeline as pipeline
+from . import lucas_kanade as lucas_kanade
 from . import plotting as plotting  # matplotlib is imported when a figure is first drawn
 
 # The deprecated module sfm_jax.refine is imported first (binding the package attribute to it); the
 # attribute is rebound to the function below, and a later `import sfm_jax.refine` finds the module in
 # sys.modules and leaves the attribute alone.
 from . import refine as _refine_module  # noqa: F401, I001
+from . import robust as robust
 from . import rotations as rotations
 from . import runtime as runtime
 from . import sensitivity as sensitivity
 from . import studies as studies
 from . import synthetic as synthetic
 from . import tracking as tracking
+from . import tracks as tracks
 from . import uniqueness as uniqueness
+from ._checks import PixelCoordinatesWarning as PixelCoordinatesWarning
 from ._results import RESULTS as RESULTS
+from ._results import SOFT_FAILURES as SOFT_FAILURES
+from ._results import ResultError as ResultError
+from ._results import is_hard_failure as is_hard_failure
 from ._results import result_from_code as result_from_code
 from ._results import result_from_name as result_from_name
 from ._results import result_name as result_name
+from ._version import __version__ as __version__
 from .bundle import bundle_adjust as bundle_adjust
 from .camera import denormalize_tracks as denormalize_tracks
 from .camera import measurement_matrix as measurement_matrix
@@ -47,16 +53,61 @@ from .camera import normalize_tracks as normalize_tracks
 from .camera import project as project
 from .camera import tracks_from_measurement_matrix as tracks_from_measurement_matrix
 from .factorization import factorize as factorize
-from .outliers import OutlierRejection as OutlierRejection
-from .outliers import reject_outliers as reject_outliers
-from .pipeline import RobustReconstruction as RobustReconstruction
-from .pipeline import reconstruct_robust as reconstruct_robust
 from .reconstruction import Reconstruction as Reconstruction
 from .reconstruction import SolverStats as SolverStats
 from .refinement import RefineStats as RefineStats
 from .refinement import refine as refine
+from .robust import OutlierRejection as OutlierRejection
+from .robust import RobustReconstruction as RobustReconstruction
+from .robust import reconstruct_robust as reconstruct_robust
+from .robust import reject_outliers as reject_outliers
+from .tracks import Tracks as Tracks
 
-try:
-    __version__ = _version("sfm-jax")
-except _PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0.0.0"
+__all__ = [
+    "bundle",
+    "calibration",
+    "cli",
+    "data",
+    "evaluation",
+    "factorization",
+    "flow",
+    "gauge",
+    "intrinsics",
+    "io",
+    "lowrank",
+    "lucas_kanade",
+    "plotting",
+    "robust",
+    "rotations",
+    "runtime",
+    "sensitivity",
+    "studies",
+    "synthetic",
+    "tracking",
+    "tracks",
+    "uniqueness",
+    "PixelCoordinatesWarning",
+    "RESULTS",
+    "SOFT_FAILURES",
+    "ResultError",
+    "is_hard_failure",
+    "result_from_code",
+    "result_from_name",
+    "result_name",
+    "bundle_adjust",
+    "denormalize_tracks",
+    "measurement_matrix",
+    "normalize_tracks",
+    "project",
+    "tracks_from_measurement_matrix",
+    "factorize",
+    "Reconstruction",
+    "SolverStats",
+    "RefineStats",
+    "refine",
+    "OutlierRejection",
+    "RobustReconstruction",
+    "reconstruct_robust",
+    "reject_outliers",
+    "Tracks",
+]

@@ -14,15 +14,21 @@ One meaning for each input, in every module:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from typing import Literal, get_args
 
 import jax
 import jax.core
 import jax.numpy as jnp
 import numpy as np
 
-MODELS_AFFINE = ("orthographic", "scaled_orthographic", "paraperspective")
-MODELS_ALL = (*MODELS_AFFINE, "perspective")
+AffineModel = Literal["orthographic", "scaled_orthographic", "paraperspective"]
+"""The affine camera models of factorization (Poelman & Kanade 1997 sections 2-3)."""
+Model = Literal["orthographic", "scaled_orthographic", "paraperspective", "perspective"]
+"""Every camera model: the affine ones and full perspective."""
+MODELS_AFFINE: tuple[AffineModel, ...] = get_args(AffineModel)
+MODELS_ALL: tuple[Model, ...] = get_args(Model)
 
 
 def check_option(fn: str, name: str, value, allowed: Sequence[str]) -> None:
@@ -69,8 +75,11 @@ def check_tracks(
     return arr
 
 
-def check_mask(fn: str, mask, shape: tuple[int, int], *, name: str = "mask") -> jax.Array:
-    """``mask`` as a boolean JAX array of ``shape`` (F, P); ``ValueError`` naming ``fn`` otherwise."""
+def check_mask(fn: str, mask, shape: tuple[int, ...], *, name: str = "mask") -> jax.Array:
+    """``mask`` as a boolean JAX array of ``shape`` ((F, P) for tracks); ``ValueError`` naming ``fn``.
+
+    Nonzero values are True. The one mask check of the package: every function that takes a mask calls it.
+    """
     arr = jnp.asarray(mask)
     if arr.shape != tuple(shape):
         raise ValueError(f"`{fn}({name}=...)` must have shape {tuple(shape)}; got {tuple(arr.shape)}")
@@ -90,13 +99,30 @@ def observed_mask(fn: str, tracks: jax.Array, mask=None) -> jax.Array:
     return check_mask(fn, mask, (F, P)) & finite
 
 
-def check_weights(fn: str, weights, shape: tuple[int, ...], dtype) -> jax.Array:
-    """``weights`` (inverse variances) as a ``dtype`` array of ``shape``; negative concrete values raise."""
+def check_weights(fn: str, weights, shape: tuple[int, ...] | None, dtype, *, where=None) -> jax.Array:
+    """``weights`` (inverse variances) as a ``dtype`` array of ``shape`` (None: any shape).
+
+    Concrete values must be non-negative; with ``where`` (a boolean array of the same shape) they must
+    be finite and non-negative where it is True, and are not looked at elsewhere (unobserved entries).
+    """
     arr = jnp.asarray(weights, dtype)
-    if arr.shape != tuple(shape):
+    if shape is not None and arr.shape != tuple(shape):
         raise ValueError(f"`{fn}(weights=...)` must have shape {tuple(shape)}; got {tuple(arr.shape)}")
-    if is_concrete(arr) and bool(np.any(np.asarray(arr) < 0)):
-        raise ValueError(f"`{fn}(weights=...)` must be non-negative (inverse variances); got negative values")
+    if not is_concrete(arr) or (where is not None and not is_concrete(where)):
+        return arr
+    values = np.asarray(arr)
+    if where is None:
+        if bool(np.any(values < 0)):
+            raise ValueError(
+                f"`{fn}(weights=...)` must be non-negative (inverse variances); got negative values"
+            )
+        return arr
+    values = values[np.asarray(where, bool)]
+    bad = int(np.sum(~(np.isfinite(values) & (values >= 0))))
+    if bad:
+        raise ValueError(
+            f"`{fn}(weights=...)` must be finite and >= 0 on the observed entries; got {bad} bad values"
+        )
     return arr
 
 
@@ -151,8 +177,61 @@ def warn_if_pixels(fn: str, tracks, mask=None) -> None:
         warnings.warn(
             f"`{fn}(tracks=...)` looks like pixels (|u|, |v| up to {largest:.4g}): it takes normalized "
             "image coordinates (unit focal length, principal point at 0). Convert with "
-            "sj.normalize_tracks(tracks_px, focal, principal_point) or sj.io.Tracks.normalized(); "
+            "sj.normalize_tracks(tracks_px, focal, principal_point) or sj.Tracks.normalized(); "
             "factorizing pixels typically gives RESULTS.not_positive_definite.",
             PixelCoordinatesWarning,
             stacklevel=3,
         )
+
+
+def check_focal(value, name: str) -> float:
+    """A focal length in pixels as a positive finite float; ``ValueError`` naming ``name`` otherwise."""
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be a positive number of pixels; got {value!r}") from None
+    if not (math.isfinite(f) and f > 0):
+        raise ValueError(f"`{name}` must be a positive number of pixels; got {value!r}")
+    return f
+
+
+def check_positive(value, name: str) -> float:
+    """``value`` as a positive finite float; ``ValueError`` naming ``name`` otherwise."""
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be a positive number; got {value!r}") from None
+    if not (math.isfinite(f) and f > 0):
+        raise ValueError(f"`{name}` must be a positive number; got {value!r}")
+    return f
+
+
+def check_principal_point(value) -> tuple[float, float]:
+    """A principal point ``(cx, cy)`` in pixels as two finite floats; ``ValueError`` otherwise."""
+    try:
+        cx, cy = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"`principal_point` must be two numbers (cx, cy) in pixels; got {value!r}") from None
+    if not (math.isfinite(cx) and math.isfinite(cy)):
+        raise ValueError(f"`principal_point` must be finite; got {value!r}")
+    return (cx, cy)
+
+
+_WARNED: set[str] = set()
+
+
+def warn_float32_once(what: str) -> None:
+    """Warn (once per ``what``) that float64 values become float32 because JAX's x64 mode is off."""
+    import jax
+
+    if jax.config.read("jax_enable_x64") or what in _WARNED:
+        return
+    _WARNED.add(what)
+    import warnings
+
+    warnings.warn(
+        f"{what}: the float64 values become float32 because JAX's x64 mode is off; call "
+        "jax.config.update('jax_enable_x64', True) first to keep full precision",
+        UserWarning,
+        stacklevel=3,
+    )

@@ -34,16 +34,15 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
-from ._checks import as_key, is_concrete
+from ._checks import as_key, check_mask, check_weights
 from .gauge import gauge_fixed as gauge_fixed
 from .reconstruction import Reconstruction
 from .rotations import axis_angle_from_rotation
@@ -174,9 +173,7 @@ def _noise_std(name: str, tracks: jax.Array, noise, mask, weights=None) -> tuple
             f"weights: inverse variances); got {'both' if noise is not None else 'neither'}"
         )
     if weights is not None:
-        w = jnp.asarray(weights, dtype=tracks.dtype)
-        if is_concrete(w) and bool(np.any(np.asarray(w) < 0)):
-            raise ValueError(f"`{name}(weights=...)` must be non-negative (inverse variances); got negatives")
+        w = check_weights(name, weights, None, tracks.dtype)
         ok = w > 0
         noise = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, w, 1.0)), 0.0)
         name_noise = "weights"
@@ -195,15 +192,12 @@ def _noise_std(name: str, tracks: jax.Array, noise, mask, weights=None) -> tuple
             f"got {noise.shape}"
         )
     if mask is not None:
-        mask = jnp.asarray(mask)
-        if mask.shape == (F, P):
-            mask = mask[:, :, None]
-        elif mask.shape != (F, P, 2):
-            raise ValueError(f"`{name}(mask=...)` must have shape {(F, P)} or {(F, P, 2)}; got {mask.shape}")
-        std = jnp.where(mask.astype(bool), std, jnp.zeros_like(std))
+        std = jnp.where(check_mask(name, mask, (F, P))[:, :, None], std, jnp.zeros_like(std))
     std = jnp.where(jnp.isfinite(tracks), std, jnp.zeros_like(std))  # the mask means "observed and finite"
     return std, noise
 
+JacobianMode = Literal["auto", "fwd", "rev"]
+"""How the Jacobian is taken: forward mode, reverse mode, or chosen by the output size (``"auto"``)."""
 
 _REV_RATIO = 16
 """``mode="auto"`` uses reverse mode only when the output is at least this many times smaller than the
@@ -237,7 +231,7 @@ def _cached_program(fn: Callable, key, build: Callable[[Callable[[], Callable]],
     return programs[key]
 
 
-def _jacobian_program(fn: Callable[[jax.Array], Any], mode: str):
+def _jacobian_program(fn: Callable[[jax.Array], Any], mode: JacobianMode):
     """The jitted ``tracks -> (J, flat outputs)`` for ``fn``, cached per ``fn`` object.
 
     Calling :func:`covariance` again with the same ``fn`` and shapes reuses the compiled program.
@@ -245,7 +239,7 @@ def _jacobian_program(fn: Callable[[jax.Array], Any], mode: str):
     return _cached_program(fn, ("jacobian", mode), lambda get_fn: _build_jacobian_program(get_fn, mode))
 
 
-def _build_jacobian_program(get_fn, mode: str):
+def _build_jacobian_program(get_fn, mode: JacobianMode):
     def program(tracks):
         g = _prepare(get_fn())
         flat = tracks.reshape(-1)
@@ -261,7 +255,7 @@ def _build_jacobian_program(get_fn, mode: str):
     return jax.jit(program)
 
 
-def _jacobian(fn: Callable[[jax.Array], Any], tracks: jax.Array, n_out: int, mode: str):
+def _jacobian(fn: Callable[[jax.Array], Any], tracks: jax.Array, n_out: int, mode: JacobianMode):
     """Dense Jacobian ``(n_out, tracks.size)`` of the flattened output and its value, one compiled program."""
     if mode == "auto":
         mode = "rev" if n_out * _REV_RATIO <= tracks.size else "fwd"
@@ -282,8 +276,8 @@ def covariance(
     noise: Float[ArrayLike, ""] | Float[ArrayLike, "F P"] | Float[ArrayLike, "F P 2"] | None = None,
     *,
     weights: Float[ArrayLike, ""] | Float[ArrayLike, "F P"] | Float[ArrayLike, "F P 2"] | None = None,
-    mask: Bool[ArrayLike, "F P"] | Bool[ArrayLike, "F P 2"] | None = None,
-    mode: str = "auto",
+    mask: Bool[ArrayLike, "F P"] | None = None,
+    mode: JacobianMode = "auto",
 ) -> Covariance:
     """First-order covariance of ``fn(tracks)`` under independent isotropic Gaussian image noise.
 
@@ -303,9 +297,8 @@ def covariance(
         weights: instead of ``noise``, the inverse variances ``1 / sigma^2`` of the coordinates (the
             package's meaning of weights, as in ``factorize`` and ``refine``), of the same shapes; a
             weight of 0 is an unobserved coordinate. Give exactly one of ``noise`` and ``weights``.
-        mask: optional ``(F, P)`` or ``(F, P, 2)`` boolean, True where a coordinate is observed (and
-            noisy); unobserved coordinates, and non-finite ones whatever the mask says, contribute no
-            noise.
+        mask: optional ``(F, P)`` boolean, True where a point is observed (and noisy); unobserved points,
+            and non-finite coordinates whatever the mask says, contribute no noise.
         mode: ``"auto"`` (reverse mode when the output is at least 16 times smaller than the input, else
             forward mode, which compiles faster), ``"rev"`` or ``"fwd"``. Reverse mode falls back to
             forward mode for pipelines that use a loop without an implicit adjoint. The compiled
@@ -339,8 +332,8 @@ def noise_gain(
     fn: Callable[[Array], Any],
     tracks: Float[ArrayLike, "F P 2"],
     *,
-    mask: Bool[ArrayLike, "F P"] | Bool[ArrayLike, "F P 2"] | None = None,
-    mode: str = "auto",
+    mask: Bool[ArrayLike, "F P"] | None = None,
+    mode: JacobianMode = "auto",
 ) -> Any:
     """Per output, the amplification of image noise: ``sqrt(diag Cov)`` per unit noise standard deviation.
 
@@ -367,7 +360,7 @@ def monte_carlo(
     num_samples: int = 1000,
     *,
     weights: Float[ArrayLike, ""] | Float[ArrayLike, "F P"] | Float[ArrayLike, "F P 2"] | None = None,
-    mask: Bool[ArrayLike, "F P"] | Bool[ArrayLike, "F P 2"] | None = None,
+    mask: Bool[ArrayLike, "F P"] | None = None,
     batch_size: int | None = 256,
 ) -> Covariance:
     """Monte Carlo estimate of the same covariance, for checking :func:`covariance`.

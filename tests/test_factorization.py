@@ -9,10 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import sfm_jax as sj
-from sfm_jax import metric, metrics
+from sfm_jax import evaluation
 from sfm_jax import synthetic as syn
-from sfm_jax._checks import PixelCoordinatesWarning
-from sfm_jax.factorization import factorize
+from sfm_jax.factorization import factorize, metric
 
 MODELS = ("orthographic", "scaled_orthographic", "paraperspective")
 F, P = 8, 12  # one shape for most tests: one compilation per model
@@ -38,7 +37,7 @@ def test_noiseless_recovery_is_exact(model, seed, depth, rotation_scale, offset_
     s = _scene(seed, model, depth=depth, rotation_scale=rotation_scale, offset_scale=offset_scale)
     with warnings.catch_warnings():
         # orthographic tracks do not shrink with depth: far, offset scenes reach |u| > 10, the pixel heuristic
-        warnings.simplefilter("ignore", PixelCoordinatesWarning)
+        warnings.simplefilter("ignore", sj.PixelCoordinatesWarning)
         rec = factorize(s.tracks, model, throw=False)
     assert rec.result == sj.RESULTS.successful
     assert rec.model == model and rec.mirror is not None and rec.mirror.mirror is None
@@ -95,8 +94,8 @@ def test_mirror_order_breaks_the_tie_at_close_range():
     # Perspective data at close range: the returned member is the true one, the mirror fits worse.
     s = syn.random_scene(jax.random.PRNGKey(5), "perspective", num_frames=F, num_points=P, depth=3.0)
     rec = factorize(s.tracks, "paraperspective", throw=False)
-    e_rec = metrics.errors(eqx_tree_without_mirror(rec), s)
-    e_mir = metrics.errors(rec.mirror, s)
+    e_rec = evaluation.errors(eqx_tree_without_mirror(rec), s)
+    e_mir = evaluation.errors(rec.mirror, s)
     assert e_rec.shape < e_mir.shape
 
 
@@ -113,7 +112,7 @@ def eqx_tree_without_mirror(rec):
 def _study(model, depths, keys, obj):
     def one(k, d):
         s = syn.poelman_kanade_scene(k, d, object=obj)
-        return metrics.errors(factorize(s.tracks, model, throw=False), s)
+        return evaluation.errors(factorize(s.tracks, model, throw=False), s)
 
     kk = jnp.repeat(keys, len(depths), axis=0)
     dd = jnp.tile(jnp.asarray(depths), len(keys))
@@ -150,7 +149,7 @@ def test_vmap_over_1000_scene_keys():
     def one(k):
         s = syn.random_scene(k, "perspective", num_frames=5, num_points=6, depth=10.0, noise=1e-3)
         rec = factorize(s.tracks, "paraperspective", throw=False)
-        return metrics.errors(rec, s), rec.result
+        return evaluation.errors(rec, s), rec.result
 
     keys = jax.random.split(jax.random.PRNGKey(0), 1000)
     e, res = jax.jit(jax.vmap(one))(keys)

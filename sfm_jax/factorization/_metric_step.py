@@ -1,9 +1,10 @@
 """From affine factors to a metric reconstruction: the metric step, motion recovery, the mirror pair.
 
 :func:`_from_affine_factors` takes ``W ≈ M̂ Ŝ + T 1^T`` from any source (the SVD of complete data, the
-low-rank fit of missing data), solves the model's metric constraints (:mod:`sfm_jax.metric`), recovers the
-motion of both members of the mirror pair in one vmapped trace, scores them under full perspective and
-classifies the outcome (:data:`RANK_RTOL`, :data:`UNIQUE_RTOL`, :data:`SPREAD_RTOL`).
+low-rank fit of missing data), solves the model's metric constraints
+(:mod:`sfm_jax.factorization.metric`), recovers the motion of both members of the mirror pair in one
+vmapped trace, scores them under full perspective and classifies the outcome (:data:`RANK_RTOL`,
+:data:`UNIQUE_RTOL`, :data:`SPREAD_RTOL`).
 """
 
 from __future__ import annotations
@@ -13,10 +14,11 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from .. import metric
+from .._checks import AffineModel
 from .._results import RESULTS
 from ..gauge import depth_scale
 from ..reconstruction import Reconstruction
+from . import metric
 
 __all__ = ["RANK_RTOL", "UNIQUE_RTOL", "SPREAD_RTOL"]
 
@@ -53,7 +55,7 @@ def _row_sums(x):
     return x @ jnp.ones((x.shape[-1],), x.dtype)
 
 
-def _recover(Mhat, Shat, T, A, model: str):
+def _recover(Mhat, Shat, T, A, model: AffineModel):
     """Motion recovery with a given A, the first-frame gauge, depths, translations; z_1 = 1."""
     F = Mhat.shape[0] // 2
     M = Mhat @ A
@@ -111,7 +113,7 @@ def _all_finite(tree) -> jax.Array:
 
 
 def _from_affine_factors(
-    Mhat, Shat, T, singular_values, W, obs, model: str, result0, rank_rtol, unique_rtol, psd_rtol
+    Mhat, Shat, T, singular_values, W, obs, model: AffineModel, result0, rank_rtol, unique_rtol, psd_rtol
 ) -> Reconstruction:
     """The metric step and motion recovery from affine factors ``W ≈ M̂ Ŝ + T 1^T`` (any source).
 

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .._checks import is_concrete
+from .._checks import check_weights
 from .._results import RESULTS, jit_throw, raise_if_failed
 from ._safe import real_dtype, safe_div, safe_sqrt
 from ._types import FlowParameters
@@ -79,7 +79,7 @@ def fit(
     uv: Float[ArrayLike, "*batch 2"],
     weights: Float[ArrayLike, "*batch"] | None = None,
     *,
-    throw: bool | None = None,
+    throw: bool = True,
 ) -> FlowFit:
     """Fit the flow parameters of eq. (2.2) to observed velocities by least squares (eq. 2.6).
 
@@ -88,9 +88,8 @@ def fit(
         uv: velocities at ``xy``, same shape.
         weights: optional non-negative weights of the shape ``xy.shape[:-1]`` (0 excludes a point; masks
             of a dense field select a patch this way).
-        throw: raise at run time unless the result is successful. The default ``None`` acts as
-            ``False`` and warns (``FutureWarning``) when an eager call fails: it will become ``True``,
-            as in the rest of the package (docs/conventions.md).
+        throw: raise at run time unless the result is successful (``False``: read ``result``; under
+            ``vmap`` and in studies).
 
     Returns:
         A :class:`FlowFit`; ``.residual`` is the planarity criterion M (a patch is planar when it is below
@@ -106,6 +105,7 @@ def fit(
             f"`fit(xy=..., uv=...)` must both have shape (..., 2) with at least one point axis and equal "
             f"shapes; got xy {xy.shape} and uv {uv.shape}"
         )
+    shape = xy.shape
     dt = jnp.result_type(xy.dtype, uv.dtype, float)
     xy = xy.reshape(-1, 2).astype(dt)
     uv = uv.reshape(-1, 2).astype(dt)
@@ -115,12 +115,7 @@ def fit(
     if weights is None:
         w = jnp.ones((n,), dt)
     else:
-        w = jnp.asarray(weights)
-        if w.size != n:
-            raise ValueError(f"`fit(weights=...)` must have {n} entries (one per point); got {w.shape}")
-        w = w.reshape(n).astype(dt)
-        if is_concrete(w) and bool(jnp.any(w < 0)):
-            raise ValueError("`fit(weights=...)` must be non-negative; got negative weights")
+        w = check_weights("fit", weights, shape[:-1], dt).reshape(n)
     finite = jnp.all(jnp.isfinite(xy), axis=-1) & jnp.all(jnp.isfinite(uv), axis=-1) & jnp.isfinite(w)
     all_finite = jnp.all(finite | (w == 0))
     w = jnp.where(finite, w, 0.0)

@@ -8,12 +8,13 @@ import json
 import os
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import warn_float32_once
 from .._results import RESULTS, result_from_code, result_from_name, result_name
 from ..reconstruction import Reconstruction, SolverStats
 from ._files import atomic_write_npz as _atomic_write_npz
@@ -22,7 +23,6 @@ from ._files import (
     file_errors,
     read_text,
     require_file,
-    warn_float32_once,
 )
 
 # --------------------------------------------------------------------------------------------------
@@ -183,7 +183,7 @@ def _json_default(x):
 
 
 def save_reconstruction(
-    path: str | os.PathLike[str], recon: Reconstruction, *, format: str | None = None
+    path: str | os.PathLike[str], recon: Reconstruction, *, format: Literal["npz", "json"] | None = None
 ) -> Path:
     """Save a :class:`~sfm_jax.reconstruction.Reconstruction` (with mirror and stats) as NPZ or JSON.
 
@@ -224,7 +224,9 @@ def save_reconstruction(
 
 
 @file_errors
-def load_reconstruction(path: str | os.PathLike[str], *, format: str | None = None) -> Reconstruction:
+def load_reconstruction(
+    path: str | os.PathLike[str], *, format: Literal["npz", "json"] | None = None
+) -> Reconstruction:
     """Load a reconstruction written by :func:`save_reconstruction` (NPZ or JSON).
 
     Raises:

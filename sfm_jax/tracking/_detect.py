@@ -7,7 +7,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
-from ._pyramid import _sep_filter
+from .._checks import check_mask
+from ..lucas_kanade import separable_filter
 
 __all__ = ["Corners", "detect", "min_eigenvalue", "select_corners"]
 
@@ -33,12 +34,12 @@ def min_eigenvalue(image: Float[Array, "H W"], block_size: int = 3) -> Float[Arr
     """
     d = (-0.5, 0.0, 0.5)
     s = (0.25, 0.5, 0.25)
-    gu = _sep_filter(image, d, s)
-    gv = _sep_filter(image, s, d)
+    gu = separable_filter(image, d, s)
+    gv = separable_filter(image, s, d)
     box = (1.0 / block_size,) * block_size
-    a = _sep_filter(gu * gu, box, box)
-    b = _sep_filter(gu * gv, box, box)
-    c = _sep_filter(gv * gv, box, box)
+    a = separable_filter(gu * gu, box, box)
+    b = separable_filter(gu * gv, box, box)
+    c = separable_filter(gv * gv, box, box)
     return 0.5 * ((a + c) - jnp.sqrt((a - c) ** 2 + 4.0 * b * b))
 
 
@@ -104,10 +105,8 @@ def _check_detect_args(image, max_features, quality, min_distance, block_size, m
         raise ValueError(f"`detect(min_distance=...)` must be >= 0; got {min_distance!r}")
     if not (isinstance(block_size, int) and block_size >= 1 and block_size % 2 == 1):
         raise ValueError(f"`detect(block_size=...)` must be an odd positive int; got {block_size!r}")
-    if mask is not None and tuple(jnp.shape(mask)) != tuple(image.shape):
-        raise ValueError(
-            f"`detect(mask=...)` must have the image's shape {image.shape}; got {jnp.shape(mask)}"
-        )
+    if mask is not None:
+        check_mask("detect", mask, image.shape)
 
 
 def detect(

@@ -52,13 +52,14 @@ world origin at the points' centroid, rotations with rows i_f, j_f, k_f (package
 t_f)``). Positions put the centroid at depth 1 (orthography does not determine depth, Fact 2.2).
 
 Layout: ``_matrices`` (registered W, D, A^f, C, d), ``_rank`` (the threshold rule and the noise probes),
-``_report`` (the result types), ``_analyze`` (:func:`analyze`), ``_section3`` / ``_section4`` /
-``_section5`` (one file per section of the paper), ``_solutions`` (what the sections share).
+``_report`` (the result types), ``_analyze`` (:func:`analyze`), one file per case: ``_general`` (rank W =
+3, section 3), ``_planar`` (rank W = 2 with views not collinear, section 4), ``_collinear`` (section 5);
+``_solutions`` (what the cases share).
 
-Names: :func:`registered_matrix` (``register`` is its deprecated alias; ``sfm_jax.factorization.register``
-returns ``(T, W*)``); :func:`D_from_measurements` (``D_matrix`` is its deprecated alias) and
-:func:`D_from_factor` build D with the rows of :func:`sfm_jax.metric.quadratic_rows`, like
-``sfm_jax.metric.D_matrix`` (which takes the factor, rows block by block).
+Names: :func:`registered_matrix` gives W* (``sfm_jax.factorization.register`` returns ``(T, W*)``);
+:func:`D_from_measurements` and :func:`D_from_factor` build D with the rows of
+:func:`sfm_jax.factorization.metric.quadratic_rows`, like ``sfm_jax.factorization.metric.D_matrix`` (which
+takes the factor, rows block by block).
 
 Implementation notes (where this differs from, or makes precise, the paper's text):
 
@@ -84,9 +85,7 @@ from ._analyze import analyze as analyze
 from ._matrices import C_matrix as C_matrix
 from ._matrices import D_from_factor as D_from_factor
 from ._matrices import D_from_measurements as D_from_measurements
-from ._matrices import D_matrix as D_matrix  # deprecated alias of D_from_measurements
 from ._matrices import d_matrix as d_matrix
-from ._matrices import register as register  # deprecated alias of registered_matrix
 from ._matrices import registered_matrix as registered_matrix
 from ._rank import DEFAULT_RTOL as DEFAULT_RTOL
 from ._rank import NOISE_FACTOR as NOISE_FACTOR
@@ -96,3 +95,20 @@ from ._rank import rank_threshold as rank_threshold
 from ._report import CASES as CASES
 from ._report import Solutions as Solutions
 from ._report import UniquenessReport as UniquenessReport
+
+__all__ = [
+    "analyze",
+    "C_matrix",
+    "D_from_factor",
+    "D_from_measurements",
+    "d_matrix",
+    "registered_matrix",
+    "DEFAULT_RTOL",
+    "NOISE_FACTOR",
+    "PROBE_FACTOR",
+    "numerical_rank",
+    "rank_threshold",
+    "CASES",
+    "Solutions",
+    "UniquenessReport",
+]

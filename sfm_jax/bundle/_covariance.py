@@ -45,7 +45,7 @@ def intrinsics_covariance(
     problem: BundleProblem,
     *,
     shared_intrinsics: bool | None = None,
-    fixed: str | Sequence[str] = (),
+    fixed: str | Sequence[str] | None = None,
     sigma: float | Float[ArrayLike, ""] | None = None,
     behind: str = "drop",
 ) -> IntrinsicsCovariance:
@@ -56,14 +56,13 @@ def intrinsics_covariance(
     Args:
         problem: the refined problem.
         shared_intrinsics: as in ``bundle_adjust``.
-        fixed: as in ``bundle_adjust``.
+        fixed: as in ``bundle_adjust`` (None: the camera model's default).
         sigma: the observation noise (pixels); default estimated from the residuals.
         behind: as in ``bundle_adjust``.
     """
     check_problem(problem, "intrinsics_covariance")
     model = get_model(problem.camera_model)
-    if isinstance(fixed, str):
-        fixed = (fixed,)
+    fixed = model.fixed if fixed is None else (fixed,) if isinstance(fixed, str) else fixed
     shared, free, base = _intrinsics_layout(problem, model, shared_intrinsics, tuple(fixed))
     spec = ln.Spec(
         project=model.project,

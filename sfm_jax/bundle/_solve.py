@@ -199,7 +199,7 @@ def bundle_adjust(
     *,
     camera_model: str | None = None,
     shared_intrinsics: bool | None = None,
-    fixed: str | Sequence[str] = (),
+    fixed: str | Sequence[str] | None = None,
     loss: str = "squared",
     loss_scale: float | Float[ArrayLike, ""] | None = None,
     behind: str = "drop",
@@ -231,6 +231,8 @@ def bundle_adjust(
             ``problem.intrinsics`` is laid out (None: 1-D shared, 2-D per camera). Per-camera intrinsics
             made shared start from their mean.
         fixed: names of intrinsics held fixed (e.g. ``("k2",)``, ``("cx", "cy")``); the rest are refined.
+            Default (None): the camera model's :attr:`~sfm_jax.camera_models.CameraModel.fixed` (the
+            principal point for COLMAP's models, as COLMAP does; nothing for the others); ``()`` frees all.
         loss: ``"squared"``, ``"huber"`` or ``"cauchy"`` on each observation's squared error norm.
         loss_scale: the robust loss's scale in the observations' units (default 2.5 x the robust sigma of
             the initial errors).
@@ -287,9 +289,8 @@ def bundle_adjust(
     check_option("bundle_adjust", "behind", behind, BEHIND)
     check_option("bundle_adjust", "schur_precision", schur_precision, SCHUR_PRECISIONS)
     check_option("bundle_adjust", "jacobian_precision", jacobian_precision, SCHUR_PRECISIONS)
-    if isinstance(fixed, str):
-        fixed = (fixed,)
     model = get_model(problem.camera_model)
+    fixed = model.fixed if fixed is None else (fixed,) if isinstance(fixed, str) else fixed
     shared, free, base = _intrinsics_layout(problem, model, shared_intrinsics, tuple(fixed))
     spec = ln.Spec(
         project=model.project,

@@ -36,6 +36,9 @@ Reconstructions
 
 from ._bal import load_bal as load_bal  # BAL files (issue 15)
 from ._bal import save_bal as save_bal
+from ._colmap import ColmapModel as ColmapModel  # COLMAP sparse models
+from ._colmap import load_colmap as load_colmap
+from ._colmap import save_colmap as save_colmap
 from ._images import load_images as load_images  # image sequences (issue 13)
 from ._intrinsics import load_intrinsics as load_intrinsics
 from ._intrinsics import save_intrinsics as save_intrinsics
@@ -68,4 +71,7 @@ __all__ = [
     "load_images",
     "load_bal",
     "save_bal",
+    "ColmapModel",
+    "load_colmap",
+    "save_colmap",
 ]

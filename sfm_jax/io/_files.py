@@ -142,3 +142,27 @@ def atomic_write_npz(path: Path, arrays: dict) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_files(files: dict[Path, bytes]) -> None:
+    """Write several files together: all are written to temporary files first, then renamed.
+
+    A failure while writing leaves every target untouched and no temporary file behind; the renames come
+    last, one after the other (each atomic).
+    """
+    tmps: list[tuple[str, Path]] = []
+    try:
+        for path, data in files.items():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+            tmps.append((tmp, path))
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+            os.chmod(tmp, umask_mode())
+        for tmp, path in tmps:
+            os.replace(tmp, path)
+    except BaseException:
+        for tmp, _ in tmps:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        raise

@@ -54,6 +54,7 @@ from ._tracks import Tracks as Tracks
 from ._tracks import load_tracks as load_tracks
 from ._tracks import save_tracks as save_tracks
 from ._tracks import tracks_from_normalized as tracks_from_normalized
+from ._transforms import save_transforms_json as save_transforms_json  # view synthesis
 
 __all__ = [
     "Tracks",
@@ -74,4 +75,5 @@ __all__ = [
     "ColmapModel",
     "load_colmap",
     "save_colmap",
+    "save_transforms_json",
 ]

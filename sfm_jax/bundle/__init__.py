@@ -9,6 +9,7 @@
   implicit gradients through the optimum.
 * :func:`analyze`: the once-per-problem host preparation.
 * :func:`intrinsics_covariance`: first-order uncertainty of the intrinsics.
+* :func:`camera_covariance`: first-order uncertainty of the camera centres and orientations, gauge fixed.
 
 ``sj.refine(..., layout="sparse")`` runs on this engine (``sfm_jax/_refine/_sparse.py``), and
 ``sj.calibration.estimate_focal`` (the CLI's shared-focal-length estimate) is a pipeline over it: both sit
@@ -18,7 +19,9 @@ deprecated aliases, resolved on use.
 See docs/bundle_adjustment.md.
 """
 
+from ._covariance import CameraCovariance as CameraCovariance
 from ._covariance import IntrinsicsCovariance as IntrinsicsCovariance
+from ._covariance import camera_covariance as camera_covariance
 from ._covariance import intrinsics_covariance as intrinsics_covariance
 from ._problem import BundleProblem as BundleProblem
 from ._problem import cost as cost

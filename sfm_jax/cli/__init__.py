@@ -11,6 +11,8 @@ Subcommands:
   x --reject-rounds (default 2, the paper's loop) -> save (NPZ, JSON, PLY)
   and plots (top and side views with the camera path; rotation angles per frame, like Fig. 9).
 * ``sfm-jax track IMAGES... --out DIR``: images -> tracks.csv (+ sidecar) and tracks.png (sfm_jax.cli._track).
+* ``sfm-jax adjust MODEL_DIR --out DIR``: bundle-adjust a COLMAP model -> the refined model, report.json /
+  report.txt (costs, camera centre and orientation sigmas) and cameras.png (sfm_jax.cli._adjust).
 
 Tracks files: see :mod:`sfm_jax.io` (CSV ``frame,point,u,v[,weight]``, NPZ, measurement-matrix text), in
 pixels; the intrinsics come from the options or a JSON sidecar next to the file.
@@ -173,6 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
     from ._track import add_parser as _add_track  # sfm-jax track IMAGES... --out DIR (issue 13)
 
     _add_track(sub, _positive_int, _positive_float, _add_cache_options)
+    from ._adjust import add_parser as _add_adjust  # sfm-jax adjust MODEL_DIR --out DIR
+
+    _add_adjust(sub, _positive_int, _positive_float, _add_cache_options)
     return parser
 
 

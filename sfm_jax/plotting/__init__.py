@@ -3,6 +3,7 @@
 * Studies (Poelman & Kanade 1997, Figs. 5 and 6): :func:`fig5`, :func:`fig6` (``_studies.py``).
 * Reconstructions: top and side views of the points with the camera path, rotation angles per frame
   (like the paper's Fig. 9) (``_reconstruction.py``).
+* Uncertainty: cameras with their centres' covariance ellipsoids (``_uncertainty.py``).
 
 Only imports matplotlib when a plotting function is first called.
 """
@@ -13,3 +14,4 @@ from ._reconstruction import plot_views as plot_views
 from ._reconstruction import rotation_angles_deg as rotation_angles_deg
 from ._studies import fig5 as fig5
 from ._studies import fig6 as fig6
+from ._uncertainty import plot_camera_uncertainty as plot_camera_uncertainty

@@ -13,6 +13,7 @@ SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow", "tracking"]
 SCRIPTS += ["bundle_layouts", "bundle", "bundle_profile", "bundle_vs_refine", "bundle_ideas"]
 SCRIPTS += ["bundle_ideas_precision"]
 SCRIPTS += ["tracking_profile", "tracking_first_pass", "tracking_temple"]
+SCRIPTS += ["colmap"]
 
 
 def main(argv: list[str]) -> int:

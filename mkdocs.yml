@@ -74,6 +74,7 @@ nav:
       - Files and shipped data: files.md
       - Studies on many hosts: distributed.md
       - Bundle adjustment and BAL: bundle_adjustment.md
+      - COLMAP models, camera models, uncertainty: colmap.md
       - Feature tracking, images to cameras: tracking.md
       - Missing data: missing_data.md
       - Failures and readable results: failures.md

@@ -96,9 +96,9 @@ def _cmd_adjust(args) -> int:
     import equinox as eqx
     import numpy as np
 
-    from .. import bundle_adjust, io
+    from .. import io
     from .._results import is_hard_failure, result_name
-    from ..bundle import camera_covariance
+    from ..bundle import bundle_adjust, camera_covariance
     from ..camera_models import get_model
     from ._common import _StepFailed
     from ._outputs import check_out_dir, remove_created, remove_stale

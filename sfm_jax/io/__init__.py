@@ -32,6 +32,14 @@ Reconstructions
     JSON; the round trip is exact (float64 values, ``result`` codes by name). :func:`save_ply` writes the
     points and the camera centres as an ASCII PLY point cloud (points grey, camera centres red, joined in
     frame order by edges); :func:`load_ply` reads it back.
+
+COLMAP sparse models and view synthesis (docs/colmap.md)
+    :func:`load_colmap` / :func:`save_colmap` read and write COLMAP's ``cameras``, ``images`` and
+    ``points3D`` (text or binary) as a :class:`ColmapModel`: a ``BundleProblem`` whose ``camera_model`` is
+    the COLMAP model, plus ids, names, image sizes, colours and the 2D points without a 3D point; COLMAP's
+    pixel convention (first pixel centre at (0.5, 0.5)) is converted to the package's 0-based centres.
+    :func:`save_transforms_json` writes nerfstudio's / instant-ngp's ``transforms.json`` (OpenGL
+    camera-to-world matrices).
 """
 
 from ._bal import load_bal as load_bal  # BAL files (issue 15)

@@ -165,7 +165,15 @@ def ceres_solve(start_dir: Path, solver: str):
     return t1 - t0, t2 - t1, d, out
 
 
-def ours_solve(problem):
+#: sfm_jax's rows: the defaults, and the float32 Schur products / Jacobian blocks of ``bundle_adjust``
+OURS = {
+    "default": {},
+    "schur f32": {"schur_precision": "float32"},
+    "schur + jacobian f32": {"schur_precision": "float32", "jacobian_precision": "float32"},
+}
+
+
+def ours_solve(problem, options):
     import jax
 
     import sfm_jax as sj
@@ -173,6 +181,7 @@ def ours_solve(problem):
     t0 = time.perf_counter()
     r = sj.bundle_adjust(
         problem,
+        **options,
         rtol=TOL["function"],
         atol=TOL["gradient"],
         xtol=TOL["parameter"],
@@ -217,9 +226,10 @@ def main(argv=None):
     start = perturbed_start(model_dir, start_dir)
     problem = sj.io.load_colmap(start_dir).problem  # exactly what pycolmap reads
     initial_cost = float(sj.bundle.cost(problem))
-    one_shot, _ = ours_solve(problem)
-    ours_times, ceres_rows = [], {s: [] for s in CERES}
-    ours_res = None
+    one_shot = {name: ours_solve(problem, opts)[0] for name, opts in OURS.items()}
+    ours_times: dict[str, list[float]] = {name: [] for name in OURS}
+    ours_res: dict = {}
+    ceres_rows: dict[str, list[dict]] = {s: [] for s in CERES}
     for _ in range(args.rounds):
         for s in CERES:
             setup, solve, d, out = ceres_solve(start_dir, s)
@@ -235,12 +245,13 @@ def main(argv=None):
                 }
             )
             print(json.dumps({"ceres": s, "solve_s": solve, "final_cost": final}), flush=True)
-        t, ours_res = ours_solve(problem)
-        ours_times.append(t)
-        print(json.dumps({"sfm_jax_s": t, "final_cost": float(ours_res.stats.final_cost)}), flush=True)
-    assert ours_res is not None
-    ours_final = float(sj.bundle.cost(ours_res.problem))
-    steady = min(ours_times)
+        for name, opts in OURS.items():
+            t, ours_res[name] = ours_solve(problem, opts)
+            ours_times[name].append(t)
+            print(
+                json.dumps({"sfm_jax": name, "s": t, "final_cost": float(ours_res[name].stats.final_cost)}),
+                flush=True,
+            )
     rows = []
     for s in CERES:
         best = min(ceres_rows[s], key=lambda r: r["solve_s"])
@@ -248,7 +259,7 @@ def main(argv=None):
         rows.append(
             {
                 "solver": f"Ceres ({s})" if s != "auto" else "Ceres (COLMAP's default choice)",
-                "linear_solver": str(d.get("linear_solver_type_used", s)),
+                "linear_solver": str(d.get("linear_solver_type_used", s)).removeprefix("LinearSolverType."),
                 "solve_s": best["solve_s"],
                 "solve_all_s": [r["solve_s"] for r in ceres_rows[s]],
                 "setup_s": best["setup_s"],
@@ -262,23 +273,39 @@ def main(argv=None):
             }
         )
     fastest = min(rows, key=lambda r: r["solve_s"])
-    ours = {
-        "solver": f"sfm_jax ({ours_res.stats.linear_solver})",
-        "one_shot_s": one_shot,
-        "steady_s": steady,
-        "steady_all_s": ours_times,
-        "compile_s": one_shot - steady,
-        "iterations": int(ours_res.stats.num_steps),
-        "final_cost": ours_final,
-        "result": str(sj.result_name(ours_res.result)),
-    }
+    ours = []
+    for name in OURS:
+        r = ours_res[name]
+        steady = min(ours_times[name])
+        ours.append(
+            {
+                "solver": f"sfm_jax ({r.stats.linear_solver}, {name})",
+                "options": OURS[name],
+                "one_shot_s": one_shot[name],
+                "steady_s": steady,
+                "steady_all_s": ours_times[name],
+                "compile_s": one_shot[name] - steady,
+                "iterations": int(r.stats.num_steps),
+                "final_cost": float(sj.bundle.cost(r.problem)),
+                "result": str(sj.result_name(r.result)),
+                "speedup_vs_fastest_ceres": fastest["solve_s"] / steady,
+                "cost_no_higher_than_every_ceres": all(
+                    float(sj.bundle.cost(r.problem)) <= c["final_cost"] for c in rows
+                ),
+            }
+        )
     info["loadavg_end"] = os.getloadavg()
+    default = ours[0]
     summary = {
         "initial_cost": initial_cost,
-        "ours_final_cost": ours_final,
+        "ours_final_cost": default["final_cost"],
         "best_ceres_final_cost": min(r["final_cost"] for r in rows),
-        "cost_no_higher_than_every_ceres": all(ours_final <= r["final_cost"] for r in rows),
-        "speedup_vs_fastest_ceres": fastest["solve_s"] / steady,
+        "cost_no_higher_than_every_ceres": default["cost_no_higher_than_every_ceres"],
+        "speedup_vs_fastest_ceres": default["speedup_vs_fastest_ceres"],
+        "best_speedup_with_cost_no_higher": max(
+            (o["speedup_vs_fastest_ceres"] for o in ours if o["cost_no_higher_than_every_ceres"]),
+            default=None,
+        ),
         "fastest_ceres": fastest["solver"],
     }
     doc = {
@@ -304,7 +331,7 @@ def main(argv=None):
 
 
 def markdown(doc) -> str:
-    m, s, o = doc["machine"], doc["summary"], doc["sfm_jax"]
+    m, s, o = doc["machine"], doc["summary"], doc["sfm_jax"][0]
     st = doc["start"]
     lines = [
         "# sfm_jax.bundle_adjust against COLMAP's bundle adjuster (Ceres) on a real COLMAP model",
@@ -325,9 +352,12 @@ def markdown(doc) -> str:
         "",
         "| solver | steady / solve s | compile s | iterations | final cost |",
         "|---|---|---|---|---|",
-        f"| {o['solver']} | {o['steady_s']:.3f} | {o['compile_s']:.1f} | {o['iterations']} | "
-        f"{o['final_cost']:.6f} |",
     ]
+    for o in doc["sfm_jax"]:
+        lines.append(
+            f"| {o['solver']} | {o['steady_s']:.3f} | {o['compile_s']:.1f} | {o['iterations']} | "
+            f"{o['final_cost']:.6f} |"
+        )
     for r in doc["ceres"]:
         lines.append(
             f"| {r['solver']}, {r['linear_solver']} | {r['solve_s']:.3f} | - | {r['iterations']} | "
@@ -335,12 +365,18 @@ def markdown(doc) -> str:
         )
     lines += [
         "",
-        f"sfm_jax is {s['speedup_vs_fastest_ceres']:.2f}x faster than the fastest Ceres run "
+        f"With its defaults sfm_jax is {s['speedup_vs_fastest_ceres']:.2f}x faster than the fastest Ceres "
+        "run "
         f"({s['fastest_ceres']}) in steady state; its final cost is "
         f"{'no higher than' if s['cost_no_higher_than_every_ceres'] else 'higher than'} every Ceres run's "
         f"({s['ours_final_cost']:.6f} against {s['best_ceres_final_cost']:.6f}). Times are the best of "
-        f"{len(o['steady_all_s'])} interleaved calls; sfm_jax's first call took {o['one_shot_s']:.1f} s "
-        "(compilation included, no persistent cache).",
+        f"{len(o['steady_all_s'])} interleaved calls; the compile time is the first call's excess (no "
+        "persistent cache). The fastest sfm_jax row whose final cost is no higher than every Ceres run's is "
+        + (
+            f"{s['best_speedup_with_cost_no_higher']:.2f}x faster than the fastest Ceres run."
+            if s["best_speedup_with_cost_no_higher"] is not None
+            else "none."
+        ),
         "",
     ]
     return "\n".join(lines)

@@ -107,7 +107,7 @@ class ColmapModel(eqx.Module):
             image_sizes: ``(C, 2)`` or ``(2,)`` (width, height); default twice the principal point (COLMAP's
                 pixel convention), rounded.
         """
-        model = _colmap_model_name(problem.camera_model)
+        _colmap_model_name(problem.camera_model)  # a model COLMAP has, or a ValueError
         from ..camera_models import get_model
 
         names = get_model(problem.camera_model).names
@@ -116,7 +116,10 @@ class ColmapModel(eqx.Module):
             image_names = tuple(f"image_{i + 1:06d}.png" for i in range(C))
         image_names = tuple(str(n) for n in image_names)
         if len(image_names) != C:
-            raise ValueError(f"`image_names` must have {C} entries (one per camera); got {len(image_names)}")
+            raise ValueError(
+                f"`ColmapModel.from_problem(image_names=...)` must have {C} entries (one per camera); got "
+                f"{len(image_names)}"
+            )
         K = np.asarray(problem.per_camera_intrinsics(), float)
         if image_sizes is None:
             sizes = np.stack(
@@ -125,7 +128,6 @@ class ColmapModel(eqx.Module):
             sizes = np.maximum(np.rint(sizes), 1).astype(np.int64)
         else:
             sizes = np.broadcast_to(np.asarray(image_sizes, np.int64), (C, 2)).copy()
-        del model
         cam = np.asarray(problem.camera_index, np.int64)
         return cls(
             problem=problem,
@@ -455,6 +457,11 @@ def save_colmap(
     shift = np.array([0.5 if n in ("cx", "cy") else 0.0 for n in names])
     K = np.asarray(problem.per_camera_intrinsics(), float) + shift[None]
     ids_in = np.asarray(model.camera_ids, np.int64)
+    if len(ids_in) != C:  # a problem with other cameras than the model's: one camera per image
+        ids_in = np.arange(1, C + 1, dtype=np.int64)
+    sizes = np.asarray(model.image_sizes, np.int64).reshape(-1, 2)
+    if len(sizes) != C:
+        raise ValueError(f"`save_colmap(model.image_sizes=...)` must have shape ({C}, 2); got {sizes.shape}")
     if problem.shared_intrinsics:
         ids_in = np.full(C, ids_in[0] if len(ids_in) else 1, np.int64)
     next_id = int(ids_in.max()) + 1 if C else 1
@@ -470,7 +477,7 @@ def save_colmap(
             next_id += bool(written)
             written.append(match)
             cam_params[match] = K[i]
-            cam_size[match] = np.asarray(model.image_sizes[i])
+            cam_size[match] = sizes[i]
         cam_ids[i] = match
     cams = fmt.RawCameras(
         np.array(list(cam_params), np.int64),

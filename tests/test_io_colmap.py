@@ -377,3 +377,50 @@ def test_fuzzed_files_give_a_model_or_one_valueerror_naming_the_file(tmp_path, f
         assert out.problem.observations.shape[0] == len(out.observation_index2d)
 
     check()
+
+
+def test_cameras_of_different_models_are_refused_naming_both(tmp_path):
+    d = _valid_dir(tmp_path, False)
+    text = (d / "cameras.txt").read_text()
+    (d / "cameras.txt").write_text(text + "7 PINHOLE 640 480 500 500 320 240\n")
+    message = r"cameras.txt:5: expected one camera model .* camera 7 is PINHOLE, camera 1 is OPENCV"
+    with pytest.raises(ValueError, match=message):
+        sj.io.load_colmap(d)
+
+
+#: characters that str.split() treats as whitespace (COLMAP's names are whitespace-free tokens in text)
+_SPACES = "".join(chr(c) for c in range(0x3001) if chr(c).isspace()) + "\x00"
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+@given(
+    ids=st.lists(st.integers(1, 2**32 - 1), min_size=3, max_size=3, unique=True),
+    point_ids=st.lists(st.integers(1, 2**63 - 1), min_size=20, max_size=20, unique=True),
+    names=st.lists(st.text(st.characters(codec="utf-8", exclude_characters=_SPACES), min_size=1, max_size=8),
+                   min_size=3, max_size=3),
+    binary=st.booleans(),
+)
+def test_ids_names_and_colours_survive_a_round_trip(tmp_path_factory, ids, point_ids, names, binary):
+    K = [800.0, 810.0, 319.5, 239.5, -0.1, 0.01, 1e-3, -1e-3]
+    truth, _ = sj.bundle.synthetic_sequence(3, 20, camera_model="OPENCV", intrinsics=K, noise_px=0.3,
+                                            shared=False)
+    m = sj.io.ColmapModel.from_problem(truth, image_names=names, image_sizes=(640, 480))
+    rng = np.random.default_rng(0)
+    m = dataclasses.replace(m, image_ids=np.array(ids, np.int64), camera_ids=np.array(ids[::-1], np.int64),
+                            point_ids=np.array(point_ids, np.int64),
+                            point_colors=rng.integers(0, 256, (20, 3)).astype(np.uint8))
+    d = tmp_path_factory.mktemp("rt")
+    m2 = sj.io.load_colmap(sj.io.save_colmap(d, m, binary=binary))
+    assert m2.image_names == tuple(names)
+    for f in ("image_ids", "camera_ids", "point_ids", "point_colors", "image_sizes"):
+        np.testing.assert_array_equal(getattr(m2, f), getattr(m, f), err_msg=f)
+    np.testing.assert_allclose(m2.problem.intrinsics, m.problem.intrinsics, rtol=1e-15)
+
+    def table(x):  # the observations as (image, 2D point index) -> (point, u, v), in image-major order
+        p = x.problem
+        key = np.lexsort((x.observation_index2d, np.asarray(p.camera_index)))
+        return np.c_[np.asarray(p.camera_index), x.observation_index2d, np.asarray(p.point_index),
+                     np.asarray(p.observations)][key]
+
+    np.testing.assert_allclose(table(m2), table(m), rtol=1e-15, atol=1e-12)
+    np.testing.assert_allclose(m2.mean_reprojection_error(), m.mean_reprojection_error(), rtol=1e-9)

@@ -389,11 +389,12 @@ def mean_reprojection_error(problem: BundleProblem) -> float:
     """COLMAP's mean reprojection error: the mean over points of each point's mean error norm (pixels).
 
     Points without observations are left out (COLMAP's ``Point3D.error`` and
-    ``Reconstruction::ComputeMeanReprojectionError``).
+    ``Reconstruction::ComputeMeanReprojectionError``); 0 when no point is observed, as in COLMAP.
     """
     from ..bundle._problem import reprojection_errors
 
-    return float(np.mean(_point_errors(problem, reprojection_errors)[1]))
+    observed = _point_errors(problem, reprojection_errors)[1]
+    return float(np.mean(observed)) if len(observed) else 0.0  # COLMAP's value without observations
 
 
 def _point_errors(problem, reprojection_errors):

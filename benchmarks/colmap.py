@@ -15,8 +15,9 @@ point fixed (COLMAP's default), with the same tolerances (function 1e-6, gradien
 ``linear_solver="auto"``. Both final states are scored by the same function (``sj.bundle.cost``: 0.5 sum
 of squared pixel errors).
 
-Times: sfm_jax's ``compile`` = first call - steady, ``steady`` = the best of the timed calls; Ceres'
-solve time (adjuster construction excluded, which ``setup_s`` gives), the best of its calls. The calls
+Times: sfm_jax's ``compile`` = first call - steady, ``steady`` = the best of the timed calls (the whole
+``bundle_adjust`` call, its host preparation ``analyze`` included); Ceres' ``time_s`` = the adjuster's
+construction (``setup_s``) plus its solve (``solve_s``), the best of its calls. The calls
 alternate (Ceres, sfm_jax, Ceres, ...) in one process, so that load affects both sides alike.
 
 Usage::
@@ -239,6 +240,7 @@ def main(argv=None):
                 {
                     "setup_s": setup,
                     "solve_s": solve,
+                    "time_s": setup + solve,
                     "summary": d,
                     "final_cost": final,
                     "loadavg": os.getloadavg(),
@@ -254,14 +256,15 @@ def main(argv=None):
             )
     rows = []
     for s in CERES:
-        best = min(ceres_rows[s], key=lambda r: r["solve_s"])
+        best = min(ceres_rows[s], key=lambda r: r["time_s"])
         d = best["summary"]
         rows.append(
             {
                 "solver": f"Ceres ({s})" if s != "auto" else "Ceres (COLMAP's default choice)",
                 "linear_solver": str(d.get("linear_solver_type_used", s)).removeprefix("LinearSolverType."),
+                "time_s": best["time_s"],
+                "time_all_s": [r["time_s"] for r in ceres_rows[s]],
                 "solve_s": best["solve_s"],
-                "solve_all_s": [r["solve_s"] for r in ceres_rows[s]],
                 "setup_s": best["setup_s"],
                 "ceres_total_s": d.get("total_time_in_seconds"),
                 "iterations": (d.get("num_successful_steps") or 0) + (d.get("num_unsuccessful_steps") or 0),
@@ -272,7 +275,7 @@ def main(argv=None):
                 "loadavg": best["loadavg"],
             }
         )
-    fastest = min(rows, key=lambda r: r["solve_s"])
+    fastest = min(rows, key=lambda r: r["time_s"])
     ours = []
     for name in OURS:
         r = ours_res[name]
@@ -288,7 +291,7 @@ def main(argv=None):
                 "iterations": int(r.stats.num_steps),
                 "final_cost": float(sj.bundle.cost(r.problem)),
                 "result": str(sj.result_name(r.result)),
-                "speedup_vs_fastest_ceres": fastest["solve_s"] / steady,
+                "speedup_vs_fastest_ceres": fastest["time_s"] / steady,
                 "cost_no_higher_than_every_ceres": all(
                     float(sj.bundle.cost(r.problem)) <= c["final_cost"] for c in rows
                 ),
@@ -350,7 +353,7 @@ def markdown(doc) -> str:
         f"{m['loadavg_start'][0]:.1f} at the start, {m['loadavg_end'][0]:.1f} at the end (the machine is "
         "shared: times under load are inflated for both sides).",
         "",
-        "| solver | steady / solve s | compile s | iterations | final cost |",
+        "| solver | steady s (Ceres: setup + solve (solve)) | compile s | iterations | final cost |",
         "|---|---|---|---|---|",
     ]
     for o in doc["sfm_jax"]:
@@ -360,7 +363,8 @@ def markdown(doc) -> str:
         )
     for r in doc["ceres"]:
         lines.append(
-            f"| {r['solver']}, {r['linear_solver']} | {r['solve_s']:.3f} | - | {r['iterations']} | "
+            f"| {r['solver']}, {r['linear_solver']} | {r['time_s']:.3f} ({r['solve_s']:.3f}) | - | "
+            f"{r['iterations']} | "
             f"{r['final_cost']:.6f} |"
         )
     lines += [

@@ -79,6 +79,7 @@ nav:
       - The CMU hotel sequence: notebooks/hotel.ipynb
   - Guides:
       - Bundle adjustment and BAL: bundle_adjustment.md
+      - COLMAP models, camera models, uncertainty: colmap.md
       - Feature tracking, images to cameras: tracking.md
       - Missing data: missing_data.md
       - Failures and readable results: failures.md

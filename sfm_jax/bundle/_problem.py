@@ -30,7 +30,7 @@ class BundleProblem(eqx.Module):
     in world coordinates, ``+z`` is the viewing direction and the camera coordinates of a world point ``s``
     are ``X_c = R_c s + T_c`` with ``T_c = translations[c] = -R_c t_c`` (``t_c`` the camera centre,
     :attr:`positions`). The pixel of observation ``i`` is
-    ``camera_models.MODELS[camera_model].project(X_c, intrinsics)`` with ``X_c`` the camera coordinates of
+    ``intrinsics.MODELS[camera_model].project(X_c, intrinsics)`` with ``X_c`` the camera coordinates of
     point ``point_index[i]`` in camera ``camera_index[i]``.
     """
 
@@ -49,7 +49,7 @@ class BundleProblem(eqx.Module):
     points: jax.Array
     """``(P, 3)`` world points."""
     camera_model: str = eqx.field(static=True, default="normalized")
-    """The camera model's name (a key of ``sfm_jax.camera_models.MODELS``)."""
+    """The camera model's name (a key of ``sfm_jax.intrinsics.MODELS``)."""
 
     @property
     def num_cameras(self) -> int:

@@ -32,12 +32,23 @@ Reconstructions
     JSON; the round trip is exact (float64 values, ``result`` codes by name). :func:`save_ply` writes the
     points and the camera centres as an ASCII PLY point cloud (points grey, camera centres red, joined in
     frame order by edges); :func:`load_ply` reads it back.
+
+COLMAP sparse models and view synthesis (docs/colmap.md)
+    :func:`load_colmap` / :func:`save_colmap` read and write COLMAP's ``cameras``, ``images`` and
+    ``points3D`` (text or binary) as a :class:`ColmapModel`: a ``BundleProblem`` whose ``camera_model`` is
+    the COLMAP model, plus ids, names, image sizes, colours and the 2D points without a 3D point; COLMAP's
+    pixel convention (first pixel centre at (0.5, 0.5)) is converted to the package's 0-based centres.
+    :func:`save_transforms_json` writes nerfstudio's / instant-ngp's ``transforms.json`` (OpenGL
+    camera-to-world matrices).
 """
 
 from ..tracks import Tracks as Tracks  # the data type of the files below (sfm_jax.tracks)
 from ..tracks import tracks_from_normalized as tracks_from_normalized
 from ._bal import load_bal as load_bal  # BAL files (issue 15)
 from ._bal import save_bal as save_bal
+from ._colmap import ColmapModel as ColmapModel  # COLMAP sparse models
+from ._colmap import load_colmap as load_colmap
+from ._colmap import save_colmap as save_colmap
 from ._images import load_images as load_images  # image sequences (issue 13)
 from ._intrinsics import load_intrinsics as load_intrinsics
 from ._intrinsics import save_intrinsics as save_intrinsics
@@ -51,6 +62,7 @@ from ._reconstruction import save_reconstruction as save_reconstruction
 from ._track_formats import TRACK_FORMATS as TRACK_FORMATS
 from ._tracks import load_tracks as load_tracks
 from ._tracks import save_tracks as save_tracks
+from ._transforms import save_transforms_json as save_transforms_json  # view synthesis
 
 __all__ = [
     "Tracks",
@@ -68,4 +80,8 @@ __all__ = [
     "load_images",
     "load_bal",
     "save_bal",
+    "ColmapModel",
+    "load_colmap",
+    "save_colmap",
+    "save_transforms_json",
 ]

@@ -18,6 +18,7 @@ from . import data as data
 from . import factorization as factorization
 from . import flow as flow
 from . import gauge as gauge
+from . import images_to_cameras as images_to_cameras
 from . import io as io
 from . import lowrank as lowrank
 from . import metric as metric
@@ -47,6 +48,8 @@ from .camera import normalize_tracks as normalize_tracks
 from .camera import project as project
 from .camera import tracks_from_measurement_matrix as tracks_from_measurement_matrix
 from .factorization import factorize as factorize
+from .images_to_cameras import ImageReconstruction as ImageReconstruction
+from .images_to_cameras import reconstruct_images as reconstruct_images
 from .outliers import OutlierRejection as OutlierRejection
 from .outliers import reject_outliers as reject_outliers
 from .pipeline import RobustReconstruction as RobustReconstruction

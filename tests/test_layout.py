@@ -28,6 +28,7 @@ LAYERS = [
     ["refine", "pipeline", "calibration"],
     ["studies", "data"],
     ["plotting"],
+    ["images_to_cameras"],
     ["cli"],
     ["sfm_jax", "__main__"],
 ]

@@ -114,6 +114,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_tracks_options(p)
     p.add_argument(
+        "more_images",
+        nargs="*",
+        metavar="IMAGES",
+        help="more image files: with images "
+        "(a folder, a glob, image files) instead of TRACKS, run sj.reconstruct_images",
+    )
+    p.add_argument(
+        "--order",
+        choices=("given", "auto"),
+        default="given",
+        help="images: check that the "
+        "frames form a sequence (given) or put them in order by similarity (auto)",
+    )
+    p.add_argument(
         "--model",
         choices=MODELS,
         default="paraperspective",
@@ -133,8 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--loss",
         choices=("squared", "huber", "cauchy"),
-        default="squared",
-        help="refiner loss on the reprojection residuals (default: squared)",
+        default=None,
+        help="refiner loss on the reprojection residuals (default: squared; huber for images)",
     )
     p.add_argument(
         "--loss-scale",

@@ -147,8 +147,15 @@ def _select_points(recon, keep):
 
 
 def _cmd_reconstruct(args) -> int:
+    from ._images import is_images
+    from ._images import run as run_images
     from ._outputs import check_out_dir, remove_created
 
+    if is_images([args.tracks, *args.more_images]):  # IMAGES... (sfm_jax/cli/_images.py)
+        return run_images(args, [args.tracks, *args.more_images])
+    if args.more_images:
+        raise ValueError(f"reconstruct takes one tracks file; got {1 + len(args.more_images)} arguments")
+    args.loss = args.loss or "squared"
     out = Path(args.out) if args.out else Path("out") / Path(args.tracks).stem
     created = check_out_dir(out)  # before any compute
     try:

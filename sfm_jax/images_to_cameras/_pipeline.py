@@ -1,0 +1,473 @@
+"""``reconstruct_images``: one call from pixels to cameras.
+
+Stages (each timed and counted in :attr:`ImageReconstruction.stages`):
+
+1. ``order``: the frames are checked to form a sequence (:mod:`._order`), or put in order;
+2. ``track``: :func:`sfm_jax.tracking.track` (pyramidal KLT, forward-backward and affine checks);
+3. ``reconstruct``: :func:`sfm_jax.reconstruct_robust` on the tracks normalised by ``K^-1`` per frame
+   (missing-data factorization, rejection and perspective refinement; Poelman & Kanade 1997, section 7);
+   without intrinsics, one focal length is first estimated by :func:`sfm_jax.calibration.estimate_focal`;
+4. ``reobserve``: loop closure by guided re-observation and track merging (:mod:`._reobserve`), each
+   round followed by :func:`sfm_jax.bundle_adjust`, until a round adds nothing;
+5. ``keypoints``: multi-view keypoint refinement against each track's own mean window (:mod:`._keypoints`;
+   Lindenberger et al., ICCV 2021, section 3.2);
+6. ``bundle``: the final robust :func:`sfm_jax.bundle_adjust` over every observation; without intrinsics
+   the shared focal length (and ``k1`` where the data determine it) is refined, with its first-order
+   standard deviation from :func:`sfm_jax.bundle.intrinsics_covariance`.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from typing import Literal
+
+import equinox as eqx
+import jax
+import numpy as np
+from jaxtyping import ArrayLike, Real
+
+from .. import bundle as _bundle
+from .. import calibration as _calibration
+from .. import io as _io
+from .. import tracking as _tracking
+from .._results import RESULTS, result_name
+from ..bundle import bundle_adjust
+from ..pipeline import reconstruct_robust
+from ._keypoints import reference_frames, refine_keypoints
+from ._order import order_by_similarity, sequence_breaks
+from ._patches import frame_stacks
+from ._reobserve import merge_tracks, project_pixels, reobserve
+
+__all__ = ["ImageReconstruction", "StageStats", "reconstruct_images"]
+
+
+class StageStats(eqx.Module):
+    """Counts and time of one stage of :func:`reconstruct_images`."""
+
+    name: str = eqx.field(static=True)
+    """The stage: ``order``, ``track``, ``reconstruct``, ``reobserve``, ``keypoints`` or ``bundle``."""
+    seconds: float = eqx.field(static=True)
+    """Wall time of the stage (compilation included)."""
+    tracks: int = eqx.field(static=True)
+    """Tracks (columns with at least two observations) after the stage."""
+    observations: int = eqx.field(static=True)
+    """Observations after the stage."""
+    rms_px: float = eqx.field(static=True)
+    """RMS reprojection error per image coordinate (pixels) after the stage; NaN where not solved."""
+    note: str = eqx.field(static=True, default="")
+    """What else the stage did, in words."""
+
+
+class ImageReconstruction(eqx.Module):
+    """Result of :func:`reconstruct_images`: cameras, points and the tracks they were solved from.
+
+    Conventions are the package's: ``X_cam = R_f (s - t_f)``, rows of ``R_f`` the camera axes (u right, v
+    down, viewing direction), pixel ``~ K_f X_cam``, 0-based pixel centres. The gauge (a similarity) is
+    arbitrary; frames that are not registered have NaN cameras.
+    """
+
+    rotations: jax.Array
+    """``(F, 3, 3)`` world-to-camera rotations."""
+    positions: jax.Array
+    """``(F, 3)`` camera centres."""
+    points: jax.Array
+    """``(P, 3)`` world points, one per column of :attr:`tracks`."""
+    registered: np.ndarray
+    """``(F,)`` bool: frames whose camera was solved."""
+    intrinsics: jax.Array
+    """``(F, 3, 3)`` the calibration matrices used (estimated ones without ``intrinsics``)."""
+    tracks: _io.Tracks
+    """Every observation used (pixels in the input frames), re-observed ones included."""
+    result: RESULTS
+    """The final bundle adjustment's outcome (``RESULTS.successful``, ...)."""
+    stages: tuple[StageStats, ...]
+    """Per-stage statistics, in order."""
+    focal: float = eqx.field(static=True)
+    """The focal length (pixels): estimated without ``intrinsics``, else the mean of ``K[0, 0]``."""
+    focal_std: float = eqx.field(static=True)
+    """Its first-order standard deviation (0 when given)."""
+    k1: float = eqx.field(static=True)
+    """The radial distortion estimated with the focal length (0 when not determined or given)."""
+    order: np.ndarray
+    """``(F,)`` the order in which the frames were processed (indices into the input)."""
+    turned: np.ndarray
+    """``(F,)`` bool: frames turned by 180 degrees before tracking (``order="auto"``)."""
+    messages: tuple[str, ...] = eqx.field(static=True)
+    """Warnings for the user (frames not registered, focal length not determined, ...)."""
+
+    def summary(self) -> str:
+        """A few lines: frames registered, focal length, per-stage counts and times, warnings."""
+        F = len(self.registered)
+        lines = [
+            f"{int(self.registered.sum())} of {F} frames registered, {self.tracks.num_points} tracks, "
+            f"{int(self.tracks.mask.sum())} observations; result: {result_name(self.result)}",
+        ]
+        if self.focal_std > 0:
+            lines.append(f"focal {self.focal:.1f} +/- {self.focal_std:.1f} px, k1 {self.k1:.4g} (estimated)")
+        for s in self.stages:
+            rms = "" if not np.isfinite(s.rms_px) else f", RMS {s.rms_px:.3f} px"
+            note = f"; {s.note}" if s.note else ""
+            lines.append(
+                f"  {s.name}: {s.seconds:.1f} s, {s.tracks} tracks, {s.observations} observations{rms}{note}"
+            )
+        missing = np.nonzero(~self.registered)[0]
+        if len(missing):
+            lines.append(f"not registered: frames {', '.join(str(int(f)) for f in missing)}")
+        lines.extend(self.messages)
+        return "\n".join(lines)
+
+
+def _intrinsics(intrinsics, F, H, W) -> np.ndarray | None:
+    if intrinsics is None:
+        return None
+    K = np.asarray(intrinsics, np.float64)
+    if K.shape == (3, 3):
+        K = np.broadcast_to(K, (F, 3, 3)).copy()
+    if K.shape != (F, 3, 3):
+        raise ValueError(
+            f"`reconstruct_images(intrinsics=...)` must be None, (3, 3) or ({F}, 3, 3); got "
+            f"{tuple(np.shape(intrinsics))}"
+        )
+    bad = ~np.isfinite(K).all(axis=(1, 2)) | (K[:, 0, 0] <= 0) | (K[:, 1, 1] <= 0)
+    bad |= (np.abs(K[:, 1, 0]) > 0) | (np.abs(K[:, 2] - [0, 0, 1]).max(-1) > 0)
+    if bad.any():
+        raise ValueError(
+            "`reconstruct_images(intrinsics=...)` must be upper triangular with positive "
+            f"focal lengths and last row (0, 0, 1); frame {int(np.argmax(bad))} is not"
+        )
+    return K
+
+
+def _turn_K(K, W, H):
+    """Calibration of a frame turned by 180 degrees (its camera turned about the viewing axis)."""
+    K = K.copy()
+    K[0, 2] = W - 1 - K[0, 2]
+    K[1, 2] = H - 1 - K[1, 2]
+    return K
+
+
+def _normalize(pix, K):
+    """Pixels ``(..., 2)`` to normalised coordinates by ``K^-1`` (per row of ``K (..., 3, 3)``)."""
+    y = (pix[..., 1] - K[..., 1, 2]) / K[..., 1, 1]
+    x = (pix[..., 0] - K[..., 0, 2] - K[..., 0, 1] * y) / K[..., 0, 0]
+    return np.stack([x, y], -1)
+
+
+def _errors_px(pix, mask, K, R, pos, S):
+    proj, z = project_pixels(K, R, pos, S)
+    e = np.linalg.norm(proj - pix, axis=-1)
+    return np.where(mask & (z > 0), e, np.where(mask, np.inf, np.nan))
+
+
+class _State:
+    """Host-side working state of the pipeline (pixels in the processed frames)."""
+
+    def __init__(self, pix, mask, K, R, pos, S):
+        self.pix, self.mask, self.K, self.R, self.pos, self.S = pix, mask, K, R, pos, S
+
+    def counts(self):
+        cols = self.mask.sum(0) >= 2
+        return int(cols.sum()), int(self.mask[:, cols].sum())
+
+    def rms(self):
+        e = _errors_px(self.pix, self.mask, self.K, self.R, self.pos, self.S)[self.mask]
+        e = e[np.isfinite(e)]
+        return float(np.sqrt(np.mean(e**2) / 2)) if len(e) else float("nan")
+
+    def prune(self, limit):
+        e = _errors_px(self.pix, self.mask, self.K, self.R, self.pos, self.S)
+        bad = self.mask & ~(e <= limit)
+        self.mask = self.mask & ~bad
+        thin = self.mask.sum(0) < 2
+        self.mask[:, thin] = False
+        return int(bad.sum())
+
+    def solve(self, loss, *, model="normalized", intrinsics=None, fixed=(), throw=False):
+        cols = np.nonzero(self.mask.sum(0) >= 2)[0]
+        f_idx, j = np.nonzero(self.mask[:, cols])
+        p_idx = cols[j]
+        pix = self.pix[f_idx, p_idx]
+        obs = _normalize(pix, self.K[f_idx]) if model == "normalized" else pix
+        intr = np.zeros(0) if intrinsics is None else intrinsics
+        prob = _bundle.make_problem(obs, f_idx, j, self.R, self.pos, self.S[cols], intr, model)
+        shared = None if model == "normalized" else True
+        res = bundle_adjust(prob, loss=loss, shared_intrinsics=shared, fixed=fixed, throw=throw)
+        out = res.problem
+        R, pos, S = (np.asarray(a) for a in (out.rotations, out.positions, out.points))
+        ok = np.isfinite(R).all() and np.isfinite(pos).all() and np.isfinite(S).all()
+        if ok:
+            self.R, self.pos = R, pos
+            self.S = self.S.copy()
+            self.S[cols] = S
+        return res
+
+
+def reconstruct_images(
+    images: Real[ArrayLike, "F H W"] | str | os.PathLike | Sequence,
+    *,
+    intrinsics: Real[ArrayLike, "3 3"] | Real[ArrayLike, "F 3 3"] | None = None,
+    progress: bool | Callable[[str, int, int], object] = False,
+    order: Literal["given", "auto"] = "given",
+    loss: Literal["squared", "huber", "cauchy"] = "huber",
+    reobserve_rounds: int = 4,
+    keypoints: bool = True,
+    min_length: int = 3,
+    prune_px: float = 2.0,
+    min_observations: int = 12,
+    throw: bool = False,
+    **track_options,
+) -> ImageReconstruction:
+    """Cameras and points from an image sequence: track, reconstruct, close loops, refine keypoints, adjust.
+
+    Args:
+        images: ``(F, H, W)`` uint8 or float in [0, 1], or a list of paths, a glob or a folder
+            (:func:`sfm_jax.io.load_images`), as for :func:`sfm_jax.tracking.track`.
+        intrinsics: None (self-calibration: one focal length shared by all frames, principal point at the
+            image centre, with the radial ``k1`` when the data determine it), a ``(3, 3)`` calibration
+            matrix shared by all frames or ``(F, 3, 3)`` per frame. Skew and any principal point (inside
+            the image or not) are allowed: the tracks are normalised by ``K^-1``.
+        progress: True for lines on stderr and the tracker's bar, or a callable ``f(stage, done, total)``.
+        order: ``"given"``: the frames must form a sequence; a ``ValueError`` names the neighbours that
+            do not (too few features tracked between them, or one turned upside down). ``"auto"``: the
+            frames are put in order by thumbnail similarity, and frames turned by 180 degrees relative to
+            the others are turned back (their cameras are reported for the input frames).
+        loss: the robust loss of every refinement and bundle adjustment.
+        reobserve_rounds: the most rounds of guided re-observation (0 = no loop closure).
+        keypoints: run the multi-view keypoint refinement.
+        min_length: tracks observed in fewer frames are dropped after tracking.
+        prune_px: observations farther than this (pixels) from their reprojection are dropped after each
+            adjustment.
+        min_observations: frames with fewer tracked observations are not registered.
+        throw: raise when the final bundle adjustment is not successful (refine's meaning); frames that
+            cannot be registered never raise: see :attr:`ImageReconstruction.registered`.
+        **track_options: options of :func:`sfm_jax.tracking.track` (``window``, ``max_features``, ...).
+
+    Returns:
+        An :class:`ImageReconstruction`.
+
+    Raises:
+        ValueError: for bad images, intrinsics or options, and for frames that do not form a sequence
+            with ``order="given"``.
+    """
+    if order not in ("given", "auto"):
+        raise ValueError(f"`reconstruct_images(order=...)` must be 'given' or 'auto'; got {order!r}")
+    if isinstance(reobserve_rounds, bool) or not isinstance(reobserve_rounds, int) or reobserve_rounds < 0:
+        raise ValueError(
+            f"`reconstruct_images(reobserve_rounds=...)` must be an integer >= 0; got {reobserve_rounds!r}"
+        )
+    if isinstance(images, (str, os.PathLike)) or (
+        isinstance(images, (list, tuple)) and images and isinstance(images[0], (str, os.PathLike))
+    ):
+        frames = np.asarray(_io.load_images(images))
+    else:
+        frames = np.asarray(images)
+    if frames.ndim != 3 or frames.shape[0] < 3:
+        raise ValueError(
+            f"`reconstruct_images(images=...)` must be at least 3 frames (F, H, W); got shape {frames.shape}"
+        )
+    F, H, W = frames.shape
+    K_in = _intrinsics(intrinsics, F, H, W)
+    stages: list[StageStats] = []
+    messages: list[str] = []
+
+    def say(stage, done, total):
+        if callable(progress):
+            progress(stage, done, total)
+        elif progress:
+            print(f"[{done}/{total}] {stage}", file=sys.stderr, flush=True)
+
+    clock = [time.perf_counter()]
+
+    def stage(name, st, note=""):
+        now = time.perf_counter()
+        t, o = st.counts() if st is not None else (0, 0)
+        stages.append(
+            StageStats(name, now - clock[0], t, o, st.rms() if st is not None else float("nan"), note)
+        )
+        clock[0] = now
+
+    total = 6
+    # 1. order
+    say("order", 1, total)
+    if order == "auto":
+        perm, turned = order_by_similarity(frames)
+    else:
+        perm, turned = np.arange(F), np.zeros(F, bool)
+    work = frames[perm].copy()
+    for k, f in enumerate(perm):
+        if turned[f]:
+            work[k] = work[k][::-1, ::-1]
+    stage("order", None, "auto" if order == "auto" else "as given")
+    # 2. track
+    say("track", 2, total)
+    bar = (lambda d, t: progress("track", d, t)) if callable(progress) else bool(progress)
+    tr = _tracking.track(work, progress=bar, **track_options)
+    tk = tr.to_tracks(min_length=min_length)
+    pix, mask = np.asarray(tk.pixels, np.float64), np.asarray(tk.mask, bool)
+    common = (mask[:-1] & mask[1:]).sum(1)
+    if order == "given":
+        breaks = sequence_breaks(work, common)
+        if breaks:
+            raise ValueError(
+                "`reconstruct_images(images=...)`: the frames do not form a sequence: "
+                + "; ".join(breaks)
+                + ". Pass order='auto' to put them in order by similarity"
+            )
+    stage("track", None, tr.summary())
+    # which frames can be registered
+    reg = mask.sum(1) >= min_observations
+    sub = np.nonzero(reg)[0]
+    pix, mask = pix[sub], mask[sub]
+    # 3. reconstruct
+    say("reconstruct", 3, total)
+    focal, focal_std, k1 = float("nan"), 0.0, 0.0
+    pp = ((W - 1) / 2.0, (H - 1) / 2.0)
+    if K_in is None:
+        est = _calibration.estimate_focal(
+            _io.Tracks(
+                pixels=np.where(mask[..., None], pix, np.nan),
+                mask=mask,
+                weights=None,
+                frame_ids=np.arange(len(sub)),
+                point_ids=np.arange(mask.shape[1]),
+                principal_point=pp,
+            ),
+            principal_point=pp,
+        )
+        focal = est.focal
+        if not est.determined:
+            messages.append(est.message)
+        Kw = np.broadcast_to(np.array([[focal, 0, pp[0]], [0, focal, pp[1]], [0, 0, 1.0]]), (F, 3, 3)).copy()
+    else:
+        Kw = np.stack([_turn_K(K_in[f], W, H) if turned[f] else K_in[f] for f in perm])
+    K = Kw[sub]
+    xy = np.where(mask[..., None], _normalize(pix, K[:, None]), 0.0)
+    rob = reconstruct_robust(xy, mask=mask, refine_kwargs=dict(loss=loss))
+    rec = rob.reconstruction
+    keep = np.asarray(rob.keep)
+    mask = mask & keep[None]
+    st = _State(pix, mask, K, np.asarray(rec.rotations), np.asarray(rec.positions), np.asarray(rec.points))
+    st.prune(prune_px)
+    res = st.solve(loss)
+    st.prune(prune_px)
+    stage("reconstruct", st, f"{int(np.sum(np.asarray(rob.rejected)))} tracks rejected")
+    # 4. reobserve
+    margin = 24
+    stacks = frame_stacks(work[sub], margin)
+    added_total = merged_total = 0
+    for r in range(reobserve_rounds):
+        say(f"reobserve (round {r + 1})", 4, total)
+        valid = (st.mask.sum(0) >= 2) & np.isfinite(st.S).all(-1)
+        st.pix, st.mask, _, added = reobserve(
+            stacks, st.pix, st.mask, st.K, st.R, st.pos, st.S, valid, margin=margin
+        )
+        st.pix, st.mask, merged = merge_tracks(st.pix, st.mask)
+        added_total += added
+        merged_total += merged
+        if added == 0 and merged == 0:
+            break
+        res = st.solve(loss)
+        st.prune(prune_px)
+    if reobserve_rounds:
+        stage("reobserve", st, f"{added_total} observations added, {merged_total} tracks merged")
+    # 5. keypoints
+    if keypoints:
+        say("keypoints", 5, total)
+        ref = reference_frames(st.mask, st.S, st.pos)
+        st.pix, kr = refine_keypoints(stacks, st.pix, st.mask, ref, margin=margin)
+        st.prune(prune_px)
+        stage(
+            "keypoints",
+            st,
+            f"{kr.moved} observations moved (median {kr.median_shift:.2f} px), {kr.kept} kept",
+        )
+    # 6. bundle
+    say("bundle", 6, total)
+    if K_in is None:
+        intr = np.array([focal, pp[0], pp[1], 0.0, 0.0])
+        st.K = K
+        res = st.solve(loss, model="radial", intrinsics=intr, fixed=("cx", "cy", "k2"))
+        cov = _bundle.intrinsics_covariance(res.problem, shared_intrinsics=True, fixed=("cx", "cy", "k2"))
+        f_hat, k1_hat = (float(v) for v in np.asarray(cov.values))
+        f_std, k1_std = (float(v) for v in np.asarray(cov.std))
+        if not abs(k1_hat) > 3 * k1_std:  # k1 not supported by the data: the pinhole model
+            res = st.solve(loss, model="pinhole", intrinsics=intr[:3], fixed=("cx", "cy"), throw=throw)
+            cov = _bundle.intrinsics_covariance(res.problem, shared_intrinsics=True, fixed=("cx", "cy"))
+            f_hat, f_std, k1_hat = float(np.asarray(cov.values)[0]), float(np.asarray(cov.std)[0]), 0.0
+        elif throw:
+            res = st.solve(
+                loss,
+                model="radial",
+                intrinsics=np.asarray(res.problem.intrinsics),
+                fixed=("cx", "cy", "k2"),
+                throw=True,
+            )
+        focal, focal_std, k1 = f_hat, f_std, k1_hat
+        Kf = np.array([[focal, 0, pp[0]], [0, focal, pp[1]], [0, 0, 1.0]])
+        st.K = np.broadcast_to(Kf, K.shape).copy()
+        Kw = np.broadcast_to(Kf, (F, 3, 3)).copy()
+        if k1:
+            messages.append(f"radial distortion k1 = {k1:.4g} +/- {k1_std:.2g} (not applied to .intrinsics)")
+    else:
+        res = st.solve(loss, throw=throw)
+        focal = float(np.mean(K_in[:, 0, 0]))
+    st.prune(prune_px)
+    stage("bundle", st, f"{int(res.stats.num_steps)} LM steps")
+    # back to the input frames
+    registered = np.zeros(F, bool)
+    obs_per_frame = st.mask.sum(1)
+    ok = (obs_per_frame >= 6) & np.isfinite(st.R).all(axis=(1, 2)) & np.isfinite(st.pos).all(1)
+    R_all = np.full((F, 3, 3), np.nan)
+    pos_all = np.full((F, 3), np.nan)
+    for k, s in enumerate(sub):
+        f = perm[s]
+        if ok[k]:
+            registered[f] = True
+            Rk = st.R[k]
+            R_all[f] = np.diag([-1.0, -1.0, 1.0]) @ Rk if turned[f] else Rk
+            pos_all[f] = st.pos[k]
+    K_out = np.empty((F, 3, 3))
+    for k, f in enumerate(perm):
+        K_out[f] = _turn_K(Kw[k], W, H) if turned[f] else Kw[k]
+    cols = np.nonzero(st.mask.sum(0) >= 2)[0]
+    pix_out = np.full((F, len(cols), 2), np.nan)
+    mask_out = np.zeros((F, len(cols)), bool)
+    for k, s in enumerate(sub):
+        f = perm[s]
+        m = st.mask[k, cols]
+        q = st.pix[k, cols]
+        if turned[f]:
+            q = np.stack([W - 1 - q[:, 0], H - 1 - q[:, 1]], -1)
+        pix_out[f] = np.where(m[:, None], q, np.nan)
+        mask_out[f] = m
+    missing = [int(f) for f in range(F) if not registered[f]]
+    if missing:
+        messages.append(f"frames {missing} could not be registered (too few tracked features)")
+    tracks = _io.Tracks(
+        pixels=pix_out,
+        mask=mask_out,
+        weights=None,
+        frame_ids=np.arange(F),
+        point_ids=cols,
+        focal=focal if np.isfinite(focal) else None,
+        principal_point=pp,
+    )
+    return ImageReconstruction(
+        rotations=jax.numpy.asarray(R_all),
+        positions=jax.numpy.asarray(pos_all),
+        points=jax.numpy.asarray(st.S[cols]),
+        registered=registered,
+        intrinsics=jax.numpy.asarray(K_out),
+        tracks=tracks,
+        result=res.result,
+        stages=tuple(stages),
+        focal=float(focal),
+        focal_std=float(focal_std),
+        k1=float(k1),
+        order=np.asarray(perm),
+        turned=turned,
+        messages=tuple(messages),
+    )

@@ -1,0 +1,175 @@
+"""Images to cameras (sfm_jax.images_to_cameras): the search kernel, loop closure, keypoints, order, pipeline.
+
+The kernels are scored against the forward model of a rendered turntable (a textured box seen from known
+orbiting cameras, sfm_jax.tracking.turntable_sequence): the true pixels of points on its visible faces.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import sfm_jax as sj
+from sfm_jax import tracking
+from sfm_jax.images_to_cameras._keypoints import refine_keypoints
+from sfm_jax.images_to_cameras._order import order_by_similarity, sequence_breaks
+from sfm_jax.images_to_cameras._patches import align_affine, extract_patches, frame_stacks
+from sfm_jax.images_to_cameras._reobserve import merge_tracks, reobserve
+
+MARGIN = 24
+
+
+def _surface_points(seq, n, rng):
+    """Points ``(n, 3)`` on the box faces, their pixels, ``(F, n)`` well seen and ``(F, n)`` visible."""
+    a = seq.half_extents
+    axis = rng.integers(0, 3, n)
+    side = rng.choice([-1.0, 1.0], n)
+    p = rng.uniform(-0.8, 0.8, (n, 3)) * a
+    p[np.arange(n), axis] = side * a[axis]
+    normal = np.zeros((n, 3))
+    normal[np.arange(n), axis] = side
+    facing = np.einsum("pi,fpi->fp", normal, seq.positions[:, None] - p[None]) > 0
+    px = seq.project(p)
+    h, w = seq.images.shape[1:]
+    inside = (px[..., 0] > 12) & (px[..., 0] < w - 13) & (px[..., 1] > 12) & (px[..., 1] < h - 13)
+    # keep points seen at a grazing angle out: their windows are too distorted to be found
+    ray = seq.positions[:, None] - p[None]
+    cos = np.einsum("pi,fpi->fp", normal, ray) / np.linalg.norm(ray, axis=-1)
+    return p, px, facing & inside & (cos > 0.5), facing & inside
+
+
+def _K(seq):
+    cx, cy = seq.principal_point
+    K = np.array([[seq.focal, 0.0, cx], [0.0, seq.focal, cy], [0.0, 0.0, 1.0]])
+    return np.broadcast_to(K, (len(seq.images), 3, 3)).copy()
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return tracking.turntable_sequence(12, (200, 150), step_deg=10.0, focal=300.0, noise=0.002, seed=3)
+
+
+def test_align_affine_recovers_a_known_shift(seq):
+    """A window aligned 1.3 px away from where it was cut out comes back to the true position."""
+    stacks = frame_stacks(seq.images, MARGIN)
+    q = np.array([[100.0, 75.0], [90.3, 70.6], [110.2, 80.1]])
+    tpl = extract_patches(stacks[0], q, margin=MARGIN, window=15)
+    pos, D, ncc, _ = align_affine(tpl, stacks[0], q + [1.3, -0.9], margin=MARGIN)
+    np.testing.assert_allclose(pos, q, atol=0.02)
+    assert np.all(ncc > 0.999) and np.all(np.abs(D) < 0.01)
+
+
+def test_reobserve_finds_points_at_their_true_pixels(seq):
+    """Points observed only in their first two visible frames are found in the others, at the projection."""
+    rng = np.random.default_rng(0)
+    S, px, vis, seen = _surface_points(seq, 200, rng)
+    first = np.cumsum(vis, axis=0)
+    mask = vis & (first <= 2)
+    pixels = np.where(mask[..., None], px, np.nan)
+    stacks = frame_stacks(seq.images, MARGIN)
+    # the cameras and points are true; the search starts at their projections
+    out, new, cand, added = reobserve(
+        stacks, pixels, mask, _K(seq), seq.rotations, seq.positions, S, mask.sum(0) >= 2, margin=MARGIN
+    )
+    gained = new & ~mask
+    assert added == int(gained.sum()) and added > 0.5 * int((vis & ~mask).sum())
+    assert not np.any(gained & ~seen), "found where the point is not visible"
+    err = np.linalg.norm(out[gained] - px[gained], axis=-1)
+    assert np.median(err) < 0.1 and np.max(err) < 2.0
+
+
+def test_merge_tracks_joins_one_point_split_in_two():
+    """Columns at one pixel in a frame and consistent elsewhere merge; a conflicting one does not."""
+    F = 5
+    pix = np.full((F, 3, 2), np.nan)
+    mask = np.zeros((F, 3), bool)
+    pix[0:3, 0] = [[10.0, 10.0], [12.0, 10.0], [14.0, 10.0]]
+    pix[2:5, 1] = [[14.3, 10.0], [16.0, 10.0], [18.0, 10.0]]  # the same point, from frame 2 on
+    pix[1:3, 2] = [[12.2, 10.0], [14.1, 14.0]]  # near column 0 in frame 1, far in frame 2
+    mask[:] = np.isfinite(pix[..., 0])
+    out, m, merged = merge_tracks(pix, mask, radius=0.5)
+    assert merged == 1
+    np.testing.assert_array_equal(m[:, 0], np.ones(F, bool))
+    assert not m[:, 1].any() and m[:, 2].sum() == 2
+    np.testing.assert_allclose(out[4, 0], [18.0, 10.0])
+
+
+def test_refine_keypoints_moves_noisy_observations_towards_the_truth(seq):
+    """Observations displaced by 0.4 px noise move to the true pixels (median), the reference held fixed."""
+    rng = np.random.default_rng(1)
+    S, px, vis, _ = _surface_points(seq, 150, rng)
+    keep = vis.sum(0) >= 3
+    S, px, vis = S[keep], px[:, keep], vis[:, keep]
+    ref = np.argmax(vis, axis=0)  # the first visible frame: exact
+    noisy = px + 0.4 * rng.standard_normal(px.shape)
+    noisy[ref, np.arange(len(ref))] = px[ref, np.arange(len(ref))]
+    pixels = np.where(vis[..., None], noisy, np.nan)
+    stacks = frame_stacks(seq.images, MARGIN)
+    out, info = refine_keypoints(stacks, pixels, vis, ref, margin=MARGIN)
+    others = vis.copy()
+    others[ref, np.arange(len(ref))] = False
+    moved = others & (np.linalg.norm(out - noisy, axis=-1) > 0)
+    assert info.moved == moved.sum() > 0.7 * others.sum()
+    before = np.median(np.linalg.norm((noisy - px)[moved], axis=-1))
+    after = np.median(np.linalg.norm((out - px)[moved], axis=-1))
+    assert after < 0.3 * before
+
+
+def test_order_by_similarity_restores_a_shuffled_sequence_with_turned_frames(seq):
+    """Shuffled frames, two of them upside down, come back in order (or reversed), the turned ones named."""
+    rng = np.random.default_rng(2)
+    perm = rng.permutation(len(seq.images))
+    frames = seq.images[perm].copy()
+    turned = np.zeros(len(frames), bool)
+    turned[[3, 7]] = True
+    frames[turned] = frames[turned][:, ::-1, ::-1]
+    order, found = order_by_similarity(frames)
+    back = perm[order]
+    assert list(back) in (list(range(12)), list(range(11, -1, -1)))
+    np.testing.assert_array_equal(found, turned)
+
+
+def test_sequence_breaks_names_an_upside_down_neighbour(seq):
+    frames = seq.images.copy()
+    frames[5] = frames[5][::-1, ::-1]
+    common = np.full(len(frames) - 1, 100)
+    breaks = sequence_breaks(frames, common)
+    assert any("5 looks turned upside down" in b for b in breaks)
+    assert sequence_breaks(seq.images, common) == []
+    assert "only 3 features" in sequence_breaks(seq.images, np.r_[common[:-1], 3])[0]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(intrinsics=np.eye(2)), "intrinsics"),
+        (dict(intrinsics=np.array([[1.0, 0, 0], [0.5, 1, 0], [0, 0, 1]])), "upper triangular"),
+        (dict(order="random"), "order"),
+        (dict(reobserve_rounds=-1), "reobserve_rounds"),
+    ],
+)
+def test_bad_arguments_raise_naming_them(seq, kwargs: dict, match):
+    with pytest.raises(ValueError, match=match):
+        sj.reconstruct_images(seq.images[:4], **kwargs)
+
+
+def test_two_frames_are_too_few():
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        sj.reconstruct_images(np.zeros((2, 40, 40)))
+
+
+@pytest.mark.slow
+def test_loop_closure_lowers_the_camera_error_on_a_full_ring():
+    """A full ring: re-observation ties the end to the start, and the camera errors drop (with vs without)."""
+    ring = tracking.turntable_sequence(24, (240, 180), step_deg=15.0, seed=1)
+    errs = {}
+    for name, rounds in (("open", 0), ("closed", 4)):
+        r = sj.reconstruct_images(
+            ring.images, intrinsics=_K(ring)[0], reobserve_rounds=rounds, keypoints=False
+        )
+        assert r.registered.all()
+        errs[name] = tracking.camera_errors(
+            r.rotations, r.positions, ring.rotations, ring.positions, ring.scene_size
+        )
+    assert errs["closed"]["position"] < 0.7 * errs["open"]["position"]
+    assert errs["closed"]["rotation_deg"] < errs["open"]["rotation_deg"]

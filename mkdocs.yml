@@ -80,6 +80,7 @@ nav:
   - Guides:
       - Bundle adjustment and BAL: bundle_adjustment.md
       - Feature tracking, images to cameras: tracking.md
+      - Images to cameras in one call: images_to_cameras.md
       - Missing data: missing_data.md
       - Failures and readable results: failures.md
       - Studies on many hosts: distributed.md

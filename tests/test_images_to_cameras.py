@@ -173,3 +173,50 @@ def test_loop_closure_lowers_the_camera_error_on_a_full_ring():
         )
     assert errs["closed"]["position"] < 0.7 * errs["open"]["position"]
     assert errs["closed"]["rotation_deg"] < errs["open"]["rotation_deg"]
+
+
+def _write_ring(folder, seq):
+    from PIL import Image
+
+    folder.mkdir()
+    for f, img in enumerate(seq.images):
+        Image.fromarray(np.round(255 * img).astype(np.uint8)).save(folder / f"frame_{f:02d}.png")
+
+
+@pytest.mark.slow
+def test_cli_reconstructs_cameras_from_a_folder_of_images(tmp_path, capsys):
+    """``sfm-jax reconstruct FOLDER --focal F`` writes cameras close to the truth, and names every output."""
+    import json
+
+    from sfm_jax.cli import main
+
+    ring = tracking.turntable_sequence(10, (200, 150), step_deg=8.0, focal=300.0, seed=4)
+    _write_ring(tmp_path / "frames", ring)
+    out = tmp_path / "rec"
+    code = main(["reconstruct", str(tmp_path / "frames"), "--focal", "300", "--out", str(out), "--quiet"])
+    assert code == 0
+    assert "10 of 10 frames registered" in capsys.readouterr().out
+    cams = json.loads((out / "cameras.json").read_text())["cameras"]
+    R = np.array([c["R"] for c in cams])
+    pos = np.array([c["position"] for c in cams])
+    err = tracking.camera_errors(R, pos, ring.rotations, ring.positions, ring.scene_size)
+    assert err["position"] < 0.02 and err["rotation_deg"] < 1.0
+    assert {p.name for p in out.iterdir()} == {"cameras.json", "points.npz", "tracks.csv", "summary.txt"}
+
+
+@pytest.mark.slow
+def test_cli_names_frames_that_are_not_a_sequence(tmp_path, capsys):
+    from sfm_jax.cli import main
+
+    ring = tracking.turntable_sequence(6, (200, 150), step_deg=8.0, focal=300.0, seed=4)
+    ring = ring.__class__(
+        images=np.concatenate([ring.images[:3], ring.images[3:, ::-1, ::-1]]),
+        rotations=ring.rotations,
+        positions=ring.positions,
+        half_extents=ring.half_extents,
+        focal=ring.focal,
+    )
+    _write_ring(tmp_path / "frames", ring)
+    code = main(["reconstruct", str(tmp_path / "frames"), "--focal", "300", "--out", str(tmp_path / "o")])
+    assert code != 0
+    assert "2 and 3: 3 looks turned upside down" in capsys.readouterr().err

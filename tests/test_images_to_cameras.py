@@ -220,3 +220,29 @@ def test_cli_names_frames_that_are_not_a_sequence(tmp_path, capsys):
     code = main(["reconstruct", str(tmp_path / "frames"), "--focal", "300", "--out", str(tmp_path / "o")])
     assert code != 0
     assert "2 and 3: 3 looks turned upside down" in capsys.readouterr().err
+
+
+def test_normalisation_by_K_inverse_handles_skew_and_an_outside_principal_point():
+    """``_normalize`` equals ``K^-1 (u, v, 1)`` for a K with skew and its principal point off the image."""
+    from sfm_jax.images_to_cameras._pipeline import _normalize
+
+    K = np.array([[800.0, 12.5, -250.0], [0.0, 790.0, 900.0], [0.0, 0.0, 1.0]])
+    uv = np.random.default_rng(0).uniform(0, 640, (20, 2))
+    h = np.linalg.solve(K, np.c_[uv, np.ones(20)].T).T
+    np.testing.assert_allclose(_normalize(uv, K), h[:, :2] / h[:, 2:], rtol=1e-12, atol=1e-12)
+
+
+def test_a_turned_frame_projects_like_the_turned_image():
+    """Turning a frame by 180 degrees: pixel (W-1-u, H-1-v) is K' diag(-1, -1, 1) R's projection."""
+    from sfm_jax.images_to_cameras._pipeline import _turn_K
+    from sfm_jax.images_to_cameras._reobserve import project_pixels
+
+    W, H = 320, 240
+    K = np.array([[300.0, 4.0, 150.0], [0.0, 310.0, 130.0], [0.0, 0.0, 1.0]])
+    R = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0]
+    R *= np.linalg.det(R)
+    c = np.array([0.1, -0.2, -5.0])
+    S = np.random.default_rng(2).normal(size=(10, 3)) * 0.5 + c + 5 * R[2]  # in front of the camera
+    px, _ = project_pixels(K[None], R[None], c[None], S)
+    turned, _ = project_pixels(_turn_K(K, W, H)[None], (np.diag([-1.0, -1.0, 1.0]) @ R)[None], c[None], S)
+    np.testing.assert_allclose(turned[0], np.stack([W - 1 - px[0, :, 0], H - 1 - px[0, :, 1]], -1), atol=1e-9)

@@ -281,9 +281,9 @@ def reconstruct_images(
 
     clock = [time.perf_counter()]
 
-    def stage(name, st, note=""):
+    def stage(name, st, note="", counts=(0, 0)):
         now = time.perf_counter()
-        t, o = st.counts() if st is not None else (0, 0)
+        t, o = st.counts() if st is not None else counts
         stages.append(
             StageStats(name, now - clock[0], t, o, st.rms() if st is not None else float("nan"), note)
         )
@@ -300,7 +300,7 @@ def reconstruct_images(
     for k, f in enumerate(perm):
         if turned[f]:
             work[k] = work[k][::-1, ::-1]
-    stage("order", None, "auto" if order == "auto" else "as given")
+    stage("order", None, "put in order by similarity" if order == "auto" else "as given", (0, 0))
     # 2. track
     say("track", 2, total)
     bar = (lambda d, t: progress("track", d, t)) if callable(progress) else bool(progress)
@@ -316,14 +316,14 @@ def reconstruct_images(
                 + "; ".join(breaks)
                 + ". Pass order='auto' to put them in order by similarity"
             )
-    stage("track", None, tr.summary())
+    stage("track", None, tr.summary(), (mask.shape[1], int(mask.sum())))
     # which frames can be registered
     reg = mask.sum(1) >= min_observations
     sub = np.nonzero(reg)[0]
     pix, mask = pix[sub], mask[sub]
     # 3. reconstruct
     say("reconstruct", 3, total)
-    focal, focal_std, k1 = float("nan"), 0.0, 0.0
+    focal, focal_std, k1, est_determined = float("nan"), 0.0, 0.0, True
     pp = ((W - 1) / 2.0, (H - 1) / 2.0)
     if K_in is None:
         est = _calibration.estimate_focal(
@@ -337,7 +337,7 @@ def reconstruct_images(
             ),
             principal_point=pp,
         )
-        focal = est.focal
+        focal, est_determined = est.focal, est.determined
         if not est.determined:
             messages.append(est.message)
         Kw = np.broadcast_to(np.array([[focal, 0, pp[0]], [0, focal, pp[1]], [0, 0, 1.0]]), (F, 3, 3)).copy()
@@ -386,7 +386,10 @@ def reconstruct_images(
         )
     # 6. bundle
     say("bundle", 6, total)
-    if K_in is None:
+    calibrate = K_in is None and est_determined
+    if K_in is None and not calibrate:  # the focal length stays at the documented fallback
+        res = st.solve(loss, throw=throw)
+    elif K_in is None:
         intr = np.array([focal, pp[0], pp[1], 0.0, 0.0])
         st.K = K
         res = st.solve(loss, model="radial", intrinsics=intr, fixed=("cx", "cy", "k2"))

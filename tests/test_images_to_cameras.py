@@ -246,3 +246,24 @@ def test_a_turned_frame_projects_like_the_turned_image():
     px, _ = project_pixels(K[None], R[None], c[None], S)
     turned, _ = project_pixels(_turn_K(K, W, H)[None], (np.diag([-1.0, -1.0, 1.0]) @ R)[None], c[None], S)
     np.testing.assert_allclose(turned[0], np.stack([W - 1 - px[0, :, 0], H - 1 - px[0, :, 1]], -1), atol=1e-9)
+
+
+@pytest.mark.slow
+def test_temple_ring_cameras_with_the_calibration_given():
+    """templeRing, per-view K: closer to the calibration than track + reconstruct_robust (2.67%, 0.74 deg).
+
+    The bounds are those of ``benchmarks/tracking_temple.py``'s pipeline, with room for the run-to-run
+    differences of the tracker's float32 arithmetic across CPUs; the measured figures are in
+    ``benchmarks/results/images_to_cameras.md``.
+    """
+    from helpers import load_temple_ring
+
+    images, cams = load_temple_ring()
+    Kp = cams["K"]
+    K = np.zeros((len(Kp), 3, 3))
+    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = Kp[:, 0], Kp[:, 1], Kp[:, 2], Kp[:, 3], 1.0
+    r = sj.reconstruct_images(images, intrinsics=K)
+    assert r.registered.all()
+    e = tracking.camera_errors(r.rotations, r.positions, cams["R"], cams["positions"], cams["scene_size"])
+    assert e["position"] < 0.012 and e["rotation_deg"] < 0.45
+    assert r.stages[-1].rms_px < 1.0

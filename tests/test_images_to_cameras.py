@@ -250,11 +250,10 @@ def test_a_turned_frame_projects_like_the_turned_image():
 
 @pytest.mark.slow
 def test_temple_ring_cameras_with_the_calibration_given():
-    """templeRing, per-view K: closer to the calibration than track + reconstruct_robust (2.67%, 0.74 deg).
+    """templeRing, per-view K: well inside the errors of track + reconstruct_robust (2.67%, 0.74 deg).
 
-    The bounds are those of ``benchmarks/tracking_temple.py``'s pipeline, with room for the run-to-run
-    differences of the tracker's float32 arithmetic across CPUs; the measured figures are in
-    ``benchmarks/results/images_to_cameras.md``.
+    The bounds lie between those and the measured figures (benchmarks/results/images_to_cameras.md), with
+    room for the run-to-run differences of the tracker's float32 arithmetic across CPUs.
     """
     from helpers import load_temple_ring
 

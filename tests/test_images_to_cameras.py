@@ -266,3 +266,12 @@ def test_temple_ring_cameras_with_the_calibration_given():
     e = tracking.camera_errors(r.rotations, r.positions, cams["R"], cams["positions"], cams["scene_size"])
     assert e["position"] < 0.012 and e["rotation_deg"] < 0.45
     assert r.stages[-1].rms_px < 1.0
+
+
+def test_close_pairs_agree_with_all_distances():
+    from sfm_jax.images_to_cameras._reobserve import _close_pairs
+
+    xy = np.random.default_rng(0).uniform(0, 60, (800, 2))
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    i, j = np.nonzero(np.triu(d <= 1.0, 1))
+    assert {tuple(sorted(p)) for p in _close_pairs(xy, 1.0)} == set(zip(i.tolist(), j.tolist(), strict=True))

@@ -119,6 +119,20 @@ def reobserve(
     return pixels, mask, int(len(fc)), added
 
 
+def _close_pairs(xy: np.ndarray, radius: float) -> list[tuple[int, int]]:
+    """Index pairs of the points ``(n, 2)`` closer than ``radius``: a sweep along u, sorted once."""
+    order = np.argsort(xy[:, 0])
+    s = xy[order]
+    out = []
+    for k in range(1, len(s)):
+        near = s[k:, 0] - s[:-k, 0] <= radius
+        if not near.any():
+            break
+        i = np.nonzero(near & (np.linalg.norm(s[k:] - s[:-k], axis=1) <= radius))[0]
+        out.extend(zip(order[i].tolist(), order[i + k].tolist(), strict=True))
+    return out
+
+
 def merge_tracks(pixels: np.ndarray, mask: np.ndarray, *, radius: float = 1.0, agree: float = 2.0):
     """Merge tracks observed within ``radius`` pixels of each other in a frame and within ``agree`` elsewhere.
 
@@ -126,8 +140,6 @@ def merge_tracks(pixels: np.ndarray, mask: np.ndarray, *, radius: float = 1.0, a
         ``(pixels, mask, merged)``: the merged track keeps the lower column and takes the other's
         observations in the frames it lacks; the other column is emptied.
     """
-    from scipy.spatial import KDTree  # scipy comes with jax
-
     F, P = mask.shape
     parent = np.arange(P)
 
@@ -142,7 +154,7 @@ def merge_tracks(pixels: np.ndarray, mask: np.ndarray, *, radius: float = 1.0, a
         idx = np.nonzero(mask[f])[0]
         if len(idx) < 2:
             continue
-        for a, b in KDTree(pixels[f, idx]).query_pairs(radius):
+        for a, b in _close_pairs(pixels[f, idx], radius):
             pairs.add((min(idx[a], idx[b]), max(idx[a], idx[b])))
     pixels, mask = pixels.copy(), mask.copy()
     merged = 0

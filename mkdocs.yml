@@ -81,6 +81,7 @@ nav:
       - Bundle adjustment and BAL: bundle_adjustment.md
       - COLMAP models, camera models, uncertainty: colmap.md
       - Feature tracking, images to cameras: tracking.md
+      - Images to cameras in one call: images_to_cameras.md
       - Missing data: missing_data.md
       - Failures and readable results: failures.md
       - Studies on many hosts: distributed.md

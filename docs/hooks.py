@@ -62,6 +62,7 @@ MODULES = (
     "sfm_jax.cli",
     "sfm_jax.bundle",
     "sfm_jax.tracking",
+    "sfm_jax.images_to_cameras",
     "sfm_jax.lucas_kanade",
     "sfm_jax.tracks",
     "sfm_jax.intrinsics",

@@ -18,6 +18,7 @@ from . import evaluation as evaluation
 from . import factorization as factorization
 from . import flow as flow
 from . import gauge as gauge
+from . import images_to_cameras as images_to_cameras
 from . import intrinsics as intrinsics
 from . import io as io
 from . import lowrank as lowrank
@@ -53,6 +54,8 @@ from .camera import normalize_tracks as normalize_tracks
 from .camera import project as project
 from .camera import tracks_from_measurement_matrix as tracks_from_measurement_matrix
 from .factorization import factorize as factorize
+from .images_to_cameras import ImageReconstruction as ImageReconstruction
+from .images_to_cameras import reconstruct_images as reconstruct_images
 from .reconstruction import Reconstruction as Reconstruction
 from .reconstruction import SolverStats as SolverStats
 from .refinement import RefineStats as RefineStats
@@ -72,6 +75,7 @@ __all__ = [
     "factorization",
     "flow",
     "gauge",
+    "images_to_cameras",
     "intrinsics",
     "io",
     "lowrank",
@@ -108,6 +112,8 @@ __all__ = [
     "OutlierRejection",
     "RobustReconstruction",
     "reconstruct_robust",
+    "ImageReconstruction",
+    "reconstruct_images",
     "reject_outliers",
     "Tracks",
 ]

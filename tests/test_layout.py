@@ -29,6 +29,7 @@ LAYERS = [
     ["refine", "robust", "calibration"],
     ["studies", "data"],
     ["plotting"],
+    ["images_to_cameras"],
     ["cli"],
     ["sfm_jax", "__main__"],
 ]

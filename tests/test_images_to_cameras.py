@@ -1,0 +1,277 @@
+"""Images to cameras (sfm_jax.images_to_cameras): the search kernel, loop closure, keypoints, order, pipeline.
+
+The kernels are scored against the forward model of a rendered turntable (a textured box seen from known
+orbiting cameras, sfm_jax.tracking.turntable_sequence): the true pixels of points on its visible faces.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import sfm_jax as sj
+from sfm_jax import tracking
+from sfm_jax.images_to_cameras._keypoints import refine_keypoints
+from sfm_jax.images_to_cameras._order import order_by_similarity, sequence_breaks
+from sfm_jax.images_to_cameras._patches import align_affine, extract_patches, frame_stacks
+from sfm_jax.images_to_cameras._reobserve import merge_tracks, reobserve
+
+MARGIN = 24
+
+
+def _surface_points(seq, n, rng):
+    """Points ``(n, 3)`` on the box faces, their pixels, ``(F, n)`` well seen and ``(F, n)`` visible."""
+    a = seq.half_extents
+    axis = rng.integers(0, 3, n)
+    side = rng.choice([-1.0, 1.0], n)
+    p = rng.uniform(-0.8, 0.8, (n, 3)) * a
+    p[np.arange(n), axis] = side * a[axis]
+    normal = np.zeros((n, 3))
+    normal[np.arange(n), axis] = side
+    facing = np.einsum("pi,fpi->fp", normal, seq.positions[:, None] - p[None]) > 0
+    px = seq.project(p)
+    h, w = seq.images.shape[1:]
+    inside = (px[..., 0] > 12) & (px[..., 0] < w - 13) & (px[..., 1] > 12) & (px[..., 1] < h - 13)
+    # keep points seen at a grazing angle out: their windows are too distorted to be found
+    ray = seq.positions[:, None] - p[None]
+    cos = np.einsum("pi,fpi->fp", normal, ray) / np.linalg.norm(ray, axis=-1)
+    return p, px, facing & inside & (cos > 0.5), facing & inside
+
+
+def _K(seq):
+    cx, cy = seq.principal_point
+    K = np.array([[seq.focal, 0.0, cx], [0.0, seq.focal, cy], [0.0, 0.0, 1.0]])
+    return np.broadcast_to(K, (len(seq.images), 3, 3)).copy()
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return tracking.turntable_sequence(12, (200, 150), step_deg=10.0, focal=300.0, noise=0.002, seed=3)
+
+
+def test_align_affine_recovers_a_known_shift(seq):
+    """A window aligned 1.3 px away from where it was cut out comes back to the true position."""
+    stacks = frame_stacks(seq.images, MARGIN)
+    q = np.array([[100.0, 75.0], [90.3, 70.6], [110.2, 80.1]])
+    tpl = extract_patches(stacks[0], q, margin=MARGIN, window=15)
+    pos, D, ncc, _ = align_affine(tpl, stacks[0], q + [1.3, -0.9], margin=MARGIN)
+    np.testing.assert_allclose(pos, q, atol=0.02)
+    assert np.all(ncc > 0.999) and np.all(np.abs(D) < 0.01)
+
+
+def test_reobserve_finds_points_at_their_true_pixels(seq):
+    """Points observed only in their first two visible frames are found in the others, at the projection."""
+    rng = np.random.default_rng(0)
+    S, px, vis, seen = _surface_points(seq, 200, rng)
+    first = np.cumsum(vis, axis=0)
+    mask = vis & (first <= 2)
+    pixels = np.where(mask[..., None], px, np.nan)
+    stacks = frame_stacks(seq.images, MARGIN)
+    # the cameras and points are true; the search starts at their projections
+    out, new, cand, added = reobserve(
+        stacks, pixels, mask, _K(seq), seq.rotations, seq.positions, S, mask.sum(0) >= 2, margin=MARGIN
+    )
+    gained = new & ~mask
+    assert added == int(gained.sum()) and added > 0.5 * int((vis & ~mask).sum())
+    assert not np.any(gained & ~seen), "found where the point is not visible"
+    err = np.linalg.norm(out[gained] - px[gained], axis=-1)
+    assert np.median(err) < 0.1 and np.max(err) < 2.0
+
+
+def test_merge_tracks_joins_one_point_split_in_two():
+    """Columns at one pixel in a frame and consistent elsewhere merge; a conflicting one does not."""
+    F = 5
+    pix = np.full((F, 3, 2), np.nan)
+    mask = np.zeros((F, 3), bool)
+    pix[0:3, 0] = [[10.0, 10.0], [12.0, 10.0], [14.0, 10.0]]
+    pix[2:5, 1] = [[14.3, 10.0], [16.0, 10.0], [18.0, 10.0]]  # the same point, from frame 2 on
+    pix[1:3, 2] = [[12.2, 10.0], [14.1, 14.0]]  # near column 0 in frame 1, far in frame 2
+    mask[:] = np.isfinite(pix[..., 0])
+    out, m, merged = merge_tracks(pix, mask, radius=0.5)
+    assert merged == 1
+    np.testing.assert_array_equal(m[:, 0], np.ones(F, bool))
+    assert not m[:, 1].any() and m[:, 2].sum() == 2
+    np.testing.assert_allclose(out[4, 0], [18.0, 10.0])
+
+
+def test_refine_keypoints_moves_noisy_observations_towards_the_truth(seq):
+    """Observations displaced by 0.4 px noise move to the true pixels (median), the reference held fixed."""
+    rng = np.random.default_rng(1)
+    S, px, vis, _ = _surface_points(seq, 150, rng)
+    keep = vis.sum(0) >= 3
+    S, px, vis = S[keep], px[:, keep], vis[:, keep]
+    ref = np.argmax(vis, axis=0)  # the first visible frame: exact
+    noisy = px + 0.4 * rng.standard_normal(px.shape)
+    noisy[ref, np.arange(len(ref))] = px[ref, np.arange(len(ref))]
+    pixels = np.where(vis[..., None], noisy, np.nan)
+    stacks = frame_stacks(seq.images, MARGIN)
+    out, info = refine_keypoints(stacks, pixels, vis, ref, margin=MARGIN)
+    others = vis.copy()
+    others[ref, np.arange(len(ref))] = False
+    moved = others & (np.linalg.norm(out - noisy, axis=-1) > 0)
+    assert info.moved == moved.sum() > 0.7 * others.sum()
+    before = np.median(np.linalg.norm((noisy - px)[moved], axis=-1))
+    after = np.median(np.linalg.norm((out - px)[moved], axis=-1))
+    assert after < 0.3 * before
+
+
+def test_order_by_similarity_restores_a_shuffled_sequence_with_turned_frames(seq):
+    """Shuffled frames, two of them upside down, come back in order (or reversed), the turned ones named."""
+    rng = np.random.default_rng(2)
+    perm = rng.permutation(len(seq.images))
+    frames = seq.images[perm].copy()
+    turned = np.zeros(len(frames), bool)
+    turned[[3, 7]] = True
+    frames[turned] = frames[turned][:, ::-1, ::-1]
+    order, found = order_by_similarity(frames)
+    back = perm[order]
+    assert list(back) in (list(range(12)), list(range(11, -1, -1)))
+    np.testing.assert_array_equal(found, turned)
+
+
+def test_sequence_breaks_names_an_upside_down_neighbour(seq):
+    frames = seq.images.copy()
+    frames[5] = frames[5][::-1, ::-1]
+    common = np.full(len(frames) - 1, 100)
+    breaks = sequence_breaks(frames, common)
+    assert any("5 looks turned upside down" in b for b in breaks)
+    assert sequence_breaks(seq.images, common) == []
+    assert "only 3 features" in sequence_breaks(seq.images, np.r_[common[:-1], 3])[0]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(intrinsics=np.eye(2)), "intrinsics"),
+        (dict(intrinsics=np.array([[1.0, 0, 0], [0.5, 1, 0], [0, 0, 1]])), "upper triangular"),
+        (dict(order="random"), "order"),
+        (dict(reobserve_rounds=-1), "reobserve_rounds"),
+    ],
+)
+def test_bad_arguments_raise_naming_them(seq, kwargs: dict, match):
+    with pytest.raises(ValueError, match=match):
+        sj.reconstruct_images(seq.images[:4], **kwargs)
+
+
+def test_two_frames_are_too_few():
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        sj.reconstruct_images(np.zeros((2, 40, 40)))
+
+
+@pytest.mark.slow
+def test_loop_closure_lowers_the_camera_error_on_a_full_ring():
+    """A full ring: re-observation ties the end to the start, and the camera errors drop (with vs without)."""
+    ring = tracking.turntable_sequence(24, (240, 180), step_deg=15.0, seed=1)
+    errs = {}
+    for name, rounds in (("open", 0), ("closed", 4)):
+        r = sj.reconstruct_images(
+            ring.images, intrinsics=_K(ring)[0], reobserve_rounds=rounds, keypoints=False
+        )
+        assert r.registered.all()
+        errs[name] = tracking.camera_errors(
+            r.rotations, r.positions, ring.rotations, ring.positions, ring.scene_size
+        )
+    assert errs["closed"]["position"] < 0.7 * errs["open"]["position"]
+    assert errs["closed"]["rotation_deg"] < errs["open"]["rotation_deg"]
+
+
+def _write_ring(folder, seq):
+    from PIL import Image
+
+    folder.mkdir()
+    for f, img in enumerate(seq.images):
+        Image.fromarray(np.round(255 * img).astype(np.uint8)).save(folder / f"frame_{f:02d}.png")
+
+
+@pytest.mark.slow
+def test_cli_reconstructs_cameras_from_a_folder_of_images(tmp_path, capsys):
+    """``sfm-jax reconstruct FOLDER --focal F`` writes cameras close to the truth, and names every output."""
+    import json
+
+    from sfm_jax.cli import main
+
+    ring = tracking.turntable_sequence(10, (200, 150), step_deg=8.0, focal=300.0, seed=4)
+    _write_ring(tmp_path / "frames", ring)
+    out = tmp_path / "rec"
+    code = main(["reconstruct", str(tmp_path / "frames"), "--focal", "300", "--out", str(out), "--quiet"])
+    assert code == 0
+    assert "10 of 10 frames registered" in capsys.readouterr().out
+    cams = json.loads((out / "cameras.json").read_text())["cameras"]
+    R = np.array([c["R"] for c in cams])
+    pos = np.array([c["position"] for c in cams])
+    err = tracking.camera_errors(R, pos, ring.rotations, ring.positions, ring.scene_size)
+    assert err["position"] < 0.02 and err["rotation_deg"] < 1.0
+    assert {p.name for p in out.iterdir()} == {"cameras.json", "points.npz", "tracks.csv", "summary.txt"}
+
+
+@pytest.mark.slow
+def test_cli_names_frames_that_are_not_a_sequence(tmp_path, capsys):
+    from sfm_jax.cli import main
+
+    ring = tracking.turntable_sequence(6, (200, 150), step_deg=8.0, focal=300.0, seed=4)
+    ring = ring.__class__(
+        images=np.concatenate([ring.images[:3], ring.images[3:, ::-1, ::-1]]),
+        rotations=ring.rotations,
+        positions=ring.positions,
+        half_extents=ring.half_extents,
+        focal=ring.focal,
+    )
+    _write_ring(tmp_path / "frames", ring)
+    code = main(["reconstruct", str(tmp_path / "frames"), "--focal", "300", "--out", str(tmp_path / "o")])
+    assert code != 0
+    assert "2 and 3: 3 looks turned upside down" in capsys.readouterr().err
+
+
+def test_normalisation_by_K_inverse_handles_skew_and_an_outside_principal_point():
+    """``_normalize`` equals ``K^-1 (u, v, 1)`` for a K with skew and its principal point off the image."""
+    from sfm_jax.images_to_cameras._pipeline import _normalize
+
+    K = np.array([[800.0, 12.5, -250.0], [0.0, 790.0, 900.0], [0.0, 0.0, 1.0]])
+    uv = np.random.default_rng(0).uniform(0, 640, (20, 2))
+    h = np.linalg.solve(K, np.c_[uv, np.ones(20)].T).T
+    np.testing.assert_allclose(_normalize(uv, K), h[:, :2] / h[:, 2:], rtol=1e-12, atol=1e-12)
+
+
+def test_a_turned_frame_projects_like_the_turned_image():
+    """Turning a frame by 180 degrees: pixel (W-1-u, H-1-v) is K' diag(-1, -1, 1) R's projection."""
+    from sfm_jax.images_to_cameras._pipeline import _turn_K
+    from sfm_jax.images_to_cameras._reobserve import project_pixels
+
+    W, H = 320, 240
+    K = np.array([[300.0, 4.0, 150.0], [0.0, 310.0, 130.0], [0.0, 0.0, 1.0]])
+    R = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0]
+    R *= np.linalg.det(R)
+    c = np.array([0.1, -0.2, -5.0])
+    S = np.random.default_rng(2).normal(size=(10, 3)) * 0.5 + c + 5 * R[2]  # in front of the camera
+    px, _ = project_pixels(K[None], R[None], c[None], S)
+    turned, _ = project_pixels(_turn_K(K, W, H)[None], (np.diag([-1.0, -1.0, 1.0]) @ R)[None], c[None], S)
+    np.testing.assert_allclose(turned[0], np.stack([W - 1 - px[0, :, 0], H - 1 - px[0, :, 1]], -1), atol=1e-9)
+
+
+@pytest.mark.slow
+def test_temple_ring_cameras_with_the_calibration_given():
+    """templeRing, per-view K: well inside the errors of track + reconstruct_robust (2.67%, 0.74 deg).
+
+    The bounds lie between those and the measured figures (benchmarks/results/images_to_cameras.md), with
+    room for the run-to-run differences of the tracker's float32 arithmetic across CPUs.
+    """
+    from helpers import load_temple_ring
+
+    images, cams = load_temple_ring()
+    Kp = cams["K"]
+    K = np.zeros((len(Kp), 3, 3))
+    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = Kp[:, 0], Kp[:, 1], Kp[:, 2], Kp[:, 3], 1.0
+    r = sj.reconstruct_images(images, intrinsics=K)
+    assert r.registered.all()
+    e = tracking.camera_errors(r.rotations, r.positions, cams["R"], cams["positions"], cams["scene_size"])
+    assert e["position"] < 0.012 and e["rotation_deg"] < 0.45
+    assert r.stages[-1].rms_px < 1.0
+
+
+def test_close_pairs_agree_with_all_distances():
+    from sfm_jax.images_to_cameras._reobserve import _close_pairs
+
+    xy = np.random.default_rng(0).uniform(0, 60, (800, 2))
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    i, j = np.nonzero(np.triu(d <= 1.0, 1))
+    assert {tuple(sorted(p)) for p in _close_pairs(xy, 1.0)} == set(zip(i.tolist(), j.tolist(), strict=True))

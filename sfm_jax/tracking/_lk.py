@@ -25,6 +25,7 @@ __all__ = [
     "lk_batch",
     "lk_batch_levels",
     "implicit_displacement",
+    "affine_template",
     "affine_dissimilarity",
 ]
 
@@ -393,26 +394,68 @@ def implicit_displacement(d_star, prev0, nxt0, p, *, window, margin, size, bases
     return ident(jax.lax.stop_gradient(d_star), prev0, nxt0, p, b)
 
 
-def affine_dissimilarity(template, stack0, q, D, *, margin, iterations=4, column: int | jax.Array = 0):
-    """Shi & Tomasi's affine check of ``template`` ``(N, w, w)`` (the first appearance) against a frame.
+def _window_offsets(w, dtype):
+    """``(wu, wv)`` ``(1, w * w)``: the window pixels' offsets from its centre (row-major, v then u)."""
+    off = jnp.arange(w, dtype=dtype) - (w - 1) / 2.0
+    wv, wu = jnp.meshgrid(off, off, indexing="ij")
+    return wu.reshape(1, -1), wv.reshape(1, -1)
+
+
+def affine_template(template):
+    """The constant part of the affine check for templates ``(N, 3, w, w)`` (intensity, dI/du, dI/dv).
+
+    Returns ``(N, 8, 8)``: the inverse of the Gauss-Newton matrix A^T A of the inverse compositional
+    alignment (Baker & Matthews 2004, section 3.2) with a gain and a bias, whose Jacobian A
+    ``(w^2, 8)`` = [T_u w_u, T_u w_v, T_v w_u, T_v w_v, T_u, T_v, T, 1] depends on the template only;
+    it is computed once, when the template is taken (:func:`affine_dissimilarity`).
+    """
+    n, _, w, _ = template.shape
+    dtype = template.dtype
+    wu, wv = _window_offsets(w, dtype)
+    t, tu, tv = (template[:, k].reshape(n, -1) for k in range(3))
+    cols = [tu * wu, tu * wv, tv * wu, tv * wv, tu, tv, t]
+
+    def dot(a, b):
+        return jnp.sum(a * b, axis=1)
+
+    ones = jnp.full((n,), float(w * w), dtype)
+    sums = [jnp.sum(c, axis=1) for c in cols]
+    h = [[None] * 8 for _ in range(8)]
+    for i in range(7):
+        for j in range(i, 7):
+            h[i][j] = h[j][i] = dot(cols[i], cols[j])
+        h[i][7] = h[7][i] = sums[i]
+    h[7][7] = ones
+    mat = jnp.stack([jnp.stack(r, axis=-1) for r in h], axis=-2)
+    tr = jnp.trace(mat, axis1=1, axis2=2)[:, None, None]
+    mat = mat + (1e-6 * tr + 1e-12) * jnp.eye(8, dtype=dtype)[None]
+    return jnp.linalg.inv(mat)
+
+
+def affine_dissimilarity(
+    template, inverse, stack0, q, D, *, margin, iterations=1, column: int | jax.Array = 0
+):
+    """Shi & Tomasi's affine check of ``template`` ``(N, 3, w, w)`` (the first appearance) against a frame.
 
     Aligns the template to the level-0 stack at ``q`` ``(N, 2)`` by an affine warp x = q + e + (1 + D) w
-    with a gain and a bias
-    (Gauss-Newton, ``iterations`` steps from the previous ``D`` ``(N, 4)``), and measure what is left.
+    with a gain and a bias, and measures what is left. The alignment is inverse compositional (Baker &
+    Matthews 2004, section 3.2): each Gauss-Newton step linearizes the template, not the frame, so its
+    matrix is the constant ``inverse`` (:func:`affine_template`), and a step costs one bilinear sample of
+    the frame's intensity per window pixel and eight sums; the step (dD, de) solves
+    g T(x + dD w + de) + b = J(warp(x)) to first order and the warp is composed with its inverse. The
+    ``iterations`` steps start from the previous ``D`` ``(N, 4)`` and the translation ``q``.
 
     Returns:
         ``(dissimilarity (N,), D (N, 4))``: dissimilarity = sqrt(1 - ncc^2) of the aligned patches, 0 for a
         perfect match and about 1 for unrelated texture; D the new affine part (row-major 2x2). ``column``:
-    where the frame starts in ``stack0`` (:attr:`Levels.base`).
+        where the frame starts in ``stack0`` (:attr:`Levels.base`).
     """
-    n, w, _ = template.shape
+    n, _, w, _ = template.shape
     dtype = q.dtype
     half = (w - 1) / 2.0
-    off = jnp.arange(w, dtype=dtype) - half
-    wv, wu = jnp.meshgrid(off, off, indexing="ij")
-    wu, wv = wu.reshape(1, -1), wv.reshape(1, -1)
-    T = template.reshape(n, -1)
-    Tc = T - jnp.mean(T, axis=1, keepdims=True)
+    wu, wv = _window_offsets(w, dtype)
+    t, tu, tv = (template[:, k].reshape(n, -1) for k in range(3))
+    tc = t - jnp.mean(t, axis=1, keepdims=True)
 
     def warp(D, e):
         xu = q[:, 0:1] + e[:, 0:1] + (1 + D[:, 0:1]) * wu + D[:, 1:2] * wv
@@ -421,26 +464,44 @@ def affine_dissimilarity(template, stack0, q, D, *, margin, iterations=4, column
 
     def step(state, _):
         D, e = state
-        s = sample_points(stack0, margin, warp(D, e), column)  # (3, N, w*w)
-        Jx, Ju, Jv = s[0], s[1], s[2]
-        A = jnp.stack([Ju * wu, Ju * wv, Jv * wu, Jv * wv, Ju, Jv, T, jnp.ones_like(T)], axis=-1)
-        # model: J(x(theta)) ~ gain * T + bias; unknowns: dD, de, gain, bias (gain and bias solved fresh)
-        rhs = -Jx  # J + A[:, :6] dtheta - gain T - bias = 0
-        A = A.at[..., 6].multiply(-1.0).at[..., 7].multiply(-1.0)
-        N = jnp.einsum("npi,npj->nij", A, A)
-        b = jnp.einsum("npi,np->ni", A, rhs)
-        tr = jnp.trace(N, axis1=1, axis2=2)[:, None, None]
-        N = N + (1e-6 * tr + 1e-12) * jnp.eye(8, dtype=dtype)[None]
-        x = jnp.linalg.solve(N, b[..., None])[..., 0]
-        D = jnp.clip(D + x[:, :4], -0.5, 0.5)
-        e = jnp.clip(e + x[:, 4:6], -half, half)
+        j = sample_points(stack0, margin, warp(D, e), column, channels=1)[0]  # (N, w*w)
+        ju, jv = j * tu, j * tv
+        rhs = jnp.stack(
+            [
+                jnp.sum(ju * wu, 1),
+                jnp.sum(ju * wv, 1),
+                jnp.sum(jv * wu, 1),
+                jnp.sum(jv * wv, 1),
+                jnp.sum(ju, 1),
+                jnp.sum(jv, 1),
+                jnp.sum(j * t, 1),
+                jnp.sum(j, 1),
+            ],
+            axis=1,
+        )
+        x = jnp.einsum("nij,nj->ni", inverse, rhs)  # (g dD, g de, g, b)
+        g = x[:, 6:7]
+        g = jnp.where(jnp.abs(g) > 1e-3, g, 1e-3)
+        dd, de = x[:, :4] / g, x[:, 4:6] / g
+        # W(p) o W(dp)^-1: (1 + D') = (1 + D)(1 + dD)^-1, e' = e - (1 + D') de
+        a, b, c, d = 1 + dd[:, 0], dd[:, 1], dd[:, 2], 1 + dd[:, 3]
+        det = a * d - b * c
+        det = jnp.where(jnp.abs(det) > 1e-6, det, 1e-6)
+        ia, ib, ic, id_ = d / det, -b / det, -c / det, a / det
+        m0, m1, m2, m3 = 1 + D[:, 0], D[:, 1], D[:, 2], 1 + D[:, 3]
+        n0, n1 = m0 * ia + m1 * ic, m0 * ib + m1 * id_
+        n2, n3 = m2 * ia + m3 * ic, m2 * ib + m3 * id_
+        eu = e[:, 0] - (n0 * de[:, 0] + n1 * de[:, 1])
+        ev = e[:, 1] - (n2 * de[:, 0] + n3 * de[:, 1])
+        D = jnp.clip(jnp.stack([n0 - 1, n1, n2, n3 - 1], axis=1), -0.5, 0.5)
+        e = jnp.clip(jnp.stack([eu, ev], axis=1), -half, half)
         return (D, e), None
 
     (D, e), _ = jax.lax.scan(step, (D, jnp.zeros((n, 2), dtype)), None, length=iterations)
-    Jx = sample_points(stack0[:1], margin, warp(D, e), column)[0]
-    Jc = Jx - jnp.mean(Jx, axis=1, keepdims=True)
-    num = jnp.sum(Jc * Tc, axis=1)
-    den = jnp.sqrt(jnp.sum(Jc * Jc, axis=1) * jnp.sum(Tc * Tc, axis=1))
+    jx = sample_points(stack0, margin, warp(D, e), column, channels=1)[0]
+    jc = jx - jnp.mean(jx, axis=1, keepdims=True)
+    num = jnp.sum(jc * tc, axis=1)
+    den = jnp.sqrt(jnp.sum(jc * jc, axis=1) * jnp.sum(tc * tc, axis=1))
     ok = den > 1e-12
     ncc = jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
     dis = jnp.sqrt(jnp.clip(1.0 - ncc * ncc, 0.0, 1.0))

@@ -130,25 +130,35 @@ def window_patch(
     return top * (1 - fv) + bot * fv
 
 
-def sample_points(padded: jax.Array, margin: int, uv: jax.Array, column: int | jax.Array = 0) -> jax.Array:
+def sample_points(
+    padded: jax.Array,
+    margin: int,
+    uv: jax.Array,
+    column: int | jax.Array = 0,
+    channels: int | None = None,
+) -> jax.Array:
     """Bilinear samples of ``padded`` ``(C, H + 2m, W + 2m)`` at arbitrary points ``uv`` ``(..., 2)``.
 
-    Returns ``(C, ...)``. Points are clipped to the padded area. ``column`` (an integer, possibly traced):
-    the image starts that many columns to the right in ``padded`` (as in :func:`window_patch`).
+    Returns ``(C, ...)`` (``(channels, ...)`` with ``channels``: only the first ones are sampled, from the
+    array as it is, without a copy of them). Points are clipped to the padded area. ``column`` (an
+    integer, possibly traced): the image starts that many columns to the right in ``padded`` (as in
+    :func:`window_patch`).
     """
     c, hp, wp = padded.shape
+    c_out = c if channels is None else channels
     column = jnp.asarray(column, jnp.int32)
     u = jnp.clip(uv[..., 0] + margin, 0.0, (wp - column).astype(uv.dtype) - 1.001)
     v = jnp.clip(uv[..., 1] + margin, 0.0, hp - 1.001)
     u0, v0 = jnp.floor(u), jnp.floor(v)
     fu, fv = u - u0, v - v0
     iu, iv = u0.astype(jnp.int32), v0.astype(jnp.int32)
-    flat = padded.reshape(c, hp * wp)
-    idx = iv * wp + iu + column
+    flat = padded.reshape(c * hp * wp)
+    idx = (iv * wp + iu + column).reshape(-1)
+    chan = (jnp.arange(c_out, dtype=jnp.int32) * (hp * wp))[:, None]
 
     def take(k):
-        return jnp.take(flat, (idx + k).reshape(-1), axis=1).reshape((c, *idx.shape))
+        return jnp.take(flat, chan + (idx + k)[None], axis=0, mode="clip").reshape((c_out, *iu.shape))
 
     a, b, cc, d = take(0), take(1), take(wp), take(wp + 1)
-    fu, fv = fu[None], fv[None]
+    fu, fv = fu[None].astype(padded.dtype), fv[None].astype(padded.dtype)
     return (a * (1 - fu) + b * fu) * (1 - fv) + (cc * (1 - fu) + d * fu) * fv

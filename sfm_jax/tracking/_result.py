@@ -48,7 +48,7 @@ class TrackOptions:
     fb_threshold: float | None = 1.0
     max_dissimilarity: float | None = 0.7
     affine_window: int | None = 15
-    affine_iterations: int = 4
+    affine_iterations: int = 2
     max_features: int = 500
     quality: float = 0.01
     min_distance: float = 7.0

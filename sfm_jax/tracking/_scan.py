@@ -1,6 +1,7 @@
 """One compiled frame step of the tracker (LK, checks, refill) and its scan over a chunk of frames.
 
-The checks: forward-backward (Kalal et al. 2010) and affine dissimilarity (Shi & Tomasi 1994).
+The checks: forward-backward (Kalal et al. 2010) and affine dissimilarity (Shi & Tomasi 1994). Frame 0 is a
+step too (from an empty carry, :func:`_start`), so that one compiled program serves the whole sequence.
 """
 
 from __future__ import annotations
@@ -10,14 +11,15 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..runtime import jit_with_cpu_options
 from ._detect import eigen_score, select_corners
 from ._lk import (
     Levels,
     affine_dissimilarity,
+    affine_template,
     implicit_displacement,
-    level_images,
     lk_batch_levels,
     margin_for,
     write_levels,
@@ -34,7 +36,15 @@ class _Carry(eqx.Module):
     alive: jax.Array
     gen: jax.Array
     tmpl: jax.Array
+    """``(C, 3, a, a)``: each slot's first appearance (intensity, dI/du, dI/dv; ``(C, 0)`` without the
+    dissimilarity check)."""
+    hinv: jax.Array
+    """``(C, 8, 8)``: :func:`affine_template` of ``tmpl`` (``(C, 0)`` without the check)."""
     D: jax.Array
+    seed: jax.Array
+    """``(C,)``: slots holding a given start point, not yet started (True only before frame 0)."""
+    frame: jax.Array
+    """Index of the frame the next step reads (int32)."""
 
 
 def _inside(q, h, w):
@@ -47,10 +57,44 @@ def _inside(q, h, w):
     )
 
 
-def _refill(opts, stack0, image, pos, alive, gen, tmpl, D, target, margin, allowed):
-    """Detect corners in ``image`` away from the live points and put them into dead slots."""
+TEMPLATE_BATCH = 64
+"""Slots whose affine-check templates (and matrices) are taken together; more new slots take more batches."""
+
+
+def _templates(opts, stack0, margin, pos, new, tmpl, hinv, batch=TEMPLATE_BATCH):
+    """The affine check's templates and matrices taken at ``pos`` for the slots ``new`` (others kept).
+
+    The new slots are gathered ``batch`` at a time (after frame 0 a frame usually starts few tracks), so
+    that the matrices are not recomputed for every slot each frame.
+    """
+    if opts.max_dissimilarity is None:
+        return tmpl, hinv
     c = pos.shape[0]
-    dtype = pos.dtype
+    k = min(c, batch)
+
+    def patch(p):
+        return window_patch(stack0.atlas, margin, p, opts.awin, channels=3, column=stack0.base)
+
+    def body(state):
+        todo, tmpl, hinv = state
+        _, idx = jax.lax.top_k(todo.astype(jnp.int32), k)
+        sel = todo[idx]
+        t = jax.vmap(patch)(jnp.nan_to_num(pos[idx]))
+        h = affine_template(t)
+        tmpl = tmpl.at[idx].set(jnp.where(sel[:, None, None, None], t, tmpl[idx]))
+        hinv = hinv.at[idx].set(jnp.where(sel[:, None, None], h, hinv[idx]))
+        return todo.at[idx].set(False), tmpl, hinv
+
+    _, tmpl, hinv = jax.lax.while_loop(lambda s: jnp.any(s[0]), body, (new, tmpl, hinv))
+    return tmpl, hinv
+
+
+def _refill(opts, image, pos, alive, gen, target, when):
+    """Detect corners in ``image`` away from the live points and put them into dead slots (if ``when``).
+
+    Returns ``(pos, alive, gen, new)``.
+    """
+    c = pos.shape[0]
 
     def do(_):
         score = eigen_score(image, opts.block_size, opts.border)
@@ -68,27 +112,15 @@ def _refill(opts, stack0, image, pos, alive, gen, tmpl, D, target, margin, allow
         take = jnp.minimum(need, det.count)
         order = jnp.argsort(alive.astype(jnp.int32), stable=True)  # dead slots first
         rank = jnp.zeros((c,), jnp.int32).at[order].set(jnp.arange(c, dtype=jnp.int32))
-        new = (~alive) & (rank < take) & allowed
+        new = (~alive) & (rank < take)
         src = jnp.clip(rank, 0, c - 1)
         npos = jnp.where(new[:, None], det.points[src], pos)
-        ntpl = jax.vmap(
-            lambda p: window_patch(stack0.atlas, margin, p, opts.awin, channels=1, column=stack0.base)[0]
-        )(jnp.nan_to_num(npos))
-        return (
-            npos,
-            alive | new,
-            gen + new.astype(jnp.int32),
-            jnp.where(new[:, None, None], ntpl, tmpl),
-            jnp.where(new[:, None], jnp.zeros_like(D), D),
-            new,
-        )
+        return npos, alive | new, gen + new.astype(jnp.int32), new
 
     def skip(_):
-        return pos, alive, gen, tmpl, D, jnp.zeros((c,), bool)
+        return pos, alive, gen, jnp.zeros((c,), bool)
 
-    need = jnp.sum(alive) < target
-    return jax.lax.cond(need, do, skip, None)
-    del dtype
+    return jax.lax.cond(when & (jnp.sum(alive) < target), do, skip, None)
 
 
 def _float_image(image):
@@ -96,51 +128,89 @@ def _float_image(image):
     return image.astype(jnp.float32) / 255.0 if image.dtype == jnp.uint8 else image
 
 
-def _init(opts, image0, points, capacity, target, redetect):
-    """Frame 0: stacks, the given points (valid if inside), then detections to fill up to ``target``."""
-    image0 = _float_image(image0)
+def _start(opts, shape, dtype, points, num_given):
+    """The carry before frame 0: an empty two-frame atlas, the given points ``(C, 2)`` as seeds.
+
+    Built from NumPy arrays (no compiled program); ``points`` (the first ``num_given`` rows are the given
+    start points, the rest anything finite or NaN) may be a traced array (:func:`track_points`). The atlas
+    has room for two frames; the steps write each new frame into the half the previous one does not use,
+    the first into half 0.
+    """
     margin = margin_for(opts.window, opts.awin)
-    h, w = image0.shape
-    # room for two frames: the scan writes each new frame into the half the previous one does not use
-    stacks = level_images(image0, opts.levels, margin, frames=2)
-    stacks = Levels(atlas=stacks.atlas, geometry=stacks.geometry, base=jnp.int32(0))
-    p0 = points.shape[0]
-    dtype = image0.dtype
-    pos = jnp.zeros((capacity, 2), dtype).at[:p0].set(points.astype(dtype))
-    valid = jnp.zeros((capacity,), bool).at[:p0].set(_inside(points.astype(dtype), h, w))
-    gen = jnp.where(jnp.arange(capacity) < p0, 0, -1).astype(jnp.int32)
-    status_old = jnp.where(
-        (jnp.arange(capacity) < p0) & ~valid, TrackStatus.LOST_OUT, TrackStatus.INACTIVE
-    ).astype(jnp.int8)
-    new0 = valid
-    pos = jnp.where(valid[:, None], pos, 0.0)
-    tmpl = jax.vmap(lambda p: window_patch(stacks.atlas, margin, p, opts.awin, channels=1)[0])(pos)
-    D = jnp.zeros((capacity, 4), dtype)
-    if redetect:
-        allowed = jnp.arange(capacity) >= 0
-        pos, alive, gen, tmpl, D, new = _refill(
-            opts, stacks, image0, pos, valid, gen, tmpl, D, target, margin, allowed
-        )
-        new0 = new0 | new
+    h, w = shape
+    geometry, off = [], 0
+    for _ in range(opts.levels + 1):
+        geometry.append((off, h, w))
+        off += w + 2 * margin
+        h, w = (h + 1) // 2, (w + 1) // 2
+    atlas = np.zeros((3, shape[0] + 2 * margin, 2 * off), dtype)
+    capacity = points.shape[0]
+    slots = np.arange(capacity)
+    if opts.max_dissimilarity is None:
+        tmpl, hinv = np.zeros((capacity, 0), dtype), np.zeros((capacity, 0), dtype)
     else:
-        alive = valid
-    carry = _Carry(prev=stacks, pos=pos, alive=alive, gen=gen, tmpl=tmpl, D=D)
-    nan = jnp.full((capacity,), jnp.nan, dtype)
-    first = dict(
-        q=jnp.where(new0[:, None], pos, jnp.nan),
-        status=status_old,
-        new=new0,
-        gen=gen,
-        newpos=jnp.where(new0[:, None], pos, jnp.nan),
-        fb=nan,
-        dis=nan,
-        eig=nan,
+        a = opts.awin
+        tmpl, hinv = np.zeros((capacity, 3, a, a), dtype), np.zeros((capacity, 8, 8), dtype)
+    return _Carry(
+        prev=Levels(atlas=atlas, geometry=tuple(geometry), base=np.int32(off)),
+        pos=points,
+        alive=np.zeros((capacity,), bool),
+        gen=np.where(slots < num_given, 0, -1).astype(np.int32),
+        tmpl=tmpl,
+        hinv=hinv,
+        D=np.zeros((capacity, 4), dtype),
+        seed=slots < num_given,
+        frame=np.int32(0),
     )
-    return carry, first
 
 
-def _step(opts, target, redetect, carry: _Carry, image):
-    """One frame: LK from the previous frame, checks, optional refill."""
+def _forward_backward(prev, nxt, p, alive, size, min_eigenvalue, kw):
+    """LK from ``prev`` to ``nxt`` and back from where it lands: one compiled LK run twice in a loop.
+
+    The backward pass tracks only the features that pass the first checks (finite, inside, eigenvalue).
+    Returns ``(q, min eigenvalue, back, prev, nxt)`` (the levels threaded through the loop).
+    """
+    h, w = size
+    geo = prev.geometry
+    n = p.shape[0]
+
+    def trip(i, st):
+        pts, act, bi, bj, q, eig, _, atlas = st
+        out, e, _, lev, _ = lk_batch_levels(Levels(atlas, geo, bi), Levels(atlas, geo, bj), pts, act, **kw)
+        first = i == 0
+        fin = jnp.all(jnp.isfinite(out), axis=1)
+        qs = jnp.where(fin[:, None], out, 0.0)
+        ok = fin & _inside(qs, h, w) & (e >= min_eigenvalue)
+        return (
+            jnp.where(first, qs, pts),
+            jnp.where(first, act & ok, act),
+            bj,
+            bi,
+            jnp.where(first, out, q),
+            jnp.where(first, e, eig),
+            out,
+            lev.atlas,
+        )
+
+    z = jnp.zeros((n,), p.dtype)
+    bi, bj = jnp.asarray(prev.base, jnp.int32), jnp.asarray(nxt.base, jnp.int32)
+    init = (p, alive, bi, bj, jnp.zeros_like(p), z, jnp.zeros_like(p), prev.atlas)
+    _, _, _, _, q, eig, back, atlas = jax.lax.fori_loop(0, 2, trip, init)
+    return q, eig, back, Levels(atlas, geo, prev.base), Levels(atlas, geo, nxt.base)
+
+
+def _refill_now(opts, frame):
+    """Whether the step at ``frame`` detects new corners (``redetect_every``; frame 0 only without it)."""
+    if opts.redetect:
+        return frame % opts.redetect_every == 0
+    return frame == 0
+
+
+def _step(opts, target, detect, carry: _Carry, image):
+    """One frame: LK from the previous frame, checks, the given points at frame 0, optional refill.
+
+    ``detect`` (static): whether the refill is compiled at all (:func:`_refill_now` says when it runs).
+    """
     image = _float_image(image)
     margin = margin_for(opts.window, opts.awin)
     h, w = image.shape
@@ -152,8 +222,12 @@ def _step(opts, target, redetect, carry: _Carry, image):
     p = jnp.where(alive[:, None], carry.pos, 0.0)
     sg = jax.lax.stop_gradient
     kw = dict(window=opts.window, iterations=opts.iterations, epsilon=opts.epsilon, margin=margin)
-    # the atlases are threaded through lk_batch_levels so that XLA need not copy them into its loop
-    q, eig, _, prev, nxt = lk_batch_levels(prev, nxt, sg(p), active=alive, **kw)
+    if opts.fb_threshold is not None:
+        q, eig, back, prev, nxt = _forward_backward(prev, nxt, sg(p), alive, (h, w), opts.min_eigenvalue, kw)
+    else:
+        # the atlases are threaded through lk_batch_levels so that XLA need not copy them into its loop
+        q, eig, _, prev, nxt = lk_batch_levels(prev, nxt, sg(p), active=alive, **kw)
+        back = None
     nan = jnp.full(alive.shape, jnp.nan, q.dtype)
     fin = jnp.all(jnp.isfinite(q), axis=1)
     qs = jnp.where(fin[:, None], q, 0.0)
@@ -170,8 +244,7 @@ def _step(opts, target, redetect, carry: _Carry, image):
     status, lost = mark(status, lost, ~fin, TrackStatus.LOST_NONFINITE)
     status, lost = mark(status, lost, ~_inside(qs, h, w), TrackStatus.LOST_OUT)
     status, lost = mark(status, lost, eig < opts.min_eigenvalue, TrackStatus.LOST_EIGEN)
-    if opts.fb_threshold is not None:
-        back, _, _, nxt, prev = lk_batch_levels(nxt, prev, sg(qs), active=alive & ~lost, **kw)
+    if back is not None:
         fb = jnp.sqrt(jnp.sum((back - p) ** 2, axis=1))
         fb = jnp.where(jnp.isfinite(fb), fb, jnp.inf)
         status, lost = mark(status, lost, ~(fb <= opts.fb_threshold), TrackStatus.LOST_FB)
@@ -189,6 +262,7 @@ def _step(opts, target, redetect, carry: _Carry, image):
     if opts.max_dissimilarity is not None:
         dis, Dn = affine_dissimilarity(
             carry.tmpl,
+            carry.hinv,
             sg(nxt.atlas),
             sg(qs),
             D,
@@ -199,18 +273,34 @@ def _step(opts, target, redetect, carry: _Carry, image):
         D = jnp.where(alive[:, None], Dn, D)
         status, lost = mark(status, lost, ~(dis <= opts.max_dissimilarity), TrackStatus.LOST_DISSIMILAR)
     status = jnp.where(alive, status, jnp.int8(TrackStatus.INACTIVE))
+    # the given start points begin here (frame 0) when inside the image
+    started = carry.seed & _inside(carry.pos, h, w)
+    status = jnp.where(carry.seed & ~started, jnp.int8(TrackStatus.LOST_OUT), status)
     still = alive & ~lost
     pos = jnp.where(still[:, None], qd, carry.pos)
     out_q = jnp.where(still[:, None], qd, jnp.nan)
-    gen, tmpl = carry.gen, carry.tmpl
-    if redetect:
-        allowed = jnp.ones(alive.shape, bool)
-        pos, alive_n, gen, tmpl, D, new = _refill(
-            opts, nxt, image, sg(pos), still, gen, tmpl, D, target, margin, allowed
+    live = still | started
+    gen = carry.gen
+    if detect:
+        pos, live_n, gen, detected = _refill(
+            opts, image, sg(pos), live, gen, target, _refill_now(opts, carry.frame)
         )
     else:
-        alive_n, new = still, jnp.zeros(alive.shape, bool)
-    ncarry = _Carry(prev=nxt, pos=pos, alive=alive_n, gen=gen, tmpl=tmpl, D=D)
+        live_n, detected = live, jnp.zeros(alive.shape, bool)
+    new = detected | started
+    D = jnp.where(new[:, None], jnp.zeros_like(D), D)
+    tmpl, hinv = _templates(opts, nxt, margin, sg(pos), new, carry.tmpl, carry.hinv)
+    ncarry = _Carry(
+        prev=nxt,
+        pos=pos,
+        alive=live_n,
+        gen=gen,
+        tmpl=tmpl,
+        hinv=hinv,
+        D=D,
+        seed=jnp.zeros_like(carry.seed),
+        frame=carry.frame + 1,
+    )
     out = dict(
         q=out_q,
         status=status,
@@ -224,13 +314,8 @@ def _step(opts, target, redetect, carry: _Carry, image):
     return ncarry, out
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3, 4, 5))
-def _init_jit(opts, image0, points, capacity, target, redetect):
-    return _init(opts, image0, points, capacity, target, redetect)
-
-
-def _scan_impl(opts, target, redetect, carry, frames):
-    return jax.lax.scan(functools.partial(_step, opts, target, redetect), carry, frames)
+def _scan_impl(opts, target, detect, carry, frames):
+    return jax.lax.scan(functools.partial(_step, opts, target, detect), carry, frames)
 
 
 # the carry is donated: the next chunk's scan takes over its buffers (the two-frame atlas among them), so XLA

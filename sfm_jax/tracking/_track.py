@@ -18,7 +18,7 @@ from jaxtyping import Array, ArrayLike, Float, Int8, Real
 
 from ._frames import _check_points, as_frames
 from ._result import _OBSERVED, TrackOptions, TrackResult, TrackStatus
-from ._scan import _init, _init_jit, _scan_jit, _step
+from ._scan import _scan_jit, _start, _step
 
 __all__ = ["TrackStatus", "TrackOptions", "TrackResult", "track", "track_points", "as_frames"]
 
@@ -50,13 +50,11 @@ def track_points(
 
 @functools.partial(jax.jit, static_argnums=(0,))
 def _track_points(opts, images, points):
-    cap = points.shape[0]
-    carry, first = _init(opts, images[0], points, cap, cap, False)
-    _, outs = jax.lax.scan(functools.partial(_step, opts, cap, False), carry, images[1:])
-    q = jnp.concatenate([first["q"][None], outs["q"]])
-    st = jnp.concatenate(
-        [jnp.where(first["new"], jnp.int8(TrackStatus.NEW), first["status"])[None], outs["status"]]
-    )
+    p0 = points.shape[0]
+    carry = _start(opts, images.shape[1:], images.dtype, points, p0)
+    _, outs = jax.lax.scan(functools.partial(_step, opts, p0, False), carry, images)
+    st = jnp.where(outs["new"], jnp.int8(TrackStatus.NEW), outs["status"])
+    q = jnp.where(outs["new"][..., None], outs["newpos"], outs["q"])
     return q, st
 
 
@@ -96,7 +94,7 @@ def track(
             pixels), ``levels`` (3, pyramid levels above full resolution, OpenCV's maxLevel),
             ``iterations`` (30), ``epsilon`` (0.01 px), ``min_eigenvalue`` (1e-5), ``fb_threshold``
             (1.0 px), ``max_dissimilarity`` (0.7), ``affine_window`` (15 px; None = ``window``),
-            ``affine_iterations`` (4),
+            ``affine_iterations`` (2),
             ``max_features`` (500), ``quality`` (0.01), ``min_distance`` (7 px), ``block_size`` (3),
             ``border`` (3 px), ``redetect`` (default: True when ``points`` is None), ``redetect_every``
             (1), ``chunk`` (16 frames per compiled scan), ``dtype`` (default float32; float64 input
@@ -133,30 +131,24 @@ def track(
     capacity = -(-capacity // 32) * 32 if capacity else 0
     if capacity == 0:
         raise ValueError("`track(points=...)` is empty and redetect=False: nothing to track")
-    if points is None and not opts.redetect:
-        opts_init = dataclasses.replace(opts, redetect=True)
-    else:
-        opts_init = opts
-    frames_j = jnp.asarray(frames)
+    detect = bool(opts.redetect) or points is None  # without redetect: detect in frame 0 only
+    frames = np.asarray(frames)  # chunks are cut and padded on the host (no program compiled per shape)
     padded = np.full((capacity, 2), np.nan, pts.dtype)  # slots past the given points start empty
     padded[:p0] = pts
-    carry, first = _init_jit(
-        opts_init, frames_j[0], jnp.asarray(padded), capacity, target, opts_init.redetect
-    )
-    outs = [jax.tree.map(np.asarray, first)]
-    outs[0] = {k: v[None] for k, v in outs[0].items()}
+    carry = _start(opts, (h, w), work_dtype, padded, p0)
+    outs = []
     bar = _progress_bar(progress, f)
-    done = 1
-    # the frames go in equal chunks (the last padded), one compilation per chunk length; the slots are
-    # a multiple of 32 (extra slots stay empty) so that similar calls share compilations
-    pieces = -(-(f - 1) // opts.chunk)
-    step = -(-(f - 1) // pieces)  # equal chunks: at most pieces - 1 padded frames
-    for start in range(1, f, step):
-        chunk = frames_j[start : start + step]
+    done = 0
+    # frame 0 is a step too; the frames go in equal chunks (the last padded), one compilation per chunk
+    # length; the slots are a multiple of 32 (extra slots stay empty) so that similar calls share compilations
+    pieces = -(-f // opts.chunk)
+    step = -(-f // pieces)  # equal chunks: at most pieces - 1 padded frames
+    for start in range(0, f, step):
+        chunk = frames[start : start + step]
         n = chunk.shape[0]
         if n < step:  # pad with copies of the last frame (their outputs are dropped)
-            chunk = jnp.concatenate([chunk, jnp.repeat(chunk[-1:], step - n, axis=0)])
-        carry, out = _scan_jit(opts, target, opts.redetect, carry, chunk)
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], step - n, axis=0)])
+        carry, out = _scan_jit(opts, target, detect, carry, chunk)
         outs.append({k: np.asarray(v)[:n] for k, v in out.items()})
         done += n
         bar(done, f)

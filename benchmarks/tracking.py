@@ -1,5 +1,15 @@
 """Benchmark the KLT tracker sfm_jax.tracking.track against OpenCV (goodFeaturesToTrack + PyrLK).
 
+* **the default call** (headline): ``track(images)`` with every default (detection of 500 corners, window 15,
+  3 levels, forward-backward check 1 px, affine dissimilarity check, redetection every frame) against
+  OpenCV's equivalent pipeline (``goodFeaturesToTrack`` 500 / 0.01 / 7 refilled every frame away from live
+  features, ``calcOpticalFlowPyrLK`` window 15, maxLevel 3, forward and backward with a 1 px threshold;
+  ``tracking_temple._opencv_tracks``), on the hotel (51 frames, 480x512) and on templeRing (46 frames,
+  536x432), in interleaved rounds; on the hotel also the defaults with one option changed (the affine
+  check's iterations, the check off), in the same rounds.
+* **the affine check's kernel** (``affine_dissimilarity`` on 512 hotel corners, frame 0 -> 3) at 1, 2 and 4
+  Gauss-Newton steps against the previous forward-additive kernel (kept here as the reference): CPU per
+  call, and how many features the two put on different sides of the 0.7 threshold.
 * **hotel** (the 51 CMU frames shipped in sfm_jax/data/hotel, the 555 course keypoints): agreement with the
   reference tracks that never jump more than 5 px (median difference, 95th percentile, fraction within 1 px)
   and speed (features x frames per second at steady state, compile time) at OpenCV's settings: window 7 with
@@ -15,7 +25,7 @@ Times: ``compile`` = first call - steady; ``steady`` = best of ``--repeats`` cal
 
 Usage::
 
-    python benchmarks/tracking.py [--repeats 3] [--no-turntable] [--out tracking]
+    python benchmarks/tracking.py [--repeats 3] [--rounds 3] [--no-turntable] [--out tracking]
 """
 
 from __future__ import annotations
@@ -24,6 +34,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -31,6 +42,7 @@ from typing import Any
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests"))
 RESULTS = HERE / "results"
 SETTINGS = [(5, 2), (7, 1), (7, 2), (15, 3)]
 
@@ -176,6 +188,153 @@ def bench_hotel(repeats, settings=None):
     return rows
 
 
+DEFAULT_VARIANTS: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("defaults", {}),
+    ("affine_iterations=1", dict(affine_iterations=1)),
+    ("affine_iterations=4", dict(affine_iterations=4)),
+    ("max_dissimilarity=None (forward-backward only)", dict(max_dissimilarity=None)),
+)
+
+
+def bench_default(rounds):
+    """``track(images)`` (defaults) vs OpenCV's equivalent pipeline: interleaved, best of ``rounds``."""
+    import cv2
+    from helpers import load_temple_ring
+    from tracking_temple import _opencv_tracks
+
+    from sfm_jax import tracking
+
+    hotel = _hotel()[0]
+    temple = load_temple_ring()[0]
+    cases = [("hotel", hotel, v) for v in DEFAULT_VARIANTS]
+    cases.append(("templeRing", temple, DEFAULT_VARIANTS[0]))
+    rows = {}
+    for data, images, (name, kw) in cases:
+        t0 = time.perf_counter()
+        res = tracking.track(images, **kw)
+        rows[data, name] = {"data": data, "tracker": "sfm_jax", "options": name,
+                            "first_s": time.perf_counter() - t0, "wall": [], "cpu": [],
+                            "tracks": int(res.pixels.shape[1]), "observations": int(res.mask.sum())}
+    for data, images in (("hotel", hotel), ("templeRing", temple)):
+        pix, mask = _opencv_tracks(cv2, images, min_length=1)
+        rows[data, "opencv"] = {"data": data, "tracker": "opencv", "options": "equivalent pipeline",
+                                "first_s": None, "wall": [], "cpu": [],
+                                "tracks": int(mask.shape[1]), "observations": int(mask.sum())}
+    for _ in range(rounds):
+        for data, images, (name, kw) in [(d, im, ("opencv", None)) for d, im in (("hotel", hotel),
+                                         ("templeRing", temple))] + cases:
+            t0, c0 = time.perf_counter(), time.process_time()
+            if kw is None:
+                _opencv_tracks(cv2, images, min_length=1)
+            else:
+                tracking.track(images, **kw)
+            rows[data, name]["wall"].append(time.perf_counter() - t0)
+            rows[data, name]["cpu"].append(time.process_time() - c0)
+    out = []
+    for r in rows.values():
+        r["steady_s"], r["steady_cpu_s"] = min(r["wall"]), min(r["cpu"])
+        r["compile_s"] = None if r["first_s"] is None else r["first_s"] - r["steady_s"]
+        out.append(r)
+    for r in out:
+        cv = rows[r["data"], "opencv"]
+        r["ratio_to_opencv"] = r["steady_s"] / cv["steady_s"]
+        r["cpu_ratio_to_opencv"] = r["steady_cpu_s"] / cv["steady_cpu_s"]
+    print(out, flush=True)
+    return out
+
+
+def _previous_affine(template, stack0, q, D, *, margin, iterations):
+    """The previous kernel (forward additive, the Jacobian resampled each step), the A/B reference."""
+    import jax
+    import jax.numpy as jnp
+
+    from sfm_jax.tracking._pyramid import sample_points
+
+    n, w, _ = template.shape
+    dtype = q.dtype
+    half = (w - 1) / 2.0
+    off = jnp.arange(w, dtype=dtype) - half
+    wv, wu = jnp.meshgrid(off, off, indexing="ij")
+    wu, wv = wu.reshape(1, -1), wv.reshape(1, -1)
+    T = template.reshape(n, -1)
+    Tc = T - jnp.mean(T, axis=1, keepdims=True)
+
+    def warp(D, e):
+        xu = q[:, 0:1] + e[:, 0:1] + (1 + D[:, 0:1]) * wu + D[:, 1:2] * wv
+        xv = q[:, 1:2] + e[:, 1:2] + D[:, 2:3] * wu + (1 + D[:, 3:4]) * wv
+        return jnp.stack([xu, xv], axis=-1)
+
+    def step(state, _):
+        D, e = state
+        s = sample_points(stack0, margin, warp(D, e))
+        Ju, Jv = s[1], s[2]
+        A = jnp.stack([Ju * wu, Ju * wv, Jv * wu, Jv * wv, Ju, Jv, -T, -jnp.ones_like(T)], axis=-1)
+        N = jnp.einsum("npi,npj->nij", A, A)
+        b = jnp.einsum("npi,np->ni", A, -s[0])
+        tr = jnp.trace(N, axis1=1, axis2=2)[:, None, None]
+        N = N + (1e-6 * tr + 1e-12) * jnp.eye(8, dtype=dtype)[None]
+        x = jnp.linalg.solve(N, b[..., None])[..., 0]
+        return (jnp.clip(D + x[:, :4], -0.5, 0.5), jnp.clip(e + x[:, 4:6], -half, half)), None
+
+    (D, e), _ = jax.lax.scan(step, (D, jnp.zeros((n, 2), dtype)), None, length=iterations)
+    Jx = sample_points(stack0, margin, warp(D, e), channels=1)[0]
+    Jc = Jx - jnp.mean(Jx, axis=1, keepdims=True)
+    ncc = jnp.sum(Jc * Tc, axis=1) / jnp.sqrt(jnp.sum(Jc * Jc, axis=1) * jnp.sum(Tc * Tc, axis=1) + 1e-30)
+    return jnp.where(ncc < 0, 1.0, jnp.sqrt(jnp.clip(1.0 - ncc * ncc, 0.0, 1.0))), D
+
+
+def bench_affine_kernel(calls=20):
+    """CPU per call of the affine check's kernel, current (1, 2, 4 steps) vs the previous one (4 steps)."""
+    import jax
+    import jax.numpy as jnp
+
+    from sfm_jax import tracking
+    from sfm_jax.tracking import _lk
+    from sfm_jax.tracking._pyramid import window_patch
+
+    frames = _hotel()[0].astype(np.float32) / 255.0
+    c = tracking.detect(frames[0], max_features=512)
+    pts = jnp.asarray(np.nan_to_num(np.asarray(c.points)))
+    m = _lk.margin_for(15, 15)
+    l0 = _lk.level_images(jnp.asarray(frames[0]), 3, m)
+    l1 = _lk.level_images(jnp.asarray(frames[3]), 3, m)
+    q = _lk.lk_batch(l0, l1, pts, window=15, iterations=30, epsilon=0.01, margin=m)[0]
+    tmpl = jax.vmap(lambda p: window_patch(l0.atlas, m, p, 15, channels=3))(pts)
+    D = jnp.zeros((512, 4), jnp.float32)
+    hinv = _lk.affine_template(tmpl)
+
+    def cpu(f, *args):
+        f = jax.jit(f)
+        out = jax.block_until_ready(f(*args))
+        best = np.inf
+        for _ in range(3):
+            c0 = time.process_time()
+            for _ in range(calls):
+                out = jax.block_until_ready(f(*args))
+            best = min(best, (time.process_time() - c0) / calls)
+        return out, best
+
+    (ref, _), ref_s = cpu(lambda t, a, q, D: _previous_affine(t, a, q, D, margin=m, iterations=4),
+                          tmpl[:, 0], l1.atlas, q, D)
+    rows = [{"kernel": "previous (forward additive), 4 steps", "cpu_ms": 1e3 * ref_s, "flips_vs_previous": 0}]
+    for k in (1, 2, 4):
+        (dis, _), s = cpu(lambda t, h, a, q, D, k=k: _lk.affine_dissimilarity(t, h, a, q, D, margin=m,
+                                                                               iterations=k),
+                          tmpl, hinv, l1.atlas, q, D)
+        flips = int(np.sum((np.asarray(dis) <= 0.7) != (np.asarray(ref) <= 0.7)))
+        rows.append({"kernel": f"inverse compositional, {k} steps", "cpu_ms": 1e3 * s,
+                     "flips_vs_previous": flips})
+    _, s = cpu(lambda t: _lk.affine_template(t), tmpl[:64])
+    rows.append({"kernel": "affine_template for 64 new tracks (once per track)", "cpu_ms": 1e3 * s,
+                 "flips_vs_previous": None})
+    _, s = cpu(lambda a, b, p: _lk.lk_batch(a, b, p, window=15, iterations=30, epsilon=0.01, margin=m)[0],
+               l0, l1, pts)
+    rows.append({"kernel": "for scale: lk_batch, one direction, window 15 / 3 levels", "cpu_ms": 1e3 * s,
+                 "flips_vs_previous": None})
+    print(rows, flush=True)
+    return rows
+
+
 def bench_synthetic():
     import cv2
 
@@ -256,7 +415,7 @@ def bench_turntable():
     }
 
 
-def _markdown(meta, hotel, syn, turntable=None):
+def _markdown(meta, hotel, syn, turntable=None, default=None, kernel=None):
     lines = [
         "# Tracking benchmark (benchmarks/tracking.py)",
         "",
@@ -265,6 +424,43 @@ def _markdown(meta, hotel, syn, turntable=None):
         "for both trackers alike). "
         f"jax {meta['jax']}, OpenCV {meta['opencv']} ({meta['opencv_threads']} threads).",
         "",
+    ]
+    if default:
+        lines += [
+            "## The default call: `track(images)` against OpenCV's equivalent pipeline",
+            "",
+            "OpenCV: goodFeaturesToTrack 500 / 0.01 / 7 refilled every frame, calcOpticalFlowPyrLK window "
+            "15, maxLevel 3, forward-backward 1 px. sfm_jax: every default, or one option changed. Best of "
+            f"{meta.get('rounds')} interleaved rounds; ratio: wall (CPU of all the process's threads) over "
+            "OpenCV's on the same data in the same rounds; compile = first call - steady.",
+            "",
+            "| data | tracker | options | tracks | observations | steady wall (ms) | CPU (ms) | "
+            "ratio: wall (CPU) | compile (s) |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in default:
+            comp = "" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
+            lines.append(
+                f"| {r['data']} | {r['tracker']} | {r['options']} | {r['tracks']} | {r['observations']} | "
+                f"{1e3 * r['steady_s']:.0f} | {1e3 * r['steady_cpu_s']:.0f} | "
+                f"{r['ratio_to_opencv']:.2f}x ({r['cpu_ratio_to_opencv']:.2f}x) | {comp} |"
+            )
+        lines.append("")
+    if kernel:
+        lines += [
+            "## The affine check's kernel (512 hotel corners, frame 0 -> 3, window 15)",
+            "",
+            "CPU per call, best of 3 x 20 calls; flips: features on the other side of the 0.7 threshold than "
+            "with the previous kernel.",
+            "",
+            "| kernel | CPU (ms) | flips |",
+            "|---|---|---|",
+        ]
+        for r in kernel:
+            fl = "" if r["flips_vs_previous"] is None else str(r["flips_vs_previous"])
+            lines.append(f"| {r['kernel']} | {r['cpu_ms']:.2f} | {fl} |")
+        lines.append("")
+    lines += [] if not hotel else [
         "## Hotel: 555 keypoints through 51 frames (50 steps)",
         "",
         "Agreement with the reference tracks that never jump more than 5 px; speed at steady state.",
@@ -277,7 +473,7 @@ def _markdown(meta, hotel, syn, turntable=None):
         "CPU (ms) | ratio: wall (CPU) | feature-frames/s | compile (s) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in hotel:
+    for r in hotel or ():
         comp = "" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
         ratio = (
             ""
@@ -332,6 +528,9 @@ def _markdown(meta, hotel, syn, turntable=None):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the default-call part")
+    parser.add_argument("--no-settings", action="store_true", help="skip the hotel settings part")
+    parser.add_argument("--no-kernel", action="store_true", help="skip the affine kernel part")
     parser.add_argument("--no-turntable", action="store_true", help="skip the turntable part")
     parser.add_argument("--out", default="tracking", help="results file stem under benchmarks/results")
     parser.add_argument("--no-synthetic", action="store_true", help="skip the synthetic accuracy part")
@@ -344,15 +543,17 @@ def main(argv=None):
     args = parser.parse_args(argv)
     load_before = load_now()
     settings = None if args.settings is None else [tuple(int(v) for v in x.split("/")) for x in args.settings]
-    hotel = bench_hotel(args.repeats, settings)
+    default = bench_default(args.rounds)
+    kernel = None if args.no_kernel else bench_affine_kernel()
+    hotel = None if args.no_settings else bench_hotel(args.repeats, settings)
     syn = None if args.no_synthetic else bench_synthetic()
     turn = None if args.no_turntable else bench_turntable()
-    meta = run_meta(load_before)
+    meta = run_meta(load_before, rounds=args.rounds)
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / f"{args.out}.json").write_text(
-        json.dumps({"meta": meta, "hotel": hotel, "synthetic": syn, "turntable": turn}, indent=2)
-    )
-    md = _markdown(meta, hotel, syn, turn)
+    out = {"meta": meta, "default": default, "affine_kernel": kernel, "hotel": hotel, "synthetic": syn,
+           "turntable": turn}
+    (RESULTS / f"{args.out}.json").write_text(json.dumps(out, indent=2))
+    md = _markdown(meta, hotel, syn, turn, default, kernel)
     (RESULTS / f"{args.out}.md").write_text(md)
     print(md)
     return 0

@@ -129,6 +129,11 @@ def _reconstruct(pix, mask, cams, loss):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--losses", default="huber", help="comma-separated refinement losses (huber,squared)")
+    parser.add_argument(
+        "--affine-iterations",
+        default="",
+        help="comma-separated affine_iterations for extra sfm_jax rows (the defaults' row is always run)",
+    )
     args = parser.parse_args(argv)
     import cv2
     import jax
@@ -149,10 +154,16 @@ def main(argv=None):
     tr = tracking.track(images).to_tracks(min_length=3)
     ours = (np.asarray(tr.pixels), np.asarray(tr.mask), {"track_s": time.perf_counter() - t0,
                                                           "track_first_s": first})
+    runs = [("sfm_jax", ours)]
+    for k in [int(x) for x in args.affine_iterations.split(",") if x]:
+        t0 = time.perf_counter()
+        tr = tracking.track(images, affine_iterations=k).to_tracks(min_length=3)
+        runs.append((f"sfm_jax, affine_iterations={k}",
+                     (np.asarray(tr.pixels), np.asarray(tr.mask), {"track_s": time.perf_counter() - t0})))
     t0 = time.perf_counter()
     pix, mask = _opencv_tracks(cv2, images)
-    theirs = (pix, mask, {"track_s": time.perf_counter() - t0})
-    for name, (pix, mask, times) in (("sfm_jax", ours), ("OpenCV", theirs)):
+    runs.append(("OpenCV", (pix, mask, {"track_s": time.perf_counter() - t0})))
+    for name, (pix, mask, times) in runs:
         base = {"tracker": name, **times, "tracks": int(mask.shape[1]), "observations": int(mask.sum()),
                 "median_length": float(np.median(mask.sum(0))), **_sampson_stats(pix, mask, cams)}
         for loss in args.losses.split(","):
@@ -167,6 +178,9 @@ def main(argv=None):
         f"{meta['machine']}, {meta['cpus']} CPUs, jax {meta['jax']}, OpenCV {meta['opencv']}; load "
         f"{meta['load_before']} before, {meta['load_after']} after. 46 views, cameras scored against the "
         "calibration after a similarity alignment, in % of the 0.20 m bounding-box diagonal.",
+        "",
+        "sfm_jax: `track(images)` with its defaults (extra rows: one option changed); track s: a steady call "
+        "(with compilation for the extra rows).",
         "",
         "| tracker | tracks | observations | median length | Sampson median / p90 px | refine loss | "
         "factorization position % | refined position % (max) | rotation deg | refine RMS px | result | "

@@ -220,6 +220,77 @@ def test_redetection_keeps_the_target_count_and_given_points_first(sequence):
     assert res.mask[0].sum() == 60
 
 
+def test_redetect_every_detects_only_on_those_frames(sequence):
+    res = tracking.track(
+        sequence.images.astype(np.float32), **SYN, max_features=60, min_distance=8.0, redetect_every=3
+    )
+    starts = np.nonzero((res.status == tracking.TrackStatus.NEW).any(axis=1))[0]
+    assert starts[0] == 0 and len(starts) > 1
+    assert np.all(starts % 3 == 0), starts
+
+
+# --------------------------------------------------------------------------------------------------
+# the affine check's kernel
+# --------------------------------------------------------------------------------------------------
+
+
+def _smooth_texture(u, v):
+    """A band-limited analytic texture: exact at any warp, smooth enough for bilinear sampling."""
+    return (
+        0.5
+        + 0.15 * np.sin(0.16 * u + 0.09 * v)
+        + 0.12 * np.cos(0.12 * u - 0.15 * v + 1.0)
+        + 0.1 * np.sin(0.21 * v + 0.5) * np.cos(0.19 * u)
+    )
+
+
+def test_affine_check_recovers_a_known_warp_with_gain_and_bias():
+    """Frame 1 is frame 0 under x1 = c + A (x0 - c) with gain 0.8 and bias 0.1: the inverse compositional
+    steps recover D = A - 1 from D = 0 and the dissimilarity is near 0; an unrelated texture is near 1."""
+    from sfm_jax.tracking._lk import affine_dissimilarity, affine_template, margin_for
+    from sfm_jax.tracking._lk import level_images as levels_of
+    from sfm_jax.tracking._pyramid import window_patch
+
+    h = w = 96
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    a = np.array([[1.04, 0.03], [-0.02, 0.97]])
+    c = np.array([47.0, 45.0])
+    ainv = np.linalg.inv(a)
+    x0 = np.einsum("ij,jhw->ihw", ainv, np.stack([uu - c[0], vv - c[1]])) + c[:, None, None]
+    img0 = _smooth_texture(uu, vv)
+    img1 = 0.8 * _smooth_texture(x0[0], x0[1]) + 0.1
+    other = _smooth_texture(1.7 * vv + 13.0, 1.3 * uu - 7.0)
+    m = margin_for(15, 15)
+    pts = jnp.asarray([[40.0, 42.0], [55.0, 50.0], [47.0, 45.0]])
+    l0 = levels_of(jnp.asarray(img0), 0, m)
+    tmpl = jax.vmap(lambda p: window_patch(l0.atlas, m, p, 15, channels=3))(pts)
+    hinv = affine_template(tmpl)
+    q = jnp.asarray(c + (np.asarray(pts) - c) @ a.T)  # where the points went
+    d0 = jnp.zeros((3, 4))
+    dis, D = affine_dissimilarity(
+        tmpl, hinv, levels_of(jnp.asarray(img1), 0, m).atlas, q, d0, margin=m, iterations=6
+    )
+    # the bilinear samples of frame 1 err by about |I''| / 8 (1e-3 here), which moves D by about that over
+    # |grad I| |w| (5e-3); no alignment (D = 0) would be off by 0.04
+    np.testing.assert_allclose(np.asarray(D), np.tile((a - np.eye(2)).reshape(1, 4), (3, 1)), atol=1e-2)
+    assert np.all(np.asarray(dis) < 0.05), dis
+    dis_other, _ = affine_dissimilarity(
+        tmpl, hinv, levels_of(jnp.asarray(other), 0, m).atlas, q, d0, margin=m, iterations=6
+    )
+    assert np.all(np.asarray(dis_other) > 0.5), dis_other
+
+
+def test_sample_points_channels_samples_the_first_channels():
+    from sfm_jax.tracking._pyramid import sample_points
+
+    rng = np.random.default_rng(0)
+    stack = jnp.asarray(rng.random((3, 20, 30)))
+    uv = jnp.asarray(rng.uniform(-2.0, 24.0, (5, 7, 2)))
+    full = sample_points(stack, 3, uv, column=2)
+    np.testing.assert_array_equal(np.asarray(sample_points(stack, 3, uv, column=2, channels=1)), full[:1])
+    np.testing.assert_array_equal(np.asarray(sample_points(stack, 3, uv, column=2, channels=2)), full[:2])
+
+
 # --------------------------------------------------------------------------------------------------
 # hotel
 # --------------------------------------------------------------------------------------------------

@@ -418,15 +418,12 @@ def affine_template(template):
     def dot(a, b):
         return jnp.sum(a * b, axis=1)
 
-    ones = jnp.full((n,), float(w * w), dtype)
-    sums = [jnp.sum(c, axis=1) for c in cols]
-    h = [[None] * 8 for _ in range(8)]
-    for i in range(7):
-        for j in range(i, 7):
-            h[i][j] = h[j][i] = dot(cols[i], cols[j])
-        h[i][7] = h[7][i] = sums[i]
-    h[7][7] = ones
-    mat = jnp.stack([jnp.stack(r, axis=-1) for r in h], axis=-2)
+    cols.append(jnp.ones_like(t))
+    # A^T A entry by entry (a symmetric 8 x 8), each a sum over the window
+    entries = {(i, j): dot(cols[i], cols[j]) for i in range(8) for j in range(i, 8)}
+    mat = jnp.stack(
+        [jnp.stack([entries[min(i, j), max(i, j)] for j in range(8)], axis=-1) for i in range(8)], axis=-2
+    )
     tr = jnp.trace(mat, axis1=1, axis2=2)[:, None, None]
     mat = mat + (1e-6 * tr + 1e-12) * jnp.eye(8, dtype=dtype)[None]
     return jnp.linalg.inv(mat)

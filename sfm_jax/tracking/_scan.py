@@ -151,16 +151,17 @@ def _start(opts, shape, dtype, points, num_given):
     else:
         a = opts.awin
         tmpl, hinv = np.zeros((capacity, 3, a, a), dtype), np.zeros((capacity, 8, 8), dtype)
+    as_j = jnp.asarray  # device arrays from NumPy: a transfer, no compiled program
     return _Carry(
-        prev=Levels(atlas=atlas, geometry=tuple(geometry), base=np.int32(off)),
-        pos=points,
-        alive=np.zeros((capacity,), bool),
-        gen=np.where(slots < num_given, 0, -1).astype(np.int32),
-        tmpl=tmpl,
-        hinv=hinv,
-        D=np.zeros((capacity, 4), dtype),
-        seed=slots < num_given,
-        frame=np.int32(0),
+        prev=Levels(atlas=as_j(atlas), geometry=tuple(geometry), base=as_j(np.int32(off))),
+        pos=as_j(points),
+        alive=as_j(np.zeros((capacity,), bool)),
+        gen=as_j(np.where(slots < num_given, 0, -1).astype(np.int32)),
+        tmpl=as_j(tmpl),
+        hinv=as_j(hinv),
+        D=as_j(np.zeros((capacity, 4), dtype)),
+        seed=as_j(slots < num_given),
+        frame=as_j(np.int32(0)),
     )
 
 
@@ -244,7 +245,7 @@ def _step(opts, target, detect, carry: _Carry, image):
     status, lost = mark(status, lost, ~fin, TrackStatus.LOST_NONFINITE)
     status, lost = mark(status, lost, ~_inside(qs, h, w), TrackStatus.LOST_OUT)
     status, lost = mark(status, lost, eig < opts.min_eigenvalue, TrackStatus.LOST_EIGEN)
-    if back is not None:
+    if back is not None and opts.fb_threshold is not None:
         fb = jnp.sqrt(jnp.sum((back - p) ** 2, axis=1))
         fb = jnp.where(jnp.isfinite(fb), fb, jnp.inf)
         status, lost = mark(status, lost, ~(fb <= opts.fb_threshold), TrackStatus.LOST_FB)

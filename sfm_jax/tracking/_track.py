@@ -79,6 +79,10 @@ def track(
     * ``max_dissimilarity`` (None = off): Shi & Tomasi's (1994) check: the window in frame t + 1, aligned
       by an affine warp (with gain and bias) to the feature's first appearance, must still look like it
       (dissimilarity sqrt(1 - ncc^2) at most the threshold; ``affine_window`` pixels, default ``window``).
+      It runs every frame on every live feature: ``affine_iterations`` inverse compositional Gauss-Newton
+      steps (Baker & Matthews 2004) from the previous frame's warp, whose matrix depends on the first
+      appearance only and is computed once per track; a step costs one bilinear sample of the window, a
+      fraction of the LK's cost (benchmarks/tracking.py, the kernel table and the default-call rows).
 
     Then, with ``redetect``, Shi-Tomasi corners (:func:`sfm_jax.tracking.detect` with ``quality``,
     ``min_distance``, ``block_size``) start new tracks away from the live ones whenever fewer than

@@ -46,8 +46,10 @@ def test_tracks_on_real_images_obey_the_calibrated_epipolar_geometry():
 def test_cameras_from_the_real_temple_ring_within_a_few_percent():
     """46 real views -> track (defaults) -> reconstruct_robust (Huber refinement) -> cameras within 4%.
 
-    Measured: 2.67% RMS (9.1% max) of the 0.20 m bounding-box diagonal for the focal points and 0.74 degrees
-    RMS for the rotations (the refinement's RMS 0.33 px); the re-factorization alone is at 15%. With squared
+    Measured: 2.75% RMS (8.0% max) of the 0.20 m bounding-box diagonal for the focal points and 0.75 degrees
+    RMS for the rotations (the refinement's RMS 0.32 px); the re-factorization alone is at 13%. The camera
+    error moves by about a percent with small changes of the tracks (the affine check at 1 to 4 steps gave
+    2.75 to 5.1%, benchmarks/tracking_temple.py). With squared
     loss the refinement ends at 4.1%: a few tracks that slide along the silhouette survive section 7.1's
     rejection, and the Huber loss discounts them. OpenCV's tracker with a forward-backward check, through the
     same pipeline, gives 6.6% (benchmarks/tracking_temple.py).

@@ -10,6 +10,7 @@ its implicit derivative (:func:`implicit_displacement`) and Shi & Tomasi's affin
 
 from ._kernels import Levels as Levels
 from ._kernels import affine_dissimilarity as affine_dissimilarity
+from ._kernels import affine_template as affine_template
 from ._kernels import gradient_stack as gradient_stack
 from ._kernels import implicit_displacement as implicit_displacement
 from ._kernels import level_images as level_images
@@ -34,6 +35,7 @@ __all__ = [
     "lk_batch",
     "lk_batch_levels",
     "implicit_displacement",
+    "affine_template",
     "affine_dissimilarity",
     "separable_filter",
     "pyr_down",

@@ -30,7 +30,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 # One BLAS thread: on a shared, oversubscribed machine OpenBLAS's threaded LAPACK (the 288 x 288 Cholesky
 # of each Levenberg-Marquardt step) measured 50-100x slower than single-threaded. Set before numpy loads.
@@ -174,26 +173,10 @@ def frac_at(costs, best):
     return float(np.mean(costs <= best * (1 + SAME) + 1e-300))
 
 
-def previous_low_rank(W, mask, rank, key, num_starts, vmap_starts, damping=1.0):
-    """The previous default engine (iterate V, one row per column of W, with U eliminated; damping 1
-    relative, x10 / /3), still the engine of affine_low_rank, run through the same starts machinery."""
-    from sfm_jax.lowrank import _api, _prepare, _varpro
-
-    W, D, Wc, obs = _prepare._prepare("low_rank", jax.numpy.asarray(W), mask, None, 1, 1)
-    Dg, group = _prepare._groups(D)
-    prob = _varpro._Problem(Wc=Wc, D=D, C=jax.numpy.zeros((W.shape[1], 0), W.dtype), Dg=Dg, group=group)
-    _, _, cost, rms, iters, trials, status, _, _ = _api._run_starts(
-        "low_rank", prob, obs, W, rank, 0, key, num_starts, 500, 1e-10, damping, 50, vmap_starts
-    )
-    return SimpleNamespace(cost=cost, rms=rms, iterations=iters, evaluations=trials, result=status)
-
-
-def bench_sfm(W, mask, rank, affine=False, label="", starts=NUM_STARTS, vmap=False, previous=False, **kw):
+def bench_sfm(W, mask, rank, affine=False, label="", starts=NUM_STARTS, vmap=False, **kw):
     def fn(k, s):
         if affine:
             return affine_low_rank(W, mask, key=k, num_starts=s, vmap_starts=vmap, **kw)
-        if previous:
-            return previous_low_rank(W, mask, rank, k, s, vmap, **kw)
         return low_rank(W, mask, rank, key=k, num_starts=s, vmap_starts=vmap, **kw)
 
     batch = min(BATCH, starts)
@@ -348,7 +331,6 @@ def main():
                 W, mask, rank, label=f"vmapped batch of {VMAP_STARTS} starts", starts=VMAP_STARTS, vmap=True
             )
         )
-        add(bench_sfm(W, mask, rank, label="previous engine: iterate V, damping 1", previous=True))
         if pname in ("dino", "hotel_band75"):
             add(bench_sfm(W, mask, 4, affine=True, label="default", starts=ABLATION_STARTS))
         add(bench_baseline("numpy ALS", als, W, mask, rank, ALS_STARTS))

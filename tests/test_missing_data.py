@@ -122,7 +122,7 @@ def test_reject_and_resolve_loop_compiles_the_solver_once():
     tracks = ex.normalized(fill=0.0)
     mask = np.asarray(ex.mask)
     rec = sj.factorize(tracks, "paraperspective", mask=jnp.asarray(mask), throw=False, num_starts=3)
-    solve = cast(Any, lowrank._varpro._solve_jit)  # a jax.jit wrapper; _cache_size is not in its type
+    solve = cast(Any, lowrank._api._starts_jit)  # a jax.jit wrapper; _cache_size is not in its type
     size = solve._cache_size()
     masks = [mask]
     for _ in range(3):

@@ -3,7 +3,9 @@
 The weighted low-rank fit of :func:`sfm_jax.lowrank.affine_low_rank` replaces the SVD of W*; the metric
 step is that of complete data; then the points and cameras are re-fitted to the observed entries
 (:func:`_polish`, :data:`POLISH_ROUNDS` rounds of block-coordinate descent on the model's reprojection
-error).
+error). The small normal equations are solved in array operations (:func:`sfm_jax._numeric.spd_solve`),
+not by batched LAPACK calls: with the mirror solution polished beside the first, two such calls could run
+at once and stall XLA:CPU's thread pool.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from .._numeric import spd_inverse, spd_solve
 from ..camera import _project_one, measurement_matrix
 from ..reconstruction import Reconstruction
 from ..rotations import rotation_from_axis_angle
@@ -78,7 +81,7 @@ def _refit_cameras(rec: Reconstruction, tracks, w, steps: int = 3) -> Reconstruc
             r, Jt = res(th), jax.jacfwd(res)(th)
             H = Jt.T @ Jt
             H = H + (1e-6 * jnp.trace(H) / 6 + jnp.finfo(dtype).tiny) * eye6
-            return th - jnp.linalg.solve(H, Jt.T @ r)
+            return th - spd_solve(H, (Jt.T @ r)[:, None])[:, 0]
 
         zero = jnp.zeros(6, dtype)
         th = jax.lax.fori_loop(0, steps, step, zero)
@@ -149,11 +152,12 @@ def _refit_points(rec: Reconstruction, tracks, mask, weights) -> Reconstruction:
     b = jnp.einsum("fp,fik,fpi->pk", w, J, obs)  # (P, 3)
     seen = jnp.sum(w > 0, axis=0) >= 2
     eye = jnp.eye(3, dtype=dtype)
-    Ainv = jnp.linalg.inv(jnp.where(seen[:, None, None], A, eye))
+    Ainv = spd_inverse(jnp.where(seen[:, None, None], A, eye))
     Ainv = jnp.where(seen[:, None, None], Ainv, 0)
     # Lagrange multiplier mu of sum_p s_p = 0 (the points not re-fitted count with their old values).
     fixed = jnp.sum(jnp.where(seen[:, None], 0, rec.points), axis=0)
-    mu = jnp.linalg.solve(_ridge3(jnp.sum(Ainv, axis=0)), jnp.einsum("pkl,pl->k", Ainv, b) + fixed)
+    rhs = jnp.einsum("pkl,pl->k", Ainv, b) + fixed
+    mu = spd_solve(_ridge3(jnp.sum(Ainv, axis=0)), rhs[:, None])[:, 0]
     pts = jnp.where(seen[:, None], jnp.einsum("pkl,pl->pk", Ainv, b - mu[None]), rec.points)
     ok = jnp.all(jnp.isfinite(pts))
     return dataclasses.replace(rec, points=jnp.where(ok, pts, rec.points))

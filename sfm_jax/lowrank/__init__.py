@@ -27,13 +27,19 @@ its status says why, when (after the continuation) an accepted step lowers the c
 (1e-10) relative, a rejected trial at moderate damping changes it by less than that (rounding at the
 optimum) or the fit is exact (``successful``); after ``max_steps`` accepted steps (``not_converged``); or
 after ``max_trials`` (50) rejected trials in a row (``stagnated``: damping at its cap, never reported as
-successful). The starts draw U from a standard normal and run one after another through one compiled
-solver (``vmap_starts=True`` batches them, running each batch to its slowest start); the one with the
-lowest cost is returned and ``agree`` counts the starts within 1e-6 of it.
+successful). The starts draw U from a standard normal and run one after another inside one compiled
+program (``lax.map``; ``vmap_starts=True`` batches them, running each batch to its slowest start), which
+also picks the best: the one with the lowest cost is returned and ``agree`` counts the starts within 1e-6
+of it. One call is one execution: starts dispatched as separate programs ran concurrently on XLA:CPU's
+intra-op thread pool.
 
-:func:`affine_low_rank` still runs the previous engine (``_varpro.py``): the iterate is V, the points'
-factor, orthogonal to the fixed ones column, with U eliminated row by row and each trial solved on the
-short side through the Schur complement; damping 1 relative, x10 / /3.
+:func:`affine_low_rank` runs the same engine with the ones column of V held fixed (``prob.C``): the
+iterate is ``[M̂, T]`` (``m x 4``), M̂ orthonormal, the points eliminated as for :func:`low_rank`, T
+iterated with M̂ (``T → T + M̂ B`` is a second gauge direction, given curvature by the same projection
+constraint). It replaced an engine that iterated the points' factor (damping 1, x10 / /3, no
+continuation): on templeRing's COLMAP SIFT tracks (47 frames x 7,484 points, 13% observed) that engine
+was ``not_converged`` after 500 steps at cost 0.1207, this one converges in 45 steps to cost 0.0273 from
+the same data (``benchmarks/lowrank.py``).
 
 **What mattered** (the Oxford dinosaur, 72 x 319, 23% observed, best rank-4 RMS 1.084673; the same
 random starts for each variant; ``benchmarks/lowrank_reference.py``, an independent NumPy
@@ -69,7 +75,7 @@ implementation written from the issue's description, and ``benchmarks/lowrank.py
 5. A stop on the relative decrease is no false convergence here: every failed start of every variant above
    ended at a stationary point or at the damping cap, and ``agree`` exposes them.
 
-Older ablations of the previous engine (``benchmarks/lowrank_ablations.py``: x3 / /3 89, x2 / /2 76,
+Older ablations of the previous engine (a script since removed with that engine: x3 / /3 89, x2 / /2 76,
 Nielsen's rule 71, Marquardt scaling 14 of 40, sketch starts 70-86 of 100) are in
 ``docs/missing_data.md``.
 

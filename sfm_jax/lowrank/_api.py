@@ -11,10 +11,11 @@ import numpy as np
 from jaxtyping import ArrayLike, Bool, Float, PRNGKeyArray
 
 from .._results import RESULTS
+from ..runtime import use_default_compilation_cache
 from . import _rowvp
 from ._prepare import _check_int, _check_options, _groups, _prepare
+from ._rowvp import _Problem
 from ._types import AffineLowRankResult, LowRankResult
-from ._varpro import _CONVERGED, _STAGNATED, _Problem, _solve_jit, _solve_vmap
 
 NUM_STARTS = 5
 """Default number of random starts of :func:`low_rank`, :func:`affine_low_rank` and
@@ -35,9 +36,10 @@ def _keys(key, num_starts):
     return jax.random.split(key, num_starts)
 
 
-def _summary(prob, obs, W, r, q, U, V, cost, stop):
-    """Per-start RMS and status, the best start and how many agree with it (U (S, m, r+q), V (S, n, r))."""
+def _summary(prob, obs, W, r, U, V, cost, stop):
+    """Per-start RMS and status, the best start and how many agree (U (S, m, r+q), V (S, n, r))."""
     num_starts, n = V.shape[0], W.shape[1]
+    q = prob.C.shape[1]
     dtype = W.dtype
     nobs = jnp.sum(obs)
     row_counts = jnp.sum(obs, axis=1)
@@ -54,8 +56,8 @@ def _summary(prob, obs, W, r, q, U, V, cost, stop):
     finite = finite & jnp.all(jnp.isfinite(V), axis=(1, 2))
 
     def code(stop_s, finite_s):
-        status = RESULTS.where(stop_s == _CONVERGED, RESULTS.successful, RESULTS.not_converged)
-        status = RESULTS.where(stop_s == _STAGNATED, RESULTS.stagnated, status)
+        status = RESULTS.where(stop_s == _rowvp._CONVERGED, RESULTS.successful, RESULTS.not_converged)
+        status = RESULTS.where(stop_s == _rowvp._STAGNATED, RESULTS.stagnated, status)
         status = RESULTS.where(finite_s, status, RESULTS.nonfinite)
         return RESULTS.where(insufficient, RESULTS.insufficient_data, status)
 
@@ -66,36 +68,46 @@ def _summary(prob, obs, W, r, q, U, V, cost, stop):
     return rms, status, best, agree
 
 
-def _run_starts(fn, prob, obs, W, r, q, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts):
-    """Run ``num_starts`` random starts of the V-iterating engine (``_varpro``, used by the affine fit)."""
-    n = W.shape[1]
-    dtype = W.dtype
-    keys = _keys(key, num_starts)
-    V0 = jax.vmap(lambda k: jax.random.normal(k, (n, r), dtype))(keys)  # (S, n, r), V0 ~ N(0, 1)
-    args = (max_steps, rtol, damping, max_trials)
-    if vmap_starts:
-        V, U, cost, iters, trials, stop = _solve_vmap(prob, V0, *args)
-    else:
-        outs = [_solve_jit(prob, V0[i], *args) for i in range(num_starts)]
-        V, U, cost, iters, trials, stop = jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
-    rms, status, best, agree = _summary(prob, obs, W, r, q, U, V, cost, stop)
-    return V[best], U[best], cost, rms, iters, trials, status, best, agree
+def _starts(prob, obs, W, keys, r, max_steps, rtol, damping, max_trials, vmap_starts):
+    """Every random start of the engine (``_rowvp``) and the summary, as one program.
 
-
-def _run_rows(prob, obs, W, r, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts):
-    """Run ``num_starts`` random starts of the U-iterating engine (``_rowvp``, the default of low_rank)."""
+    The starts run one after another inside the program (``lax.map``; ``vmap_starts`` batches them instead),
+    so that one call is one execution: independent solves dispatched as separate programs ran concurrently
+    on XLA:CPU's intra-op thread pool, each parking pool workers, and on the SIFT tracks of templeRing
+    (47 x 7,484) the pool could wedge with every worker waiting.
+    """
     m = W.shape[0]
+    q = prob.C.shape[1]
+    dtype = W.dtype
+    U0 = jax.vmap(lambda k: jax.random.normal(k, (m, r + q), dtype))(keys)  # (S, m, r + q) ~ N(0, 1)
+    consts = (_rowvp.DOWN, _rowvp.MU0, _rowvp.MU_DECAY)
+
+    def one(u0):
+        return _rowvp._solve(prob, u0, max_steps, rtol, damping, max_trials, *consts)
+
+    if vmap_starts:
+        U, V, cost, iters, trials, stop, _ = jax.vmap(one)(U0)
+    else:
+        U, V, cost, iters, trials, stop, _ = jax.lax.map(one, U0)
+    rms, status, best, agree = _summary(prob, obs, W, r, U, V, cost, stop)
+    return U[best], V[best], cost, rms, iters, trials, status, best, agree
+
+
+_starts_jit = jax.jit(_starts, static_argnames=("r", "vmap_starts"))
+
+
+def _run_starts(prob, obs, W, r, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts):
+    """``num_starts`` random starts (keys from ``key``) of rank ``r`` plus ``prob.C``'s fixed columns."""
     dtype = W.dtype
     keys = _keys(key, num_starts)
-    U0 = jax.vmap(lambda k: jax.random.normal(k, (m, r), dtype))(keys)  # (S, m, r), U0 ~ N(0, 1)
-    args = (max_steps, rtol, damping, max_trials, _rowvp.DOWN, _rowvp.MU0, _rowvp.MU_DECAY)
-    if vmap_starts:
-        U, V, cost, iters, trials, stop, _ = _rowvp._solve_vmap(prob, U0, *args)
-    else:
-        outs = [_rowvp._solve_jit(prob, U0[i], *args) for i in range(num_starts)]
-        U, V, cost, iters, trials, stop, _ = jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
-    rms, status, best, agree = _summary(prob, obs, W, r, 0, U, V, cost, stop)
-    return U[best], V[best], cost, rms, iters, trials, status, best, agree
+    # the options are traced: a new max_steps / rtol / damping / max_trials is no new program
+    opts = (
+        jnp.asarray(max_steps, jnp.int32),
+        jnp.asarray(rtol, dtype),
+        jnp.asarray(damping, dtype),
+        jnp.asarray(max_trials, jnp.int32),
+    )
+    return _starts_jit(prob, obs, W, keys, r, *opts, vmap_starts=bool(vmap_starts))
 
 
 def _balanced(Q, V):
@@ -170,6 +182,7 @@ def low_rank(
         raise ValueError(f"`{fn}(W=...)` must be a matrix of shape (m, n); got shape {tuple(W0.shape)}")
     _check_int(fn, "rank", rank, 1, min(W0.shape))
     _check_options(fn, num_starts, max_steps, max_trials, damping, side)
+    use_default_compilation_cache()
     if side == "columns" or (side == "auto" and W0.shape[0] > W0.shape[1]):
         tr = lambda x: None if x is None else jnp.asarray(x).T  # noqa: E731
         res = low_rank(
@@ -191,7 +204,7 @@ def low_rank(
     n = W.shape[1]
     Dg, group = _groups(D)
     prob = _Problem(Wc=Wc, D=D, C=jnp.zeros((n, 0), W.dtype), Dg=Dg, group=group)
-    U, V, cost, rms, iters, trials, status, best, agree = _run_rows(
+    U, V, cost, rms, iters, trials, status, best, agree = _run_starts(
         prob, obs, W, rank, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts
     )
     Ub, Vb, s = _balanced(U, V)
@@ -218,17 +231,17 @@ def affine_low_rank(
     num_starts: int = NUM_STARTS,
     max_steps: int = 500,
     rtol: float = 1e-10,
-    damping: float = 1.0,
+    damping: float = 1e-4,
     max_trials: int = 50,
     vmap_starts: bool = False,
 ) -> AffineLowRankResult:
     """Affine factorization ``W ≈ M̂ Ŝ + T 1ᵀ`` with missing and weighted entries, T estimated jointly.
 
     This is :func:`low_rank` with rank 4 whose last column of V is held fixed to ones, ``U = [M̂, T]``,
-    ``V = [Ŝᵀ, 1]``: the constraint is built into the variable projection (each row ``[m̂_i, t_i]`` of U
-    is eliminated in closed form; Ŝ is the Levenberg–Marquardt unknown, kept orthogonal to the ones
-    column), not applied by centring afterwards. The gauge is then fixed so that Ŝ's rows have zero
-    mean over the points, which with complete, unit-weight data makes T the row means of W (eq. 25)
+    ``V = [Ŝᵀ, 1]``: the constraint is built into the variable projection (the same engine, iterating
+    ``U = [M̂, T]`` with M̂'s columns orthonormal, each point's column of Ŝ eliminated in closed form, T
+    iterated jointly with M̂), not applied by centring afterwards. The gauge is then fixed so that Ŝ's rows
+    have zero mean over the points, which with complete, unit-weight data makes T the row means of W (eq. 25)
     and ``M̂ Ŝ`` the rank-3 SVD of W* = W − T1ᵀ (eqs. 26-27, Poelman & Kanade 1997); section 7.2 uses
     this confidence-weighted decomposition for its aerial sequence.
 
@@ -249,12 +262,12 @@ def affine_low_rank(
         rtol: stop when an accepted step lowers the cost by less than ``rtol`` times the cost (status
             ``successful``). Keep it tight (1e-10): looser tolerances stop on plateaus.
         damping: initial Levenberg–Marquardt damping, relative to the mean diagonal of the Gauss–Newton
-            matrix at the start (multiplied by 10 after a rejected trial, divided by 3 after an
-            accepted one, floor 1e-14).
+            matrix at the start (multiplied by 10 after a rejected trial, divided by 10 after an
+            accepted one, floor 1e-14), as in :func:`low_rank`.
         max_trials: rejected trials in a row after which a start stops as ``stagnated``.
         vmap_starts: run the starts as one vmapped solve rather than one after another. Default False:
             one after another measured 6x faster per start on a band matrix, since a vmapped loop runs
-            every start to the slowest.
+            every start to the slowest. Either way all starts are one compiled program, run once.
 
     Returns:
         An :class:`AffineLowRankResult`; ``result`` is ``insufficient_data`` for every start when a point
@@ -279,19 +292,22 @@ def affine_low_rank(
             "arguments" + (" and weights=" if weights is not None else "")
         )
     _check_options(fn, num_starts, max_steps, max_trials, damping)
+    use_default_compilation_cache()
     W, D, Wc, obs = _prepare(fn, W, mask, weights, 4, 4)
     m, n = W.shape
     dtype = W.dtype
     Dg, group = _groups(D)
     prob = _Problem(Wc=Wc, D=D, C=jnp.ones((n, 1), dtype), Dg=Dg, group=group)
-    V, U, cost, rms, iters, trials, status, best, agree = _run_starts(
-        fn, prob, obs, W, 3, 1, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts
+    U, V, cost, rms, iters, trials, status, best, agree = _run_starts(
+        prob, obs, W, 3, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts
     )
-    # Gauge: centroid of the points at the origin (V is kept orthogonal to the ones column already).
-    sbar = jnp.mean(V, axis=0)
-    Vc = V - sbar[None, :]
+    # Gauge: centroid of the observed points at the origin (U = [U3, T], U3 orthonormal; V the points'
+    # factor); points never observed (e.g. masked-out tracks) are put at the centroid, where they do not
+    # move it.
+    seen = jnp.any(D != 0, axis=0)
+    sbar = jnp.sum(jnp.where(seen[:, None], V, 0), axis=0) / jnp.maximum(jnp.sum(seen), 1)
     T = U[:, 3] + U[:, :3] @ sbar
-    Shat_t, Mhat, s = _balanced(Vc, U[:, :3])
+    Mhat, Shat_t, s = _balanced(U[:, :3], jnp.where(seen[:, None], V - sbar[None, :], 0))
     return AffineLowRankResult(
         Mhat=Mhat,
         Shat=Shat_t.T,

@@ -1,14 +1,19 @@
 """Damped RW2 variable projection iterating the row factor U (Hong & Fitzgibbon's DRW2P): one start, jitted.
 
-The iterate is U ``(m, r)``, kept orthonormal by a QR retraction; every row ``v_j`` of V (one per column of
-W) is eliminated by an ``r x r`` weighted least-squares solve, shared by the columns with the same pattern of
-weights. The Gauss–Newton matrix in ``vec(U)`` (row-major, index ``i r + k``) is the RW2 one,
+The model is ``W ≈ U Vᵀ + T Cᵀ``: C ``(n, q)`` holds fixed columns of the right factor (none for
+``low_rank``; the ones column of the translation, q = 1, for ``affine_low_rank``) and T ``(m, q)`` their
+coefficients, iterated with U. The iterate is ``Ũ = [U, T]`` ``(m, r + q)``, U kept orthonormal by a QR
+retraction (``T → T + U B`` with ``V → V − C Bᵀ`` leaves the fit alone: a second gauge);
+every row ``v_j`` of V (one per column of W) is eliminated by an ``r x r`` weighted least-squares solve,
+shared by the columns with the same pattern of weights. With ``ṽ_j = [v_j, c_j]`` the Gauss–Newton matrix
+in ``vec(Ũ)`` (row-major, index ``i (r + q) + k``) is the RW2 one,
 
-    K = blockdiag_i(Σ_j d_ij v_j v_jᵀ) − Σ_j P_j ⊗ v_j v_jᵀ,    P_j = D_j U (Uᵀ D_j U)⁻¹ Uᵀ D_j,
+    K = blockdiag_i(Σ_j d_ij ṽ_j ṽ_jᵀ) − Σ_j P_j ⊗ ṽ_j ṽ_jᵀ,    P_j = D_j U (Uᵀ D_j U)⁻¹ Uᵀ D_j,
 
-plus the projection constraint ``s · U Uᵀ ⊗ I_r`` (s: the mean diagonal of K at the start), which gives the
-gauge directions ``U X`` (which leave the cost alone) curvature without touching the others. It is
-formed once per iteration (an ``m r x m r`` matrix); each trial is one Cholesky solve of ``K + lam I``.
+plus the projection constraint ``s · U Uᵀ ⊗ I_{r+q}`` (s: the mean diagonal of K at the start), which gives
+the gauge directions ``U X`` and ``T + U B`` (which leave the cost alone) curvature without touching the
+others. It is formed once per iteration (an ``m (r + q)`` square matrix); each trial is one Cholesky solve
+of ``K + lam I``.
 """
 
 from __future__ import annotations
@@ -17,7 +22,31 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._varpro import _CONVERGED, _RUNNING, _STAGNATED, _Problem, _ridge
+from .._numeric import spd_inverse
+
+
+class _Problem(eqx.Module):
+    """Data of one factorization problem, shared by every start."""
+
+    Wc: jax.Array  # (m, n) data, zero where unobserved
+    D: jax.Array  # (m, n) effective weights mask*weight (0 = missing)
+    C: jax.Array  # (n, q) fixed columns of V (q = 0 for low_rank, the ones column for the affine fit)
+    Dg: jax.Array  # (G, m) the distinct weight patterns of the columns
+    group: jax.Array  # (n,) int, pattern index of each column
+
+
+# Why a start stopped (the `stop` of the solver state): 0 still running, then these.
+_RUNNING, _CONVERGED, _STAGNATED = 0, 1, 2
+
+
+def _ridge(B):
+    """A relative ridge (100 eps of the mean diagonal) that keeps batched r x r Gram matrices definite."""
+    r = B.shape[-1]
+    dtype = B.dtype
+    scale = jnp.trace(B, axis1=-2, axis2=-1) / r
+    ridge = 100 * jnp.finfo(dtype).eps * scale + jnp.finfo(dtype).tiny
+    return B + ridge[..., None, None] * jnp.eye(r, dtype=dtype)[(None,) * (B.ndim - 2)]
+
 
 DOWN = 10.0
 """Damping divisor after an accepted step (x10 after a rejected one)."""
@@ -27,11 +56,22 @@ MU_DECAY = 0.7
 """Factor of the ridge per accepted step (0.1 * 0.7**k falls below 1e-6, and is then 0, at k = 33)."""
 
 
-def _retract(prob: _Problem, U):
-    """Rows of U for rows of W without any observation set to zero, then the QR factor of U."""
-    U = jnp.where(jnp.any(prob.D != 0, axis=1)[:, None], U, 0)
+def _split(prob: _Problem, Ut):
+    """``Ũ = [U, T]`` ``(m, r + q)`` into U ``(m, r)`` and T ``(m, q)`` (q: the fixed columns ``prob.C``)."""
+    r = Ut.shape[1] - prob.C.shape[1]
+    return Ut[:, :r], Ut[:, r:]
+
+
+def _retract(prob: _Problem, Ut):
+    """Rows for rows of W without any observation set to zero, then U its QR factor (T is left alone).
+
+    T is not projected off U's span: during the continuation the ridge on V makes ``T → T + U B``
+    change the cost, so that projection would undo a first-order part of every step.
+    """
+    Ut = jnp.where(jnp.any(prob.D != 0, axis=1)[:, None], Ut, 0)
+    U, T = _split(prob, Ut)
     Q, _ = jnp.linalg.qr(U)
-    return Q
+    return jnp.concatenate([Q, T], axis=1)
 
 
 def _gram(prob: _Problem, U):
@@ -39,36 +79,41 @@ def _gram(prob: _Problem, U):
     return jnp.einsum("gi,ik,il->gkl", prob.Dg, U, U)
 
 
-def _eliminate(prob: _Problem, U, mu):
-    """Closed-form V (n, r) for the iterate U: per column pattern g one r x r solve with ``C_g + mu I``.
+def _eliminate(prob: _Problem, Ut, mu):
+    """Closed-form V (n, r) for the iterate Ũ: per column pattern g one r x r solve with ``C_g + mu I``.
 
-    ``mu >= 0`` is the continuation's ridge on V (the cost is then ``½ Σ D (U Vᵀ − W)² + ½ mu |V|²``).
-    Returns V, the residual R = U Vᵀ − W (m, n), that cost and the inverses of ``C_g + mu I`` (G, r, r).
+    ``mu >= 0`` is the continuation's ridge on V (the cost is then ``½ Σ D (U Vᵀ + T Cᵀ − W)² + ½ mu |V|²``).
+    Returns V, the residual R = U Vᵀ + T Cᵀ − W (m, n), that cost and the inverses of ``C_g + mu I``
+    (G, r, r).
     """
+    U, T = _split(prob, Ut)
     r = U.shape[1]
+    Wt = prob.Wc - T @ prob.C.T  # the data less the fixed columns' part
     C = _gram(prob, U) + mu * jnp.eye(r, dtype=U.dtype)[None]
     # No ridge where a pattern has r or more observed rows: even 100 eps of ridge on a nearly singular
     # C_g (a point seen in two frames) makes V inexact, the envelope-theorem gradient wrong, and starts
     # stop falsely at large damping. Patterns seen in fewer rows (unseen columns, or insufficient data,
     # which is reported) get the ridge so that they stay finite.
     deficient = jnp.sum(prob.Dg != 0, axis=1) < r
-    L = jnp.linalg.cholesky(jnp.where(deficient[:, None, None], _ridge(C), C))
-    eye = jnp.eye(r, dtype=U.dtype)
-    Cinv = jax.vmap(lambda Li: jax.scipy.linalg.cho_solve((Li, True), eye))(L)  # (G, r, r)
-    rhs = (prob.D * prob.Wc).T @ U  # (n, r)
+    # in array operations, not a batched LAPACK call (see sfm_jax._numeric.spd_solve: those could stall)
+    Cinv = spd_inverse(jnp.where(deficient[:, None, None], _ridge(C), C))  # (G, r, r)
+    rhs = (prob.D * Wt).T @ U  # (n, r)
     V = jnp.einsum("jkl,jl->jk", Cinv[prob.group], rhs)
-    R = U @ V.T - prob.Wc
+    R = U @ V.T - Wt
     cost = 0.5 * jnp.sum(prob.D * R * R) + 0.5 * mu * jnp.sum(V * V)
     return V, R, cost, Cinv
 
 
-def _linearize(prob: _Problem, U, V, R, L, pscale):
-    """The gradient ``(D ∘ R) V`` (m, r) and the RW2 matrix K (m r, m r) with the projection constraint.
+def _linearize(prob: _Problem, Ut, V, R, L, pscale):
+    """The gradient ``(D ∘ R) Ṽ`` (m, r + q) and the RW2 matrix K with the projection constraint.
 
-    K is assembled as a dense ``[i, a, j, b]`` array in one contraction over the patterns plus two
-    broadcast terms (no scatter, no transpose: measured 3.7x faster than scattering the blocks).
+    K ``(m (r + q), m (r + q))`` is assembled as a dense ``[i, a, j, b]`` array in one contraction over the
+    patterns plus two broadcast terms (no scatter, no transpose: measured 3.7x faster than scattering the
+    blocks).
     """
-    m, r = U.shape
+    U = _split(prob, Ut)[0]
+    V = jnp.concatenate([V, prob.C], axis=1)  # Ṽ = [V, C]
+    m, r = Ut.shape
     n = V.shape[0]
     G = prob.Dg.shape[0]
     dtype = U.dtype
@@ -76,8 +121,8 @@ def _linearize(prob: _Problem, U, V, R, L, pscale):
     eye = jnp.eye(r, dtype=dtype)
     VV = V[:, :, None] * V[:, None, :]  # (n, r, r)
     A = (prob.D @ VV.reshape(n, r * r)).reshape(m, r, r)  # row blocks Σ_j d_ij v_j v_jᵀ
-    DU = prob.Dg[:, :, None] * U[None]  # (G, m, r)
-    Cinv = L  # (G, r, r), from _eliminate
+    DU = prob.Dg[:, :, None] * U[None]  # (G, m, r - q)
+    Cinv = L  # (G, r - q, r - q), from _eliminate
     P = jnp.einsum("gik,gjk->gij", jnp.einsum("gik,gkl->gil", DU, Cinv), DU)  # (G, m, m)
     V2 = jax.ops.segment_sum(VV, prob.group, num_segments=G)  # (G, r, r)
     K = -jnp.einsum("gij,gab->iajb", P, V2)
@@ -110,14 +155,14 @@ _LAST_STAGE = 10_000
 def _solve(
     prob: _Problem, U0, max_steps, rtol, lam0, max_trials, down, mu0, mu_decay, proj=1.0, lam_floor=1e-14
 ):
-    """One start of damped RW2 variable projection in U from ``U0`` ``(m, r)``.
+    """One start of damped RW2 variable projection in Ũ = [U, T] from ``U0`` ``(m, r + q)``.
 
     Damping ``lam`` starts at ``lam0`` times the mean diagonal of the RW2 matrix at the start, is
     multiplied by 10 after a rejected trial and divided by ``down`` after an accepted one (floor 1e-14
     of that scale). Continuation: the first iterations minimise the cost plus ``½ mu |V|²`` with
     ``mu = mu0 * mu_decay**k`` at the k-th accepted step (relative to the mean diagonal of the ``C_g`` at
     the start), and ``mu = 0`` once that falls below 1e-6 of the scale; only then can a start converge.
-    Returns (U, V, cost, iterations, trials, stop, lam / scale), the cost without the ridge.
+    Returns (Ũ, V, cost, iterations, trials, stop, lam / scale), the cost without the ridge.
     """
     dtype = U0.dtype
     eps = jnp.finfo(dtype).eps
@@ -137,7 +182,8 @@ def _solve(
     V, R, cost, L = _eliminate(prob, U, mu)
     grad, K = _linearize(prob, U, V, R, L, jnp.asarray(0, dtype))
     hscale = jnp.maximum(jnp.trace(K) / (m * r), jnp.finfo(dtype).tiny)
-    K = K + proj * hscale * jnp.kron(U @ U.T, jnp.eye(r, dtype=dtype))
+    Uo = _split(prob, U)[0]
+    K = K + proj * hscale * jnp.kron(Uo @ Uo.T, jnp.eye(r, dtype=dtype))
     lam_min = lam_floor * hscale
     eye = jnp.eye(m * r, dtype=dtype)
 
@@ -221,7 +267,3 @@ def _solve(
     s = jax.lax.while_loop(cond, body, s0)
     V, _, cost, _ = _eliminate(prob, s.U, jnp.asarray(0, dtype))
     return s.U, V, cost, s.iters, s.trials, s.stop, s.lam / hscale
-
-
-_solve_jit = jax.jit(_solve)
-_solve_vmap = jax.jit(jax.vmap(_solve, in_axes=(None, 0) + (None,) * 7))

@@ -1,8 +1,10 @@
 """Process-wide settings (compilation cache, OpenBLAS threads) and the hot programs' compile options.
 
-Nothing here runs on import or as a side effect of solving: the two settings change the whole process (JAX
-configuration, a shared library's thread pool), so the caller opts in; the command line and the benchmarks
-call both. :func:`cpu_compiler_options` only concerns the programs that the package compiles itself.
+Nothing here runs on import. The entry points use a persistent compilation cache unless the user opted out
+(:func:`use_default_compilation_cache`: ``SFM_JAX_CACHE=0``, or :func:`disable_compilation_cache`), and
+respect a cache the user configured; the OpenBLAS thread count changes a shared library's thread pool, so the
+caller opts in; the command line and the benchmarks call both. :func:`cpu_compiler_options` only concerns
+the programs that the package compiles itself.
 """
 
 from __future__ import annotations
@@ -13,7 +15,10 @@ import glob
 import os
 
 __all__ = [
+    "default_cache_dir",
+    "disable_compilation_cache",
     "enable_compilation_cache",
+    "use_default_compilation_cache",
     "limit_blas_threads",
     "CPU_COMPILER_OPTIONS",
     "cpu_compiler_options",
@@ -76,11 +81,35 @@ def jit_with_cpu_options(fun, fallback, **jit_kwargs):
     return call
 
 
+#: Values of ``SFM_JAX_CACHE`` that turn the library's default compilation cache off.
+CACHE_OFF = ("0", "off", "false", "no")
+
+_default_cache = {"decided": False, "path": None}
+
+
+def default_cache_dir() -> str:
+    """The directory of the persistent compilation cache the package uses when none is configured.
+
+    ``$SFM_JAX_CACHE`` when it names a directory, else ``$XDG_CACHE_HOME/sfm_jax/jax``, else
+    ``~/.cache/sfm_jax/jax`` (the XDG default of ``XDG_CACHE_HOME``).
+    """
+    env = os.environ.get("SFM_JAX_CACHE", "")
+    if env and env.lower() not in CACHE_OFF + ("1", "on", "true", "yes"):
+        return env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "sfm_jax", "jax")
+
+
 def enable_compilation_cache(path: str | None = None, min_compile_time_secs: float = 0.0) -> str:
     """Turn on JAX's persistent compilation cache so that a second process does not recompile.
 
+    A process-wide JAX setting (``jax_compilation_cache_dir`` and the two size / time thresholds), made
+    because the caller asked for it; the command line calls it. Library entry points call
+    :func:`use_default_compilation_cache` instead, which changes less and can be opted out of.
+
     Args:
-        path: cache directory; default ``$SFM_JAX_CACHE`` or ``~/.cache/sfm_jax/jax``.
+        path: cache directory; default: the directory the user already configured
+            (``jax_compilation_cache_dir``), else :func:`default_cache_dir`.
         min_compile_time_secs: cache only programs that took at least this long to compile.
 
     Returns:
@@ -89,13 +118,75 @@ def enable_compilation_cache(path: str | None = None, min_compile_time_secs: flo
     import jax
 
     if path is None:
-        path = os.environ.get(
-            "SFM_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "sfm_jax", "jax")
-        )
+        path = jax.config.jax_compilation_cache_dir or default_cache_dir()
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_secs)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    _default_cache.update(decided=True, path=path)
+    return path
+
+
+def disable_compilation_cache() -> None:
+    """Opt out of the package's default persistent compilation cache for this process.
+
+    Call it before the first solve (or set ``SFM_JAX_CACHE=0`` in the environment): the entry points then
+    never touch JAX's cache setting. Called after the package turned its default cache on, it turns that
+    off again (JAX's setting back to no cache); a cache the user configured is left alone.
+    """
+    import jax
+
+    if _default_cache["path"] is not None and jax.config.jax_compilation_cache_dir == _default_cache["path"]:
+        from jax._src import compilation_cache
+
+        jax.config.update("jax_compilation_cache_dir", None)
+        compilation_cache.reset_cache()
+    _default_cache.update(decided=True, path=None)
+
+
+def use_default_compilation_cache() -> str | None:
+    """Use a persistent compilation cache for the package's programs unless the user opted out (once).
+
+    Called by the entry points (:func:`sfm_jax.factorize`, :func:`sfm_jax.lowrank.low_rank`, ...): the first
+    call in a process decides, the others return at once. Opt-out, and what it changes:
+
+    * ``SFM_JAX_CACHE=0`` (also ``off``, ``false``, ``no``) or :func:`disable_compilation_cache`: nothing
+      is changed, nothing is written.
+    * a cache the user configured (``jax_compilation_cache_dir``, e.g. ``JAX_COMPILATION_CACHE_DIR``) is
+      used as it is: nothing is changed.
+    * otherwise JAX's ``jax_compilation_cache_dir`` is set, for the rest of the process, to
+      :func:`default_cache_dir` (``$SFM_JAX_CACHE``, ``$XDG_CACHE_HOME/sfm_jax/jax`` or
+      ``~/.cache/sfm_jax/jax``), announced once on the ``sfm_jax`` logger (INFO). This is the one process
+      setting an entry point changes: a cache only stores compiled programs, keyed by their HLO, compile
+      options and the jax/jaxlib versions, so it never changes a result; JAX's thresholds for what is
+      stored are left at their defaults. An unwritable directory means no cache (logged), not an error.
+
+    Returns:
+        The cache directory in use, or None.
+    """
+    if _default_cache["decided"]:
+        return _default_cache["path"]
+    import logging
+
+    import jax
+
+    _default_cache["decided"] = True
+    if os.environ.get("SFM_JAX_CACHE", "").lower() in CACHE_OFF:
+        return None
+    configured = jax.config.jax_compilation_cache_dir
+    if configured:
+        _default_cache["path"] = configured
+        return configured
+    path = default_cache_dir()
+    log = logging.getLogger("sfm_jax")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as err:
+        log.warning("sfm_jax: no persistent compilation cache (%s)", err)
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    _default_cache["path"] = path
+    log.info("sfm_jax: JAX's persistent compilation cache is at %s (SFM_JAX_CACHE=0 turns it off)", path)
     return path
 
 

@@ -1,4 +1,4 @@
-"""sfm_jax.runtime: process-wide settings are opt-in (the CLI opts in; solving never does)."""
+"""sfm_jax.runtime: the OpenBLAS threads are opt-in (the CLI opts in); the compilation cache is opt-out."""
 
 import sfm_jax as sj
 from sfm_jax import cli, runtime
@@ -51,3 +51,55 @@ def test_cpu_compiler_options_are_accepted_here_and_change_no_result(monkeypatch
     assert np.array_equal(tuned.mask, plain.mask)
     assert tuned.mask.sum() > 100
     np.testing.assert_allclose(tuned.pixels[tuned.mask], plain.pixels[plain.mask], atol=1e-3)
+
+
+_CACHE_CHILD = r"""
+import json, os, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+if sys.argv[1] == "user":
+    jax.config.update("jax_compilation_cache_dir", os.environ["USER_DIR"])
+import sfm_jax as sj
+from sfm_jax import runtime
+if sys.argv[1] == "disabled":
+    runtime.disable_compilation_cache()
+ex = sj.data.load_example()
+sj.factorize(ex.normalized(fill=0.0), "paraperspective", mask=ex.mask, num_starts=1, throw=False)
+print(json.dumps({"dir": jax.config.jax_compilation_cache_dir}))
+"""
+
+
+def _cache_child(mode, tmp_path, **env):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    full = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "SFM_JAX_CACHE")}
+    full.update(env, XDG_CACHE_HOME=str(tmp_path / "xdg"), PYTHONPATH=str(root))
+    out = subprocess.run(
+        [sys.executable, "-c", _CACHE_CHILD, mode],
+        env=full,
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])["dir"]
+
+
+def test_entry_points_use_a_cache_under_xdg_unless_opted_out(tmp_path):
+    """The default cache is in $XDG_CACHE_HOME/sfm_jax/jax; SFM_JAX_CACHE=0 and
+    disable_compilation_cache() leave JAX's setting alone; a user's own cache directory is respected."""
+    import os
+
+    default = _cache_child("default", tmp_path)
+    assert default == str(tmp_path / "xdg" / "sfm_jax" / "jax")
+    assert os.path.isdir(default)
+    assert _cache_child("default", tmp_path, SFM_JAX_CACHE="0") is None
+    assert _cache_child("disabled", tmp_path) is None
+    user = str(tmp_path / "mine")
+    assert _cache_child("user", tmp_path, USER_DIR=user) == user

@@ -23,6 +23,7 @@ from .._checks import (
 from .._results import RESULTS, raise_if_failed
 from ..camera import measurement_matrix
 from ..reconstruction import Reconstruction
+from ..runtime import use_default_compilation_cache
 from ._metric_step import RANK_RTOL, UNIQUE_RTOL, _from_affine_factors
 from ._missing import _factorize_missing
 from ._svd import _rank3, register
@@ -93,12 +94,16 @@ def factorize(
         corrected), ``nonfinite``, or a code of the low-rank fit. Degenerate data give a finite
         reconstruction with such a code, never NaN marked successful.
 
+    Uses a persistent compilation cache unless opted out (``SFM_JAX_CACHE=0``; see
+    :func:`sfm_jax.runtime.use_default_compilation_cache`).
+
     Raises:
         ValueError: for tracks not of shape (F, P, 2) with F >= 3 and P >= 4, non-finite tracks (when
             concrete and no mask is given), all points identical, an unknown ``model``, or a mask /
             weights of the wrong shape.
     """
     check_option("factorize", "model", model, MODELS_AFFINE)
+    use_default_compilation_cache()
     if mask is None and weights is None:
         if lowrank_kwargs:
             raise ValueError(

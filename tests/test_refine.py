@@ -341,27 +341,62 @@ def test_bad_static_input_raises():
 
 
 def test_implicit_gradient_matches_finite_differences():
+    """The implicit gradient against Richardson-extrapolated central differences, tolerance from both.
+
+    The step and the tolerance come from the computation, not from one machine: ``nu``, the noise of where
+    the solver stops, is measured at every evaluation point as the spread of f between two inits that reach
+    the same optimum; a central difference at step h then carries a noise of at most ``nu / h`` and a
+    truncation of ``c h**2``.
+    Richardson's ``(4 D(h/2) - D(h)) / 3`` removes the h**2 term; what is left is bounded by the size of
+    that correction, ``|D(h/2) - D(h)| / 3``, plus ``3 nu / h`` of noise. h is chosen well above the noise
+    (at h = 1e-6 the difference sat below it, and its error differed between CPUs).
+    """
     scene = _scene(seed=20, noise=2e-3, nF=5, nP=8)
     init = _perturbed(scene, seed=21)
     weights = jnp.asarray(np.random.default_rng(3).normal(size=(8, 3)))
 
-    def f(tracks):
-        rec = sj.refine(tracks, init, rtol=1e-14, atol=1e-14, try_mirror=False, throw=False)
-        return jnp.sum(weights * rec.points) + jnp.sum(rec.depths)
+    def f_from(start):
+        def f(tracks):
+            rec = sj.refine(tracks, start, rtol=1e-14, atol=1e-14, try_mirror=False, throw=False)
+            return jnp.sum(weights * rec.points) + jnp.sum(rec.depths)
 
+        return f
+
+    f, f_other = f_from(init), f_from(_perturbed(scene, seed=22))
     tracks = scene.tracks
     g = jax.grad(f)(tracks)
     assert np.all(np.isfinite(np.asarray(g)))
+    tiny = 8 * np.finfo(float).eps
     rng = np.random.default_rng(4)
-    eps = 1e-6
+    h = 3e-4
+
+    def richardson(d):
+        """Richardson's derivative along d and its error bound (truncation and stopping noise)."""
+        nu = [0.0]
+
+        def value(x):
+            a, b = float(f(x)), float(f_other(x))
+            nu[0] = max(nu[0], abs(a - b) + tiny * abs(a))  # where the solver stops, from two inits
+            return a
+
+        def central(step):
+            return (value(tracks + step * d) - value(tracks - step * d)) / (2 * step)
+
+        D1, D2 = central(h), central(h / 2)
+        return (4 * D2 - D1) / 3, abs(D2 - D1) / 3 + 3 * nu[0] / h
+
     for _ in range(3):
         d = jnp.asarray(rng.normal(size=tracks.shape))
-        fd = (f(tracks + eps * d) - f(tracks - eps * d)) / (2 * eps)
-        np.testing.assert_allclose(jnp.sum(g * d), fd, rtol=1e-4, atol=1e-6)
-    # forward mode through the same implicit derivative
+        estimate, bound = richardson(d)
+        exact = float(jnp.sum(g * d))
+        assert bound < 1e-3 * abs(exact)  # the check is sharp: noise and truncation are small here
+        assert abs(exact - estimate) <= 2 * bound, (exact, estimate, bound)
+    # forward mode through the same implicit derivative: its program stops the solver at its own iterate,
+    # so it agrees with reverse mode within the same bound as the finite difference
     d = jnp.asarray(rng.normal(size=tracks.shape))
     _, jvp = jax.jvp(f, (tracks,), (d,))
-    np.testing.assert_allclose(jvp, jnp.sum(g * d), rtol=1e-8)
+    _, bound = richardson(d)
+    assert abs(float(jvp) - float(jnp.sum(g * d))) <= 2 * bound
     # no host callback (eqx.error_if) in the differentiated programs, so that they persist in JAX's
     # compilation cache (sfm_jax/_adjoint.py; optimistix's own adjoint puts two in each)
     for program in (jax.grad(f), lambda t: jax.jvp(f, (t,), (d,))[1]):

@@ -87,6 +87,13 @@ CACHE_OFF = ("0", "off", "false", "no")
 _default_cache = {"decided": False, "path": None}
 
 
+def _configured_cache_dir() -> str | None:
+    """JAX's current ``jax_compilation_cache_dir`` (None or empty when no cache is configured)."""
+    import jax
+
+    return getattr(jax.config, "jax_compilation_cache_dir", None)
+
+
 def default_cache_dir() -> str:
     """The directory of the persistent compilation cache the package uses when none is configured.
 
@@ -118,7 +125,7 @@ def enable_compilation_cache(path: str | None = None, min_compile_time_secs: flo
     import jax
 
     if path is None:
-        path = jax.config.jax_compilation_cache_dir or default_cache_dir()
+        path = _configured_cache_dir() or default_cache_dir()
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_secs)
@@ -136,7 +143,7 @@ def disable_compilation_cache() -> None:
     """
     import jax
 
-    if _default_cache["path"] is not None and jax.config.jax_compilation_cache_dir == _default_cache["path"]:
+    if _default_cache["path"] is not None and _configured_cache_dir() == _default_cache["path"]:
         from jax._src import compilation_cache
 
         jax.config.update("jax_compilation_cache_dir", None)
@@ -173,7 +180,7 @@ def use_default_compilation_cache() -> str | None:
     _default_cache["decided"] = True
     if os.environ.get("SFM_JAX_CACHE", "").lower() in CACHE_OFF:
         return None
-    configured = jax.config.jax_compilation_cache_dir
+    configured = _configured_cache_dir()
     if configured:
         _default_cache["path"] = configured
         return configured

@@ -80,13 +80,13 @@ def _ours_worker(path, solver, cache, repeats=3):
         warnings.simplefilter("ignore")
         prob = sj.io.load_bal(path)
     t = time.perf_counter()
-    res = sj.bundle_adjust(prob, **OUR_OPTIONS[solver])
+    res = sj.bundle_adjust(prob, options=sj.LMOptions(**OUR_OPTIONS[solver]))
     jax.block_until_ready(res.problem.points)
     one_shot = time.perf_counter() - t
     steady, steady_cpu = [], []
     for _ in range(repeats):
         t, c = time.perf_counter(), time.process_time()
-        r = sj.bundle_adjust(prob, **OUR_OPTIONS[solver])
+        r = sj.bundle_adjust(prob, options=sj.LMOptions(**OUR_OPTIONS[solver]))
         jax.block_until_ready(r.problem.points)
         steady.append(time.perf_counter() - t)
         steady_cpu.append(time.process_time() - c)
@@ -121,7 +121,7 @@ def _second_process_worker(path, solver, cache):
         warnings.simplefilter("ignore")
         prob = sj.io.load_bal(path)
     t = time.perf_counter()
-    res = sj.bundle_adjust(prob, **OUR_OPTIONS[solver])
+    res = sj.bundle_adjust(prob, options=sj.LMOptions(**OUR_OPTIONS[solver]))
     jax.block_until_ready(res.problem.points)
     return {"second_process_s": time.perf_counter() - t, "loadavg": os.getloadavg()}
 
@@ -143,7 +143,10 @@ def _scale_worker(num_obs):
     )
     t_gen = time.perf_counter() - t
     opts: dict[str, Any] = dict(
-        linear_solver="pcg", fixed=("f", "cx", "cy"), max_steps=3, throw=False, rtol=0.0, atol=0.0, xtol=0.0
+        options=sj.LMOptions(linear_solver="pcg", rtol=0.0, atol=0.0, xtol=0.0),
+        fixed=("f", "cx", "cy"),
+        max_steps=3,
+        throw=False,
     )
     t = time.perf_counter()
     lay = analyze(init, pairs=False)

@@ -13,8 +13,8 @@ Each (solver, size) runs in a fresh subprocess (peak RSS is that process's ``ru_
 runs use JAX's persistent compilation cache in a fresh directory per benchmark run, so the first process
 compiles from cold and a second process on the same shapes reports the cached one-shot time). Times:
 ``one_shot`` = first call in the process (compile + solve), ``steady`` = best of ``--repeats`` calls after
-it, ``compile`` = one_shot - steady. Final costs are compared in normalized units (eq. 43, sum of squares);
-Ceres' ``0.5 sum r_px^2`` is converted.
+it, ``compile`` = one_shot - steady. Final costs are compared in normalized units as ``0.5 sum r^2`` (the
+engine's and Ceres' convention, half of eq. 43); Ceres' pixel cost is converted.
 
 Usage::
 
@@ -174,8 +174,8 @@ def run_scipy(F, P, repeats):
         "compile_s": 0.0,
         "iterations": int(sol.njev),
         "function_evaluations": int(sol.nfev),
-        "initial_cost": float(np.sum(residual(x0) ** 2)),
-        "final_cost": float(2 * sol.cost),
+        "initial_cost": float(0.5 * np.sum(residual(x0) ** 2)),
+        "final_cost": float(sol.cost),
         "rms_px": float(np.sqrt(np.mean(sol.fun**2)) * float(scene.focal_px)),
         "result": str(sol.success),
     }
@@ -248,8 +248,8 @@ def run_ceres(F, P, repeats, threads):
         "iterations": int(iters),
         "accepted": int(getattr(ceres_summary, "num_successful_steps", -1)),
         "rejected": int(getattr(ceres_summary, "num_unsuccessful_steps", -1)),
-        "initial_cost": 2.0 * initial / f**2 if initial_cost is None else initial_cost,
-        "final_cost": 2.0 * final / f**2,
+        "initial_cost": initial / f**2 if initial_cost is None else initial_cost,
+        "final_cost": final / f**2,
         "rms_px": float(np.sqrt(2.0 * final / (2 * F * P))),
         "threads": threads,
         "result": str(getattr(ceres_summary, "termination_type", "?")),

@@ -1,10 +1,11 @@
 """sfm_jax: differentiable structure from motion in JAX.
 
-Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the function
-:func:`sfm_jax.refinement.refine`), ``sj.reject_outliers``, ``sj.project``,
+Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine``, ``sj.bundle_adjust`` (with
+their shared engine options ``sj.LMOptions``), ``sj.reject_outliers, ``sj.project``,
 ``sj.measurement_matrix``, ``sj.normalize_tracks``; topic modules ``sj.synthetic``, ``sj.metrics``,
 ``sj.uniqueness``, ``sj.flow``, ``sj.sensitivity``, ``sj.studies``, ``sj.plotting``, ``sj.io``,
-``sj.runtime`` (opt-in process settings: compilation cache, BLAS threads).
+``sj.runtime`` (opt-in process settings: compilation cache, BLAS threads), ``sj.solve`` (the
+Levenberg-Marquardt engine).
 """
 
 from importlib.metadata import PackageNotFoundError as _PackageNotFoundError
@@ -24,14 +25,10 @@ from . import metric as metric
 from . import metrics as metrics
 from . import pipeline as pipeline
 from . import plotting as plotting  # matplotlib is imported when a figure is first drawn
-
-# The deprecated module sfm_jax.refine is imported first (binding the package attribute to it); the
-# attribute is rebound to the function below, and a later `import sfm_jax.refine` finds the module in
-# sys.modules and leaves the attribute alone.
-from . import refine as _refine_module  # noqa: F401, I001
 from . import rotations as rotations
 from . import runtime as runtime
 from . import sensitivity as sensitivity
+from . import solve as solve
 from . import studies as studies
 from . import synthetic as synthetic
 from . import tracking as tracking
@@ -52,9 +49,9 @@ from .outliers import reject_outliers as reject_outliers
 from .pipeline import RobustReconstruction as RobustReconstruction
 from .pipeline import reconstruct_robust as reconstruct_robust
 from .reconstruction import Reconstruction as Reconstruction
-from .reconstruction import SolverStats as SolverStats
-from .refinement import RefineStats as RefineStats
 from .refinement import refine as refine
+from .solve import LMOptions as LMOptions
+from .solve import SolverStats as SolverStats
 
 try:
     __version__ = _version("sfm-jax")

@@ -1,7 +1,7 @@
 """Readable text for result objects (``summary()`` and ``repr``): numbers with their units.
 
 Private helpers shared by :class:`~sfm_jax.reconstruction.Reconstruction`,
-:class:`~sfm_jax.refinement.RefineStats` and :class:`~sfm_jax.metrics.Errors`. They look at concrete
+:class:`~sfm_jax.SolverStats` and :class:`~sfm_jax.metrics.Errors`. They look at concrete
 values only; under tracing the objects fall back to equinox's field-by-field ``repr``.
 """
 

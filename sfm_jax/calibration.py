@@ -77,9 +77,9 @@ def estimate_focal(
 
     from . import factorization
     from . import refinement as refine_mod
+    from .bundle._adjust import bundle_adjust
     from .bundle._covariance import intrinsics_covariance
     from .bundle._problem import make_problem
-    from .bundle._solve import bundle_adjust
 
     pix = np.asarray(tracks.pixels)[np.asarray(tracks.mask)]
     lo, hi = pix.min(axis=0), pix.max(axis=0)

@@ -24,16 +24,21 @@ solvers once. A masked-out feature keeps its slot in ``points`` (its coordinates
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Bool, Float
 
-from ._checks import check_tracks
+from ._checks import check_mask, check_tracks
+from ._results import raise_if_failed
 from .factorization import factorize
 from .outliers import reject_outliers
 from .reconstruction import Reconstruction
 from .refinement import refine as _refine
+from .refinement._refine import Method
+from .solve import LMOptions, Loss
 
 __all__ = ["RobustReconstruction", "reconstruct_robust"]
 
@@ -65,7 +70,11 @@ def reconstruct_robust(
     rounds: int = 2,
     factor: float = 2.0,
     refine: bool = True,
-    refine_kwargs: dict | None = None,
+    method: Method = "joint",
+    loss: Loss = "squared",
+    loss_scale: float | None = None,
+    options: LMOptions | None = None,
+    throw: bool = False,
     **lowrank_kwargs,
 ) -> RobustReconstruction:
     """Factorize, then ``rounds`` times: reject outliers (section 7.1), re-factorize and refine.
@@ -83,12 +92,17 @@ def reconstruct_robust(
         factor: the rejection factor of :func:`sfm_jax.reject_outliers` (the paper used 2).
         refine: refine each re-factorization under full perspective (section 5); the rejection of the
             next round then uses the refined reconstruction.
-        refine_kwargs: keyword arguments for :func:`sfm_jax.refine` (``method``, ``loss``, ...).
+        method: :func:`sfm_jax.refine`'s ``method``.
+        loss: :func:`sfm_jax.refine`'s robust ``loss`` (e.g. ``"huber"`` on real tracks).
+        loss_scale: :func:`sfm_jax.refine`'s ``loss_scale``.
+        options: the refinement engine's tuning (:class:`sfm_jax.LMOptions`).
+        throw: raise when the final reconstruction is not successful, as :func:`sfm_jax.refine` does
+            (a ``ResultError`` when called eagerly, at run time under a user's ``jit``); with False
+            (default) nothing is raised on numerical outcomes: inspect ``reconstruction.result``.
         **lowrank_kwargs: passed to :func:`sfm_jax.factorize` (``num_starts``, ``key``, ...).
 
     Returns:
-        A :class:`RobustReconstruction`. Nothing is raised on numerical outcomes: inspect
-        ``reconstruction.result``.
+        A :class:`RobustReconstruction`.
 
     Raises:
         ValueError: for tracks or a mask of the wrong shape, or ``rounds`` < 0.
@@ -99,21 +113,17 @@ def reconstruct_robust(
     F, P = arr.shape[:2]
     observed = jnp.all(jnp.isfinite(arr), axis=-1)
     if mask is not None:
-        mask = jnp.asarray(mask)
-        if mask.shape != (F, P):
-            raise ValueError(
-                f"`reconstruct_robust(mask=...)` must have shape ({F}, {P}); got {tuple(mask.shape)}"
-            )
-        observed = observed & mask.astype(bool)
+        observed = observed & check_mask("reconstruct_robust", mask, (F, P))
     filled = jnp.where(observed[..., None], arr, 0.0)
-    refine_kwargs = dict(refine_kwargs or {})
-    refine_kwargs.setdefault("throw", False)
+    refine_kw: dict[str, Any] = dict(
+        method=method, loss=loss, loss_scale=loss_scale, options=options, throw=False
+    )
 
     def solve(m):
         rec = factorize(filled, model, mask=m, weights=weights, throw=False, **lowrank_kwargs)
         if not refine:
             return rec, rec
-        return rec, _refine(filled, rec, mask=m, **refine_kwargs)
+        return rec, _refine(filled, rec, mask=m, **refine_kw)
 
     m = observed
     initial = factorize(filled, model, mask=m, weights=weights, throw=False, **lowrank_kwargs)
@@ -127,7 +137,7 @@ def reconstruct_robust(
         keep = new_keep
         m = observed & keep[None, :]
         fact, latest = solve(m)
-    return RobustReconstruction(
+    out = RobustReconstruction(
         reconstruction=latest,
         factorization=fact,
         initial=initial,
@@ -135,3 +145,4 @@ def reconstruct_robust(
         mask=m,
         rejected=jnp.asarray(rejected, jnp.int32).reshape(rounds),
     )
+    return raise_if_failed(out, latest.result, throw, where="reconstruct_robust")

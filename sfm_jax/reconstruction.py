@@ -6,20 +6,9 @@ import equinox as eqx
 import jax
 
 from ._results import RESULTS
+from .solve import AbstractStats, SolverStats
 
 __all__ = ["Reconstruction", "SolverStats"]
-
-
-class SolverStats(eqx.Module):
-    """Base class of the statistics an iterative solver attaches to its result (``Reconstruction.stats``).
-
-    Subclasses hold the solver's counters and costs as array fields (batched under ``jax.vmap``), e.g.
-    :class:`sfm_jax.refine.RefineStats`. Closed-form solvers (factorization) attach none.
-    """
-
-    def summary(self) -> str:
-        """One line for :meth:`Reconstruction.summary`; subclasses give their counters and costs."""
-        return type(self).__name__
 
 
 class Reconstruction(eqx.Module):
@@ -67,9 +56,8 @@ class Reconstruction(eqx.Module):
     It explains affine data exactly as well; the pair is ordered so that ``self`` explains the tracks
     better under full perspective (the tie is broken at close range; far away the pair is a genuine
     ambiguity)."""
-    stats: SolverStats | None = None
-    """Solver statistics: a :class:`sfm_jax.refine.RefineStats` (a :class:`SolverStats`) on results of
-    ``refine``, else None."""
+    stats: AbstractStats | None = None
+    """Solver statistics: a :class:`sfm_jax.SolverStats` on results of ``refine``, else None."""
 
     def summary(self) -> str:
         """A few lines: model, sizes, result, depths (first frame's = 1), mirror, refinement statistics."""

@@ -1,20 +1,27 @@
 """Process-wide settings (compilation cache, OpenBLAS threads) and the hot programs' compile options.
 
-Nothing here runs on import or as a side effect of solving: the two settings change the whole process (JAX
-configuration, a shared library's thread pool), so the caller opts in; the command line and the benchmarks
-call both. :func:`cpu_compiler_options` only concerns the programs that the package compiles itself.
+Nothing here runs on import: the two process settings change the whole process (JAX configuration, a shared
+library's thread pool), so the caller opts in; the command line and the benchmarks call both. The solvers
+that factorise through LAPACK (``refine``, ``bundle_adjust``) scope the BLAS threads for their call with
+:func:`scoped_blas_threads`, which restores the previous counts after, as threadpoolctl's context does.
+:func:`cpu_compiler_options` only concerns the programs that the package compiles itself.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import glob
 import os
+import threading
+from collections.abc import Iterator
 
 __all__ = [
     "enable_compilation_cache",
     "limit_blas_threads",
+    "blas_threads",
+    "scoped_blas_threads",
     "CPU_COMPILER_OPTIONS",
     "cpu_compiler_options",
     "jit_with_cpu_options",
@@ -24,7 +31,7 @@ __all__ = [
 #: jaxlib 0.10's XLA:CPU hands reductions and some dots to YNNPACK library fusions, which on these programs'
 #: many small reductions (per-feature window sums, the LM model decrease) cost more than they save: without
 #: them one LM step on BAL problem-49 took 3-12% less CPU and a 15 x 15 / 3-level hotel track 12-16% less
-#: wall time, in interleaved A/Bs (benchmarks/results/bundle_ideas_precision.md, benchmarks/README.md).
+#: wall time, in interleaved A/Bs (benchmarks/README.md).
 CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
@@ -99,12 +106,76 @@ def enable_compilation_cache(path: str | None = None, min_compile_time_secs: flo
     return path
 
 
-def limit_blas_threads(n: int | None = None) -> int:
-    """Set the thread count of the OpenBLAS that JAX's CPU LAPACK calls use (scipy's bundled OpenBLAS).
+@functools.cache
+def _openblas() -> tuple:
+    """``(set, get)`` thread-count functions of each scipy-bundled OpenBLAS (loaded once; empty without)."""
+    try:
+        import scipy
+    except ImportError:  # pragma: no cover
+        return ()
+    base = os.path.dirname(scipy.__file__)
+    found = []
+    for lib in sorted(glob.glob(base + ".libs/libscipy_openblas*.so*")):
+        try:
+            handle = ctypes.CDLL(lib)
+        except OSError:  # pragma: no cover
+            continue
+        for suffix in ("", "64_"):
+            set_fn = getattr(handle, "scipy_openblas_set_num_threads" + suffix, None)
+            get_fn = getattr(handle, "scipy_openblas_get_num_threads" + suffix, None)
+            if set_fn is not None and get_fn is not None:
+                found.append((set_fn, get_fn))
+                break
+    return tuple(found)
 
-    XLA:CPU runs Cholesky and LU through scipy's LAPACK; on a loaded machine its OpenBLAS threads
-    collapse (a 360 x 360 Cholesky took 0.5 s with 2 threads under load, 1 ms with one). Opt-in: the
-    ``sfm-jax`` command line and the benchmarks call it; :func:`sfm_jax.refine` does not.
+
+def _default_threads(n: int | None) -> int:
+    return int(os.environ.get("SFM_JAX_BLAS_THREADS", "1")) if n is None else int(n)
+
+
+def blas_threads() -> tuple[int, ...]:
+    """The current thread count of each OpenBLAS that JAX's CPU LAPACK calls use (empty without scipy)."""
+    return tuple(int(get()) for _, get in _openblas())
+
+
+_SCOPE_LOCK = threading.RLock()
+
+
+@contextlib.contextmanager
+def scoped_blas_threads(n: int | None = None) -> Iterator[None]:
+    """Limit the OpenBLAS threads of JAX's CPU LAPACK calls for a block, and restore them after.
+
+    XLA:CPU runs Cholesky and LU through scipy's OpenBLAS, whose threads compete with XLA's own: on 2 cores
+    a BAL problem-49 Cholesky solve took 0.69 s with one OpenBLAS thread and 1.25 s with its default two
+    (benchmarks/bundle.py). ``refine`` and ``bundle_adjust`` run inside this context and wait for their
+    result before leaving it, so that the whole solve runs with the limit and no process setting is left
+    changed (threadpoolctl's ``threadpool_limits`` scopes the same way). Under a user's ``jit`` the call
+    only traces; the compiled program then runs with the process's setting.
+
+    Args:
+        n: the thread count inside the block; default ``$SFM_JAX_BLAS_THREADS``, else 1.
+    """
+    libs = _openblas()
+    n = _default_threads(n)
+    with _SCOPE_LOCK:
+        before = [int(get()) for _, get in libs]
+        for (set_fn, _), count in zip(libs, before, strict=True):
+            if count != n:
+                set_fn(n)
+        try:
+            yield
+        finally:
+            for (set_fn, get_fn), count in zip(libs, before, strict=True):
+                if int(get_fn()) != count:
+                    set_fn(count)
+
+
+def limit_blas_threads(n: int | None = None) -> int:
+    """Set the thread count of the OpenBLAS that JAX's CPU LAPACK calls use, for the whole process.
+
+    For the command line and scripts (``refine`` and ``bundle_adjust`` already scope the limit to their
+    call, :func:`scoped_blas_threads`): on a loaded machine OpenBLAS threads collapse (a 360 x 360
+    Cholesky took 0.5 s with 2 threads under load, 1 ms with one).
 
     Args:
         n: the thread count; default ``$SFM_JAX_BLAS_THREADS``, else 1.
@@ -112,23 +183,7 @@ def limit_blas_threads(n: int | None = None) -> int:
     Returns:
         The number of libraries whose thread count was set (0 without scipy).
     """
-    if n is None:
-        n = int(os.environ.get("SFM_JAX_BLAS_THREADS", "1"))
-    count = 0
-    try:
-        import scipy
-    except ImportError:  # pragma: no cover
-        return 0
-    base = os.path.dirname(scipy.__file__)
-    for lib in glob.glob(base + ".libs/libscipy_openblas*.so*"):
-        try:
-            handle = ctypes.CDLL(lib)
-        except OSError:  # pragma: no cover
-            continue
-        for name in ("scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_"):
-            fn = getattr(handle, name, None)
-            if fn is not None:
-                fn(int(n))
-                count += 1
-                break
-    return count
+    n = _default_threads(n)
+    for set_fn, _ in _openblas():
+        set_fn(n)
+    return len(_openblas())

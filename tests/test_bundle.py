@@ -24,7 +24,7 @@ from sfm_jax.bundle import (
     synthetic_sequence,
 )
 from sfm_jax.reconstruction import Reconstruction
-from sfm_jax.refinement import RefineStats
+from sfm_jax.solve import LMOptions, SolverStats
 
 BAL = Path(__file__).parent / "data" / "bal-ladybug-problem-49-7776-pre-shrink-1800.txt"
 
@@ -74,17 +74,19 @@ def test_reaches_ceres_optimum_on_shrink_1800():
     assert int(res.stats.num_steps) <= 20
     np.testing.assert_allclose(res.stats.final_cost, cost(res.problem), rtol=1e-10)
     # the PCG solver reaches the same optimum
-    pcg = bundle_adjust(prob, linear_solver="pcg")
+    pcg = bundle_adjust(prob, options=LMOptions(linear_solver="pcg"))
     assert float(pcg.stats.final_cost) <= 2945.24 * (1 + 1e-4)
     assert int(pcg.stats.cg_iterations) > 0
     # and so does PCG with float32 point-elimination products (costs and steps still in float64)
-    pcg32 = bundle_adjust(prob, linear_solver="pcg", schur_precision="float32")
+    pcg32 = bundle_adjust(prob, options=LMOptions(linear_solver="pcg", schur_precision="float32"))
     assert float(pcg32.stats.final_cost) <= 2945.24 * (1 + 1e-4)
     assert pcg32.problem.points.dtype == jnp.float64
-    chol32 = bundle_adjust(prob, linear_solver="cholesky", schur_precision="float32")
+    chol32 = bundle_adjust(prob, options=LMOptions(linear_solver="cholesky", schur_precision="float32"))
     assert float(chol32.stats.final_cost) <= 2945.24 * (1 + 1e-4)
     # and with float32 Jacobian blocks as well (the fastest configuration on problem-49)
-    fast = bundle_adjust(prob, linear_solver="pcg", schur_precision="float32", jacobian_precision="float32")
+    fast = bundle_adjust(
+        prob, options=LMOptions(linear_solver="pcg", schur_precision="float32", jacobian_precision="float32")
+    )
     assert fast.result == RESULTS.successful
     assert float(fast.stats.final_cost) <= 2945.24 * (1 + 1e-4)
     np.testing.assert_allclose(fast.stats.final_cost, cost(fast.problem), rtol=1e-10)
@@ -125,7 +127,9 @@ def _recon(R, t, S):
 
 def test_agrees_with_dense_refine_on_fully_visible_data():
     truth, init = synthetic_sequence(6, 40, camera_model="normalized", noise_px=1e-3, perturb=0.02, seed=3)
-    res = bundle_adjust(init, rtol=1e-14, atol=1e-16, xtol=1e-14, max_steps=200, throw=False)
+    res = bundle_adjust(
+        init, options=LMOptions(rtol=1e-14, atol=1e-16, xtol=1e-14), max_steps=200, throw=False
+    )
     assert res.result in (RESULTS.successful, RESULTS.not_converged)
     F, P = 6, 40
     tracks = jnp.zeros((F, P, 2)).at[init.camera_index, init.point_index].set(init.observations)
@@ -133,16 +137,14 @@ def test_agrees_with_dense_refine_on_fully_visible_data():
         tracks,
         _recon(init.rotations, init.positions, init.points),
         try_mirror=False,
-        rtol=1e-14,
-        atol=1e-16,
-        xtol=1e-14,
+        options=LMOptions(rtol=1e-14, atol=1e-16, xtol=1e-14),
         max_steps=200,
         throw=False,
     )
-    # refine's cost is sum |e|^2 (eq. 43); bundle_adjust's is half of it
-    assert isinstance(ref.stats, RefineStats)
-    np.testing.assert_allclose(2 * res.stats.final_cost, ref.stats.final_cost, rtol=1e-9)
-    np.testing.assert_allclose(2 * res.stats.initial_cost, ref.stats.initial_cost, rtol=1e-12)
+    # one engine, one cost convention: 0.5 sum |e|^2 in both
+    assert isinstance(ref.stats, SolverStats) and isinstance(res.stats, SolverStats)
+    np.testing.assert_allclose(res.stats.final_cost, ref.stats.final_cost, rtol=1e-9)
+    np.testing.assert_allclose(res.stats.initial_cost, ref.stats.initial_cost, rtol=1e-12)
 
 
 @pytest.mark.parametrize("solver", ["pcg", "cholesky"])
@@ -152,9 +154,11 @@ def test_float32_schur_products_reach_the_float64_optimum(solver):
     _, init = synthetic_sequence(
         10, 150, track_length=(3, 7), camera_model="radial", shared=False, perturb=0.02, seed=4
     )
-    kw: dict[str, Any] = dict(linear_solver=solver, fixed=("cx", "cy", "k2"), rtol=1e-12, max_steps=60)
-    r64 = bundle_adjust(init, **kw)
-    r32 = bundle_adjust(init, schur_precision="float32", **kw)
+    kw: dict[str, Any] = dict(fixed=("cx", "cy", "k2"), max_steps=60)
+    r64 = bundle_adjust(init, options=LMOptions(linear_solver=solver, rtol=1e-12), **kw)
+    r32 = bundle_adjust(
+        init, options=LMOptions(linear_solver=solver, rtol=1e-12, schur_precision="float32"), **kw
+    )
     assert r32.result == RESULTS.successful
     assert (int(r32.stats.cg_iterations) > 0) == (solver == "pcg")
     np.testing.assert_allclose(r32.stats.final_cost, r64.stats.final_cost, rtol=1e-8)
@@ -177,11 +181,12 @@ def test_float32_jacobian_blocks_reach_the_float64_optimum(solver, shared, loss)
         10, 150, track_length=(3, 7), camera_model="radial", shared=shared, perturb=0.02, seed=4
     )
     # (one shared focal length converges slowly in both precisions: 70 to 100 steps at rtol=1e-12)
-    kw: dict[str, Any] = dict(
-        linear_solver=solver, fixed=("cx", "cy", "k2"), rtol=1e-12, max_steps=150, loss=loss
+    kw: dict[str, Any] = dict(fixed=("cx", "cy", "k2"), max_steps=150, loss=loss)
+    r64 = bundle_adjust(init, options=LMOptions(linear_solver=solver, rtol=1e-12), **kw)
+    fast = LMOptions(
+        linear_solver=solver, rtol=1e-12, schur_precision="float32", jacobian_precision="float32"
     )
-    r64 = bundle_adjust(init, **kw)
-    r32 = bundle_adjust(init, schur_precision="float32", jacobian_precision="float32", **kw)
+    r32 = bundle_adjust(init, options=fast, **kw)
     assert r32.result == RESULTS.successful
     assert r32.problem.points.dtype == jnp.float64
     np.testing.assert_allclose(r32.stats.final_cost, r64.stats.final_cost, rtol=1e-8)
@@ -193,7 +198,7 @@ def test_float32_jacobian_blocks_reach_the_float64_optimum(solver, shared, loss)
 def test_jacobian_precision_is_checked():
     _, init = synthetic_sequence(4, 30, track_length=(2, 4), camera_model="bal", seed=1)
     with pytest.raises(ValueError, match="jacobian_precision"):
-        bundle_adjust(init, jacobian_precision="float16")
+        bundle_adjust(init, options=LMOptions(jacobian_precision="float16"))  # pyright: ignore[reportArgumentType]
 
 
 # ----------------------------------------------------------------------------------- recovering the truth
@@ -225,9 +230,9 @@ def test_bad_input_raises_naming_the_argument():
     with pytest.raises(ValueError, match="fixed=.*must name intrinsics.*got \\['cx'\\]"):
         bundle_adjust(prob, fixed=("cx",))
     with pytest.raises(ValueError, match="linear_solver"):
-        bundle_adjust(prob, linear_solver="qr")
+        bundle_adjust(prob, options=LMOptions(linear_solver="qr"))  # pyright: ignore[reportArgumentType]
     with pytest.raises(ValueError, match="schur_precision"):
-        bundle_adjust(prob, linear_solver="pcg", schur_precision="float16")
+        bundle_adjust(prob, options=LMOptions(linear_solver="pcg", schur_precision="float16"))  # pyright: ignore[reportArgumentType]
     with pytest.raises(ValueError, match="camera_model"):
         bundle_adjust(prob, camera_model="fisheye")
     with pytest.raises(ValueError, match="intrinsics=.*must have shape \\(49, 5\\) or \\(5,\\)"):
@@ -246,7 +251,7 @@ def test_nonfinite_start_is_reported_not_raised_with_throw_false():
     # same shapes and options as test_agrees_with_dense_refine: the compiled solve is reused
     truth, init = synthetic_sequence(6, 40, camera_model="normalized", noise_px=1e-3, perturb=0.02, seed=3)
     bad = dataclasses.replace(init, points=init.points.at[0, 0].set(jnp.nan))
-    opts: dict[str, Any] = dict(rtol=1e-14, atol=1e-16, xtol=1e-14, max_steps=200)
+    opts: dict[str, Any] = dict(options=LMOptions(rtol=1e-14, atol=1e-16, xtol=1e-14), max_steps=200)
     res = bundle_adjust(bad, throw=False, **opts)
     assert res.result == RESULTS.nonfinite
     with pytest.raises(Exception, match="non-finite"):
@@ -303,7 +308,9 @@ def test_implicit_gradient_through_the_optimum():
     """d(final cost)/d(observations) = -(predicted - observed) at the optimum (envelope theorem), and the
     refined points' derivative matches finite differences of the solve."""
     truth, init = synthetic_sequence(4, 12, camera_model="normalized", noise_px=1e-3, perturb=0.01, seed=5)
-    opts: dict[str, Any] = dict(rtol=1e-14, atol=1e-16, xtol=1e-14, max_steps=100, throw=False)
+    opts: dict[str, Any] = dict(
+        options=LMOptions(rtol=1e-14, atol=1e-16, xtol=1e-14), max_steps=100, throw=False
+    )
 
     def final_cost(obs):
         return bundle_adjust(dataclasses.replace(init, observations=obs), **opts).stats.final_cost
@@ -325,7 +332,7 @@ def test_implicit_gradient_through_the_optimum():
     # brings a two-point difference below ~1.5e-6 (its truncation h^2 |f'''| / 6 is ~800 h^2 here). The
     # five-point stencil at h = 1e-4 has noise <= (8 + 8 + 1 + 1) delta / (12 h) = 1.5 delta / h ~ 5e-7 and
     # truncation h^4 |f^(5)| / 30 ~ 3e-9 (5e-8 measured at h = 2e-4): a total below 1e-6.
-    opts = dict(opts, rtol=0.0, atol=0.0)
+    opts = dict(opts, options=LMOptions(rtol=0.0, atol=0.0, xtol=1e-14))
     v = jnp.zeros_like(init.observations).at[3, 0].set(1.0)
     _, jv = jax.jvp(reprojection, (init.observations,), (v,))
     h = 1e-4
@@ -353,27 +360,18 @@ def test_robust_loss_resists_an_outlier():
     assert float(np.linalg.norm(e_hub[5])) > 40.0
 
 
-@pytest.mark.parametrize(
-    "name, module",
-    [("refine_sparse", "refinement"), ("estimate_focal", "calibration"), ("FocalEstimate", "calibration")],
-)
-def test_moved_names_still_resolve_with_a_deprecation_warning(name, module):
-    import importlib
-
-    with pytest.warns(DeprecationWarning, match=f"sj.bundle.{name}"):
-        old = getattr(sj.bundle, name)
-    assert old is getattr(importlib.import_module(f"sfm_jax.{module}"), name)
-    with pytest.raises(AttributeError, match="no attribute"):
-        _ = sj.bundle.no_such_name
+def test_no_deprecated_names():
+    for name in ("refine_sparse", "estimate_focal", "FocalEstimate", "BundleStats"):
+        assert not hasattr(sj.bundle, name)
 
 
 @pytest.mark.parametrize("chunk", [None, 40])
 def test_reduced_matrix_is_the_dense_schur_complement(monkeypatch, chunk):
     # the explicit reduced camera system (pair-table products, one per bucket or in chunks with a
     # remainder) against the Schur complement of a dense Jacobian assembled from the same blocks
-    from sfm_jax.bundle import _linear as ln
-    from sfm_jax.bundle import _reduced
-    from sfm_jax.bundle import _solve as so
+    from sfm_jax.bundle import _adjust
+    from sfm_jax.solve import _list_linearize as ln
+    from sfm_jax.solve import _list_reduced as _reduced
 
     if chunk is not None:
         monkeypatch.setattr(_reduced, "PAIR_CHUNK", chunk)
@@ -381,8 +379,8 @@ def test_reduced_matrix_is_the_dense_schur_complement(monkeypatch, chunk):
         8, 60, track_length=(2, 6), camera_model="radial", shared=False, perturb=0.02, seed=5
     )
     model = camera_models.get_model("radial")
-    shared, free, base = so._intrinsics_layout(prob, model, False, ("cx", "cy", "k2"))
-    spec = ln.Spec(project=model.project, num_intrinsics=5, free=free, shared=shared, loss="squared")
+    spec, base = _adjust._spec(prob, model, False, ("cx", "cy", "k2"), "squared", "drop")
+    free = spec.free
     lay = analyze(prob)
     if chunk is not None:  # some bucket is looped over in chunks, with a remainder
         rows = [(ti.shape[0], max(1, chunk // ti.shape[1])) for ti, _, _ in lay.pair_tabs]
@@ -395,8 +393,8 @@ def test_reduced_matrix_is_the_dense_schur_complement(monkeypatch, chunk):
     ne = ln.normal_equations(b, lay)
     diag = ln.damping(ne)
     mu = jnp.asarray(0.3)
-    Binv = ln.point_inverse(ne, mu, diag[1])
-    S = ln.reduced_matrix(b, ne, lay, mu, diag, Binv)
+    Binv = _reduced.point_inverse(ne, mu, diag[1])
+    S = _reduced.reduced_matrix(b, ne, lay, mu, diag, Binv)
     C, P, N, dc = prob.num_cameras, prob.num_points, b.Jc.shape[0], b.Jc.shape[-1]
     cam, pt = np.asarray(lay.cam), np.asarray(lay.pt)
     J = np.zeros((2 * N, C * dc + 3 * P))
@@ -413,7 +411,27 @@ def test_reduced_matrix_is_the_dense_schur_complement(monkeypatch, chunk):
 
 @pytest.mark.parametrize("bound", [1, 7, 2401, 1 << 16, (1 << 16) + 1, 10**6, 1 << 33])
 def test_layout_radix_argsort_is_numpys_stable_argsort(bound):
-    from sfm_jax.bundle._layout import _argsort_stable
+    from sfm_jax.solve._observation_layout import _argsort_stable
 
     keys = np.random.default_rng(bound % 1000).integers(0, bound, 20_000)
     np.testing.assert_array_equal(_argsort_stable(keys, bound), np.argsort(keys, kind="stable"))
+
+
+def test_bundle_adjust_leaves_the_blas_threads_as_it_found_them():
+    """The OpenBLAS threads are limited for the call and restored after; the result does not depend on
+    the process's setting."""
+    from sfm_jax import runtime
+
+    _, init = synthetic_sequence(6, 40, camera_model="normalized", noise_px=1e-3, perturb=0.02, seed=3)
+    before = runtime.blas_threads()
+    a = bundle_adjust(init, throw=False)
+    assert runtime.blas_threads() == before
+    if before:
+        runtime.limit_blas_threads(2)
+        try:
+            b = bundle_adjust(init, throw=False)
+            assert runtime.blas_threads() == (2,) * len(before)
+        finally:
+            runtime.limit_blas_threads(before[0])
+        np.testing.assert_array_equal(np.asarray(a.problem.points), np.asarray(b.problem.points))
+    assert runtime.blas_threads() == before

@@ -2,8 +2,7 @@
 
 The imports are read from the source (``ast``), lazy ones inside functions included; an import under
 ``if TYPE_CHECKING:`` (an annotation only) is exempt. Modules of one unit (a top-level module, or a package
-with its private files) may import each other; ``_refine`` is split in three units, its shared kernels below
-the bundle engine, the dense solve beside ``io`` and the sparse layout above the bundle engine.
+with its private files) may import each other.
 """
 
 import ast
@@ -14,18 +13,17 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "sfm_jax"
 
 LAYERS = [
-    ["_results", "_numeric", "_checks", "runtime", "_adjoint"],
+    ["_results", "_numeric", "_checks", "runtime"],
     ["_format", "rotations"],
-    ["camera", "camera_models"],
+    ["camera", "camera_models", "solve"],  # solve: the Levenberg-Marquardt engine
     ["reconstruction"],
     ["gauge", "synthetic", "metric", "lowrank"],
     ["factorization", "metrics", "uniqueness", "sensitivity"],
-    ["_refine"],  # the kernels: _problem, _losses, _schur, _lm, _alternating, _stats
     ["bundle"],
-    ["io", "_refine._solve"],
-    ["tracking", "_refine._sparse", "outliers"],
+    ["io"],
+    ["tracking", "outliers"],
     ["refinement", "flow"],
-    ["refine", "pipeline", "calibration"],
+    ["pipeline", "calibration"],
     ["studies", "data"],
     ["plotting"],
     ["cli"],
@@ -38,8 +36,6 @@ def _unit(module: str) -> str:
     parts = module.split(".")
     if len(parts) == 1:
         return "sfm_jax"
-    if parts[1] == "_refine" and len(parts) > 2 and parts[2] in ("_solve", "_sparse"):
-        return "_refine." + parts[2]
     return parts[1]
 
 

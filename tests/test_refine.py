@@ -25,9 +25,7 @@ F, P = 10, 16
 
 
 def _scene(seed=0, noise=0.0, depth=4.0, nF=F, nP=P):
-    return synthetic.random_scene(
-        jax.random.PRNGKey(seed), "perspective", nF, nP, depth=depth, noise=noise
-    )
+    return synthetic.random_scene(jax.random.PRNGKey(seed), "perspective", nF, nP, depth=depth, noise=noise)
 
 
 def _pk_scene(depth, seed=3):
@@ -80,10 +78,10 @@ def _assert_exact(rec, scene, tol):
 @pytest.mark.parametrize("linear_solver", ["cholesky", "pcg"])
 def test_noiseless_perturbed_start_returns_exact_scene(linear_solver):
     scene = _scene()
-    rec = sj.refine(scene.tracks, _perturbed(scene), linear_solver=linear_solver)
+    rec = sj.refine(scene.tracks, _perturbed(scene), options=sj.LMOptions(linear_solver=linear_solver))
     assert rec.result == RESULTS.successful
     assert rec.model == "perspective"
-    assert isinstance(rec.stats, sj.RefineStats)
+    assert isinstance(rec.stats, sj.SolverStats)
     _assert_exact(rec, scene, 1e-8)
     assert float(rec.stats.rms) < 1e-10
     assert float(rec.stats.final_cost) < 1e-18 < float(rec.stats.initial_cost)
@@ -154,8 +152,15 @@ def test_try_mirror_false_skips_the_mirror():
 def test_both_methods_reach_the_same_minimum():
     scene = _scene(noise=2e-3, seed=4)
     init = _perturbed(scene, seed=5)
-    joint = sj.refine(scene.tracks, init, rtol=1e-14, atol=1e-16)
-    alt = sj.refine(scene.tracks, init, method="alternating", rtol=1e-14, max_steps=3000, throw=False)
+    joint = sj.refine(scene.tracks, init, options=sj.LMOptions(rtol=1e-14, atol=1e-16))
+    alt = sj.refine(
+        scene.tracks,
+        init,
+        method="alternating",
+        options=sj.LMOptions(rtol=1e-14),
+        max_steps=3000,
+        throw=False,
+    )
     assert alt.result in (RESULTS.successful, RESULTS.not_converged)
     assert alt.stats.method == "alternating" and joint.stats.method == "joint"
     np.testing.assert_allclose(alt.stats.final_cost, joint.stats.final_cost, rtol=1e-6)
@@ -168,8 +173,8 @@ def test_both_methods_reach_the_same_minimum():
 def test_cholesky_and_pcg_agree():
     scene = _scene(noise=2e-3, seed=6)
     init = _perturbed(scene, seed=7)
-    a = sj.refine(scene.tracks, init, linear_solver="cholesky", rtol=1e-12)
-    b = sj.refine(scene.tracks, init, linear_solver="pcg", rtol=1e-12)
+    a = sj.refine(scene.tracks, init, options=sj.LMOptions(linear_solver="cholesky", rtol=1e-12))
+    b = sj.refine(scene.tracks, init, options=sj.LMOptions(linear_solver="pcg", rtol=1e-12))
     assert a.stats.linear_solver == "cholesky" and b.stats.linear_solver == "pcg"
     assert int(b.stats.cg_iterations) > 0 and int(a.stats.cg_iterations) == 0
     np.testing.assert_allclose(a.stats.final_cost, b.stats.final_cost, rtol=1e-8)
@@ -179,8 +184,8 @@ def test_cholesky_and_pcg_agree():
 @pytest.mark.parametrize("loss", ["squared", "huber", "cauchy"])
 def test_factored_normal_equations_match_the_explicit_jacobian(loss):
     """The joint solver's factored blocks (N = A^T A per observation) equal J^T J / J^T r from jvps."""
-    from sfm_jax._refine import _problem as pb
-    from sfm_jax._refine import _schur as sc
+    from sfm_jax.solve import _grid_problem as pb
+    from sfm_jax.solve import _grid_system as sc
 
     rng = np.random.default_rng(3)
     nF, nP = 5, 7
@@ -346,7 +351,9 @@ def test_implicit_gradient_matches_finite_differences():
     weights = jnp.asarray(np.random.default_rng(3).normal(size=(8, 3)))
 
     def f(tracks):
-        rec = sj.refine(tracks, init, rtol=1e-14, atol=1e-14, try_mirror=False, throw=False)
+        rec = sj.refine(
+            tracks, init, options=sj.LMOptions(rtol=1e-14, atol=1e-14), try_mirror=False, throw=False
+        )
         return jnp.sum(weights * rec.points) + jnp.sum(rec.depths)
 
     tracks = scene.tracks
@@ -371,65 +378,55 @@ def test_implicit_gradient_matches_finite_differences():
 def test_public_names():
     import inspect
 
-    from sfm_jax import outliers, refinement, runtime
+    from sfm_jax import outliers, refinement, solve
 
     assert inspect.isfunction(sj.refine) and sj.refine is refinement.refine
     params = inspect.signature(sj.refine).parameters
     assert list(params)[:2] == ["tracks", "init"] and "throw" in params and "force" in params
     assert "Poelman & Kanade 1997 section 5" in sj.refine.__doc__
-    assert sj.reject_outliers is outliers.reject_outliers and sj.RefineStats is refinement.RefineStats
-    # deprecated spellings keep working: attributes of the function, and the module's names with a warning
-    assert sj.refine.reject_outliers is outliers.reject_outliers
-    assert sj.refine.enable_compilation_cache is runtime.enable_compilation_cache
-    with pytest.warns(DeprecationWarning, match="sfm_jax.refinement.canonical_gauge"):
-        from sfm_jax.refine import canonical_gauge as old
-    assert old is refinement.canonical_gauge
-    import sfm_jax.refine as module
-
-    assert module is sj.refine  # `import a.b as m` reads the package attribute: still the function
-    assert sj.refine is refinement.refine
+    assert sj.reject_outliers is outliers.reject_outliers
+    assert sj.SolverStats is solve.SolverStats and sj.LMOptions is solve.LMOptions
+    assert not hasattr(sj, "RefineStats")
 
 
-_IMPORT_ORDERS = {
-    "package first": "import sfm_jax as sj\nimport sfm_jax.refine\nfrom sfm_jax.refine import RefineStats\n",
-    "module first": "import sfm_jax.refine\nfrom sfm_jax.refine import RefineStats\nimport sfm_jax as sj\n",
-    "from-import first": "from sfm_jax.refine import reject_outliers\nimport sfm_jax as sj\n",
-}
-
-
-@pytest.mark.parametrize("order", list(_IMPORT_ORDERS))
-def test_refine_stays_the_function_whatever_the_import_order(order):
-    """In a fresh process, every way of importing the old module leaves ``sj.refine`` the function."""
+def test_refine_is_the_function_in_a_fresh_process():
+    """No import-order trick: ``sfm_jax.refine`` is the function however the package is imported."""
     import subprocess
     import sys
 
-    code = _IMPORT_ORDERS[order] + (
-        "import inspect, warnings, jax\n"
-        "jax.config.update('jax_enable_x64', True)\n"
-        "assert inspect.isfunction(sj.refine), type(sj.refine)\n"
-        "import sfm_jax.refine\n"
-        "assert inspect.isfunction(sj.refine)\n"
-        "assert 'tracks' in inspect.signature(sj.refine).parameters\n"
+    code = (
+        "import inspect, sfm_jax as sj\n"
         "from sfm_jax import refine\n"
-        "assert refine is sj.refine\n"
+        "assert inspect.isfunction(sj.refine) and refine is sj.refine\n"
+        "import sfm_jax.refinement\n"
+        "assert sj.refine is sfm_jax.refinement.refine\n"
         "print('ok')\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-W", "ignore::DeprecationWarning", "-c", code], capture_output=True, text=True
-    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
 
 
-def test_refine_does_not_touch_blas_threads(monkeypatch):
-    """The OpenBLAS thread limit is opt-in (sfm_jax.runtime), never a side effect of solving."""
+@pytest.mark.parametrize("n", [None, 2])
+def test_refine_leaves_the_blas_threads_as_it_found_them(n):
+    """``refine`` limits the OpenBLAS threads for the call and restores them (no process setting left
+    changed); the result is the same whatever the setting before."""
     from sfm_jax import runtime
 
-    calls = []
-    monkeypatch.setattr(runtime, "limit_blas_threads", lambda n=None: calls.append(n) or 0)
     scene = _scene(noise=1e-3)  # this file's shape and options: programs compiled by other tests here
-    sj.factorize(scene.tracks, throw=False)
-    sj.refine(scene.tracks, _perturbed(scene), throw=False, max_steps=1)
-    assert calls == []
+    init = _perturbed(scene)
+    before = runtime.blas_threads()
+    a = sj.refine(scene.tracks, init, throw=False)
+    assert runtime.blas_threads() == before
+    if n is not None and before:
+        runtime.limit_blas_threads(n)
+        try:
+            b = sj.refine(scene.tracks, init, throw=False)
+            assert runtime.blas_threads() == (n,) * len(before)
+        finally:
+            for _ in before:
+                runtime.limit_blas_threads(before[0])
+        np.testing.assert_array_equal(np.asarray(a.points), np.asarray(b.points))
+    assert runtime.blas_threads() == before
 
 
 def test_enable_compilation_cache(tmp_path):
@@ -511,7 +508,7 @@ def test_readable_summaries():
     scene = _scene(noise=1e-3)
     rec = sj.refine(scene.tracks, _perturbed(scene))
     text = repr(rec.stats)
-    assert text.startswith("RefineStats(joint/cholesky: RMS reprojection error")
+    assert text.startswith("SolverStats(joint/cholesky: RMS reprojection error")
     assert "result successful" in text
     assert "px" in rec.stats.summary(focal=1000.0)
     assert "perspective, 10 frames x 16 points, result successful" in repr(rec)

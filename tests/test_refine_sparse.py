@@ -1,4 +1,4 @@
-"""Tests of ``sj.refine(..., layout=...)``: the sparse layout (sfm_jax/_refine/_sparse.py) against the dense.
+"""Tests of ``sj.refine(..., layout=...)``: the list layout (ListSystem) against the grid.
 
 One small low-density sequence, (F, P) = (20, 80) with tracks of 3 to 6 frames (31 % of the entries
 observed; sparser ones with tracks this short converge too slowly for a cheap test), so that each layout
@@ -19,10 +19,12 @@ import sfm_jax as sj
 from sfm_jax._results import RESULTS, ResultError
 from sfm_jax.bundle import synthetic_sequence
 from sfm_jax.reconstruction import Reconstruction
-from sfm_jax.refinement import AUTO_SPARSE_MAX_DENSITY, RefineStats, refine_sparse
+from sfm_jax.refinement import AUTO_SPARSE_MAX_DENSITY
+from sfm_jax.solve import LMOptions, SolverStats
 
 F, P = 20, 80
-KW: dict[str, Any] = dict(rtol=1e-14, atol=1e-16, xtol=1e-14, max_steps=200, throw=False)
+KW: dict[str, Any] = dict(options=LMOptions(rtol=1e-14, atol=1e-16, xtol=1e-14), max_steps=200, throw=False)
+PCG = dict(KW, options=LMOptions(rtol=1e-14, atol=1e-16, xtol=1e-14, linear_solver="pcg"))
 
 
 def _recon(R, t, S, mirror=None, result=RESULTS.successful):
@@ -65,8 +67,8 @@ def _mirror_of(rec):
     return _recon(R, t, (rec.points - c[None]) @ D)
 
 
-def _st(rec) -> RefineStats:
-    assert isinstance(rec.stats, RefineStats)
+def _st(rec) -> SolverStats:
+    assert isinstance(rec.stats, SolverStats)
     return rec.stats
 
 
@@ -121,8 +123,9 @@ def test_sparse_agrees_with_dense_at_low_density():
     np.testing.assert_allclose(auto.points, dense.points, atol=1e-7)
     np.testing.assert_allclose(auto.rotations, dense.rotations, atol=1e-7)
     np.testing.assert_allclose(auto.M, dense.M, atol=1e-6)
-    # the deprecated-style shortcut is the same call
-    again = refine_sparse(tracks, rec0, try_mirror=False, **KW)
+    # a layout from an earlier call is reused: the same call
+    lay = sj.solve.observation_layout(*np.nonzero(np.all(np.isfinite(tracks), axis=-1)), F, P)
+    again = sj.refine(tracks, rec0, layout=lay, try_mirror=False, **KW)
     np.testing.assert_array_equal(again.points, auto.points)
 
 
@@ -272,8 +275,8 @@ def test_dense_data_keeps_the_dense_layout():
 @pytest.mark.slow
 def test_sparse_pcg_agrees_with_dense():
     tracks, rec0 = _sequence()
-    d = sj.refine(tracks, rec0, layout="dense", linear_solver="pcg", try_mirror=False, **KW)
-    s = sj.refine(tracks, rec0, layout="sparse", linear_solver="pcg", try_mirror=False, **KW)
+    d = sj.refine(tracks, rec0, layout="dense", try_mirror=False, **PCG)
+    s = sj.refine(tracks, rec0, layout="sparse", try_mirror=False, **PCG)
     assert _st(s).linear_solver == "pcg" and s.result == RESULTS.successful
     np.testing.assert_allclose(_st(s).final_cost, _st(d).final_cost, rtol=1e-9)
 

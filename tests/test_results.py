@@ -45,8 +45,12 @@ def test_studies_result_names_unchanged():
     np.testing.assert_array_equal(sj.studies.result_names([0, 0]), ["successful", "successful"])
 
 
-def test_refine_stats_is_solver_stats():
-    assert issubclass(sj.refine.RefineStats, sj.SolverStats)
+def test_refine_and_bundle_adjust_share_one_stats_type():
+    from sfm_jax.solve import AbstractStats
+
+    assert issubclass(sj.SolverStats, AbstractStats)
+    assert sj.SolverStats is sj.solve.SolverStats
+    assert not hasattr(sj, "RefineStats") and not hasattr(sj.bundle, "BundleStats")
 
 
 def test_from_optimistix_keeps_the_solver_failure():

@@ -59,7 +59,7 @@ def test_cameras_from_the_real_temple_ring_within_a_few_percent():
     # short tracks (median 6 frames), none in every view: missing data throughout
     assert pix.shape[1] > 2000 and np.median(mask.sum(0)) <= 10 and not mask.all(0).any()
     xy = normalize_per_view(pix, mask, cams["K"])
-    rob = sj.reconstruct_robust(jnp.asarray(xy), mask=jnp.asarray(mask), refine_kwargs=dict(loss="huber"))
+    rob = sj.reconstruct_robust(jnp.asarray(xy), mask=jnp.asarray(mask), loss="huber")
     rec = rob.reconstruction
     assert sj.result_name(rec.result) == "successful"
     e = tracking.camera_errors(rec.rotations, rec.positions, cams["R"], cams["positions"], cams["scene_size"])

@@ -10,9 +10,11 @@ import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float
 
 from ..camera_models import get_model
-from . import _linear as ln
+from ..solve._list_linearize import linearize, normal_equations
+from ..solve._list_reduced import reduced_system
+from ._adjust import _spec
+from ._layout import analyze
 from ._problem import BundleProblem, check_problem
-from ._solve import _intrinsics_layout, analyze
 
 __all__ = ["IntrinsicsCovariance", "intrinsics_covariance"]
 
@@ -64,15 +66,8 @@ def intrinsics_covariance(
     model = get_model(problem.camera_model)
     if isinstance(fixed, str):
         fixed = (fixed,)
-    shared, free, base = _intrinsics_layout(problem, model, shared_intrinsics, tuple(fixed))
-    spec = ln.Spec(
-        project=model.project,
-        num_intrinsics=len(model.names),
-        free=free,
-        shared=shared,
-        loss="squared",
-        behind=behind,
-    )
+    spec, base = _spec(problem, model, shared_intrinsics, fixed, "squared", behind)
+    free = spec.free
     lay = analyze(problem, pairs=True)
     names = tuple(model.names[j] for j in free)
     return _cov(problem, base, spec, lay, None if sigma is None else jnp.asarray(sigma), tuple(free), names)
@@ -88,12 +83,10 @@ def _cov(problem, base, spec, lay, sigma, free, names):
         kc, ks = base[:, idx], jnp.zeros((0,))
     obs = problem.observations[lay.order]
     one = jnp.asarray(1.0, problem.points.dtype)
-    b = ln.linearize(
-        problem.rotations, problem.translations, kc, ks, problem.points, base, obs, spec, lay, one
-    )
-    ne = ln.normal_equations(b, lay)
+    b = linearize(problem.rotations, problem.translations, kc, ks, problem.points, base, obs, spec, lay, one)
+    ne = normal_equations(b, lay)
     zeros = (jnp.zeros_like(ne.gc), jnp.zeros_like(ne.gp), jnp.zeros_like(ne.gs))
-    S, _ = ln.reduced_system(b, ne, lay, 0.0, zeros)
+    S, _ = reduced_system(b, ne, lay, 0.0, zeros)
     # Jacobi scaling, then drop the 7 smallest eigenvalues (the similarity gauge); a direction the data do
     # not determine beyond the gauge shows as a huge variance rather than being dropped.
     d = 1.0 / jnp.sqrt(jnp.maximum(jnp.diagonal(S), 1e-300))

@@ -1,48 +1,11 @@
-"""The index layout of a bundle problem's observation lists, prepared once on the host (``analyze``)."""
+"""``analyze``: the index layout of a bundle problem's observation lists, prepared once on the host."""
 
 from __future__ import annotations
 
-import equinox as eqx
-import jax
-import numpy as np
-
+from ..solve import Layout, observation_layout
 from ._problem import BundleProblem
 
-
-class Layout(eqx.Module):
-    """Index arrays prepared once on the host (see ``analyze``); observations sorted by point.
-
-    Two padded layouts turn the camera sums into batched matrix products (XLA:CPU runs those at speed,
-    while element-wise products of small blocks are bound by memory traffic; see
-    benchmarks/bundle_layouts.py): ``cam_tabs`` list each camera's observations (cameras bucketed by
-    count), and ``pair_tabs`` lists, for every block of the reduced camera system that two cameras share,
-    the pairs of observations of their common points, bucketed by count (powers of two) so that padding at
-    most doubles the work.
-    Padding entries index a zero row appended after the ``N`` observations.
-    """
-
-    order: jax.Array
-    """``(N,)`` the permutation that sorts the problem's observations by point."""
-    cam: jax.Array
-    """``(N,)`` camera of each sorted observation."""
-    pt: jax.Array
-    """``(N,)`` point of each sorted observation (non-decreasing)."""
-    cam_tab: jax.Array
-    """``(C, m)`` each camera's observations (sorted indices), padded with ``N``."""
-    cam_tabs: tuple
-    """Per bucket of cameras with similar observation counts ``(cams (B,), tab (B, m))``: the cameras and
-    their observations padded with ``N`` to the bucket's largest count (``camera_gram``'s layout; on the
-    shrink-1800 subsample the counts run from 18 to 815, so one table padded to 815 did 3.7x the work)."""
-    pair_tabs: tuple | None
-    """Per bucket ``(ti (B, m), tj (B, m), block (B,))``: the observation pairs ``(i, j)`` (same point,
-    ``cam[i] < cam[j]``, padded with ``N``) summed into the block ``cam[i] * C + cam[j]`` (only for the
-    direct solver)."""
-    same_camera_pairs: tuple | None
-    """``(i (M,), j (M,))``: pairs of observations of one point by one camera (rare; summed by segments)."""
-    num_cameras: int = eqx.field(static=True)
-    """C."""
-    num_points: int = eqx.field(static=True)
-    """P."""
+__all__ = ["analyze"]
 
 
 def analyze(problem: BundleProblem, *, pairs: bool = True) -> Layout:
@@ -50,126 +13,9 @@ def analyze(problem: BundleProblem, *, pairs: bool = True) -> Layout:
 
     Sorts the observations by point, and (``pairs=True``, for the direct solver) lists every pair of
     observations of the same point, oriented by camera, with its target block of the reduced camera
-    system. Reuse the layout across calls with the same observation lists (``bundle_adjust(layout=...)``).
+    system (:func:`sfm_jax.solve.observation_layout`). Reuse the layout across calls with the same
+    observation lists (``bundle_adjust(layout=...)``).
     """
-    cam = np.asarray(problem.camera_index, np.int64)
-    pt = np.asarray(problem.point_index, np.int64)
-    C, P = problem.num_cameras, problem.num_points
-    order = _argsort_stable(pt, P)
-    cam_s, pt_s = cam[order], pt[order]
-    N = len(cam)
-    oc = _argsort_stable(cam_s, C)
-    cc = np.bincount(cam_s, minlength=C)
-    cstart = np.concatenate([[0], np.cumsum(cc)[:-1]])
-    mc = max(int(cc.max()), 1)
-    cam_tab = np.full((C, mc), N, np.int64)
-    cam_tab[cam_s[oc], np.arange(N) - np.repeat(cstart, cc)] = oc
-    cbucket = _buckets(cc)
-    cam_tabs = []
-    for k in np.unique(cbucket):
-        cams = np.nonzero(cbucket == k)[0]
-        m = max(int(cc[cams].max()), 1)
-        cam_tabs.append((cams.astype(np.int32), cam_tab[cams, :m].astype(np.int32)))
-    tabs = same = None
-    if pairs:
-        # each observation pairs with the later observations of its point (sorted by point, so they are
-        # the next ones): one vectorised pass, no loop over track lengths
-        counts = np.bincount(pt_s, minlength=P)
-        end = np.cumsum(counts)[pt_s]  # one past the last observation of each observation's point
-        later = end - np.arange(N) - 1
-        pi = np.repeat(np.arange(N), later)
-        pj = pi + 1 + np.arange(len(pi)) - np.repeat(np.cumsum(later) - later, later)
-        swap = cam_s[pi] > cam_s[pj]
-        pi, pj = np.where(swap, pj, pi), np.where(swap, pi, pj)
-        eq = cam_s[pi] == cam_s[pj]
-        same = (pi[eq].astype(np.int32), pj[eq].astype(np.int32))
-        pi, pj = pi[~eq], pj[~eq]
-        blk = cam_s[pi] * C + cam_s[pj]
-        o = _argsort_stable(blk, C * C)
-        pi, pj, blk = pi[o], pj[o], blk[o]
-        ublk, bstart, bcount = np.unique(blk, return_index=True, return_counts=True)
-        bucket = _buckets(bcount)
-        tabs = []
-        for k in np.unique(bucket):
-            sel = np.nonzero(bucket == k)[0]
-            m = int(bcount[sel].max())
-            ti = np.full((len(sel), m), N, np.int64)
-            tj = np.full((len(sel), m), N, np.int64)
-            rows = np.repeat(np.arange(len(sel)), bcount[sel])
-            cols = np.arange(bcount[sel].sum()) - np.repeat(np.cumsum(bcount[sel]) - bcount[sel], bcount[sel])
-            src = np.repeat(bstart[sel], bcount[sel]) + cols
-            ti[rows, cols] = pi[src]
-            tj[rows, cols] = pj[src]
-            tabs.append((ti.astype(np.int32), tj.astype(np.int32), ublk[sel].astype(np.int32)))
-        tabs = tuple(tabs)
-    # every table goes to the device in one transfer (one jnp.asarray per table cost ~0.15 ms each: a
-    # third of analyze's time on the shrink-1800 subsample)
-    arrays = jax.device_put(
-        (
-            order.astype(np.int32),
-            cam_s.astype(np.int32),
-            pt_s.astype(np.int32),
-            cam_tab.astype(np.int32),
-            tuple(cam_tabs),
-            tabs,
-            same,
-        )
+    return observation_layout(
+        problem.camera_index, problem.point_index, problem.num_cameras, problem.num_points, pairs=pairs
     )
-    return Layout(
-        order=arrays[0],
-        cam=arrays[1],
-        pt=arrays[2],
-        cam_tab=arrays[3],
-        cam_tabs=arrays[4],
-        pair_tabs=arrays[5],
-        same_camera_pairs=arrays[6],
-        num_cameras=C,
-        num_points=P,
-    )
-
-
-def _argsort_stable(keys, bound: int):
-    """``np.argsort(keys, kind="stable")`` for integer keys in ``[0, bound)``, by 16-bit digits.
-
-    numpy sorts 16-bit integers stably by radix (O(n)) and wider ones by merge sort: on problem-49's 91k
-    camera-pair keys 0.8 against 6.5 ms. Keys below 2**16 take one pass, wider keys one pass per 16-bit
-    digit from the lowest (least significant digit first, each pass stable).
-    """
-    keys = np.asarray(keys, np.int64)
-    order = np.arange(len(keys))
-    shift = 0
-    while True:
-        digit = ((keys[order] >> shift) & 0xFFFF).astype(np.uint16)
-        order = order[np.argsort(digit, kind="stable")]
-        shift += 16
-        if bound <= (1 << shift):
-            return order
-
-
-def _buckets(counts, min_log2=4, slack=0.1):
-    """Bucket of each camera-pair block by its pair count.
-
-    Powers of two (padding at most doubles the work), all counts up to ``2**min_log2`` in one bucket,
-    and a bucket merged into the next larger one when that adds at most ``slack`` to their padded size:
-    fewer, larger batched products (less per-op overhead, a smaller program to compile).
-    """
-    bucket = np.maximum(np.ceil(np.log2(np.maximum(counts, 1))).astype(int), min_log2)
-    keys = sorted(set(bucket.tolist()), reverse=True)
-    if not keys:
-        return bucket
-    group = keys[0]
-    for k in keys[1:]:
-        in_g, in_k = bucket == group, bucket == k
-        m_g, m_k = counts[in_g].max(), counts[in_k].max()
-        n_g, n_k = in_g.sum(), in_k.sum()
-        if (n_g + n_k) * m_g <= (1.0 + slack) * (n_g * m_g + n_k * m_k):
-            bucket[in_k] = group
-        else:
-            group = k
-    return bucket
-
-
-def num_pairs(problem: BundleProblem) -> int:
-    """Number of same-point observation pairs (the direct solver's camera-pair block products)."""
-    counts = np.bincount(np.asarray(problem.point_index), minlength=problem.num_points).astype(np.int64)
-    return int(np.sum(counts * (counts - 1) // 2))

@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._results import RESULTS, result_from_code, result_from_name, result_name
-from ..reconstruction import Reconstruction, SolverStats
+from ..reconstruction import Reconstruction
+from ..solve import AbstractStats
 from ._files import atomic_write_npz as _atomic_write_npz
 from ._files import atomic_write_text as _atomic_write_text
 from ._files import (
@@ -110,7 +111,7 @@ def _unflatten_module(prefix: str, arrays: dict, meta: dict) -> Any:
     return obj
 
 
-class _StoredStats(SolverStats):
+class _StoredStats(AbstractStats):
     """Stand-in for statistics whose class cannot be imported (or a bare array, ``value``, in older files).
 
     The stored fields are attributes: ``stats.rms``.

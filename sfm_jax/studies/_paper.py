@@ -106,7 +106,8 @@ def trial_pipeline(
             f"`trial_pipeline(objects=...)` must be a non-empty sub-tuple of {synthetic.OBJECTS}; "
             f"got {objects}"
         )
-    from ..refinement import RefineStats, refine
+    from ..refinement import refine
+    from ..solve import SolverStats
 
     options = dict(refine_options)
 
@@ -149,7 +150,7 @@ def trial_pipeline(
                     jnp.asarray(e.xy_offset, tracks.dtype),
                     jnp.asarray(e.z_offset, tracks.dtype),
                     _code(rec.result),
-                    jnp.asarray(rec.stats.num_steps if isinstance(rec.stats, RefineStats) else 0, jnp.int32),
+                    jnp.asarray(rec.stats.num_steps if isinstance(rec.stats, SolverStats) else 0, jnp.int32),
                 )
             )
         cols = list(zip(*rows, strict=True))

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from . import _problem as pb
+from . import _grid_problem as pb
 
 
 class AltState(eqx.Module):

@@ -1,4 +1,9 @@
-"""Normal equations of the bundle structure and their solution by the Schur complement.
+"""The grid system: observations on ``(F, P)`` grids, normal equations and their Schur-complement solution.
+
+:class:`GridSystem` is the linear-system backend of :class:`~sfm_jax.solve.LevenbergMarquardt` for the
+perspective problem of :mod:`._grid_problem` (``sj.refine``'s dense layout), with unit focal length and
+weights on ``(F, P)`` arrays: time and memory ``O(F P)`` per pass whatever the number of observations.
+
 
 The Gauss-Newton matrix of eq. (43) with parameters ordered cameras (6 per frame) then points (3 per point)
 is ``[[U, W], [W^T, V]]`` with ``U`` block diagonal ``(F, 6, 6)``, ``V`` block diagonal ``(P, 3, 3)`` and
@@ -32,7 +37,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _problem as pb
+from . import _grid_problem as pb
+from ._blockops import inv_sym3
+from ._cg import conjugate_gradients
+from ._levenberg_marquardt import AbstractSystem, max_abs
 
 SYM3 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 """Order of the 6 stored entries of a symmetric 3 x 3 matrix."""
@@ -215,25 +223,6 @@ def damping_diagonals(lin: Linearization, lo=1e-6, hi=1e32):
     return dc, dp
 
 
-def inv_sym3(B):
-    """Inverse of symmetric ``(..., 3, 3)`` matrices by the adjugate, written component-wise."""
-    a, b, c = B[..., 0, 0], B[..., 0, 1], B[..., 0, 2]
-    d, e = B[..., 1, 1], B[..., 1, 2]
-    f = B[..., 2, 2]
-    A00 = d * f - e * e
-    A01 = c * e - b * f
-    A02 = b * e - c * d
-    A11 = a * f - c * c
-    A12 = b * c - a * e
-    A22 = a * d - b * b
-    det = a * A00 + b * A01 + c * A02
-    r = 1.0 / det
-    row0 = jnp.stack([A00, A01, A02], axis=-1)
-    row1 = jnp.stack([A01, A11, A12], axis=-1)
-    row2 = jnp.stack([A02, A12, A22], axis=-1)
-    return jnp.stack([row0, row1, row2], axis=-2) * r[..., None, None]
-
-
 def _inv_spd(A):
     """Inverses of symmetric positive definite ``(n, k, k)`` blocks by Cholesky (compiles faster than LU)."""
     L = jnp.linalg.cholesky(A)
@@ -243,33 +232,6 @@ def _inv_spd(A):
 
 def _bmv(A, x):
     return jnp.einsum("nab,nb->na", A, x)
-
-
-def _cg(matvec, precond, b, rtol, max_iter):
-    """Preconditioned conjugate gradients from 0 on ``(F, 6)`` arrays, stopping at ``|r| <= rtol |b|``."""
-    tol2 = (rtol * rtol) * jnp.sum(b * b)
-    z0 = precond(b)
-
-    def cond(c):
-        k, _, r, _, _, _ = c
-        return (k < max_iter) & (jnp.sum(r * r) > tol2)
-
-    def body(c):
-        k, x, r, z, p, rz = c
-        Ap = matvec(p)
-        pAp = jnp.sum(p * Ap)
-        alpha = jnp.where(pAp > 0, rz / jnp.where(pAp > 0, pAp, 1.0), 0.0)
-        x = x + alpha * p
-        r = r - alpha * Ap
-        z = precond(r)
-        rz_new = jnp.sum(r * z)
-        beta = jnp.where(rz > 0, rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
-        p = z + beta * p
-        return k + 1, x, r, z, p, rz_new
-
-    init = (jnp.array(0), jnp.zeros_like(b), b, z0, z0, jnp.sum(b * z0))
-    k, x, *_ = jax.lax.while_loop(cond, body, init)
-    return x, k
 
 
 def _schur_diagonal(lin: Linearization, A, Binv):
@@ -317,7 +279,7 @@ def solve_damped(
         dc_diag: ``(F, 6)`` camera damping diagonal ``D``.
         dp_diag: ``(P, 3)`` point damping diagonal.
         method: ``"cholesky"`` or ``"pcg"``.
-        cg_rtol: relative residual at which conjugate gradients stop (Ceres' ``eta``).
+        cg_rtol: Ceres' ``eta``, the forcing term of the Nash-Sofer test that stops conjugate gradients.
         cg_max_iter: conjugate-gradient iteration limit.
         preconditioner: for ``"pcg"``: ``"schur_jacobi"`` (the 6x6 diagonal blocks of S, an extra pass
             over the observations per step, fewer iterations) or ``"jacobi"`` (the damped camera blocks
@@ -344,7 +306,7 @@ def solve_damped(
         def matvec(x):
             return _bmv(A, x) - w_y(lin, _bmv(Binv, wt_x(lin, x)))
 
-        dc, iters = _cg(matvec, lambda r: _bmv(Pinv, r), rhs, cg_rtol, cg_max_iter)
+        dc, iters = conjugate_gradients(matvec, lambda r: _bmv(Pinv, r), rhs, cg_rtol, cg_max_iter)
     else:  # pragma: no cover - checked by the caller
         raise ValueError(method)
     dp = -_bmv(Binv, lin.gp + wt_x(lin, dc))
@@ -356,3 +318,50 @@ def _block_diag(A):
     F = A.shape[0]
     eye = jnp.eye(F, dtype=A.dtype)
     return jnp.einsum("fg,fab->fagb", eye, A).reshape(6 * F, 6 * F)
+
+
+class GridSystem(AbstractSystem):
+    """The grid backend (see the module docstring); ``args`` is a :class:`~._grid_problem.Problem`.
+
+    ``y = (omega, T, S)``, ``x = (R, T, S)``, steps ``(dc (F, 6), dp (P, 3))``.
+    """
+
+    linear_solver: str = eqx.field(static=True, default="cholesky")
+    """``"cholesky"`` or ``"pcg"``."""
+    preconditioner: str = eqx.field(static=True, default="schur_jacobi")
+    """PCG's block-Jacobi preconditioner: ``"schur_jacobi"`` or ``"jacobi"``."""
+    cg_rtol: float = eqx.field(static=True, default=0.1)
+    """Ceres' ``eta`` of the Nash-Sofer test."""
+    cg_max_iter: int = eqx.field(static=True, default=100)
+    """CG's iteration limit per LM step."""
+
+    def residuals(self, y, args):  # noqa: D102 (AbstractSystem)
+        return pb.residuals(y, args)
+
+    def half_cost(self, x, args):  # noqa: D102
+        R, T, S = x
+        return pb.half_cost(R, T, S, args)
+
+    def linearize(self, x, args):  # noqa: D102
+        R, T, S = x
+        lin = linearize(R, T, S, args)
+        return lin, damping_diagonals(lin)
+
+    def gradient_max(self, lin):  # noqa: D102
+        return max_abs(lin[0].gc, lin[0].gp)
+
+    def solve(self, lin, mu, args):  # noqa: D102
+        blocks, (dcd, dpd) = lin
+        dc, dp, iters = solve_damped(
+            blocks, mu, dcd, dpd, self.linear_solver, self.cg_rtol, self.cg_max_iter, self.preconditioner
+        )
+        return (dc, dp), iters, ()
+
+    def predicted_decrease(self, lin, step, aux, args):  # noqa: D102
+        blocks, dc, dp = lin[0], step[0], step[1]
+        gd = jnp.sum(blocks.gc * dc) + jnp.sum(blocks.gp * dp)
+        return -gd - 0.5 * quadratic_form(blocks, dc, dp)
+
+    def apply(self, x, step):  # noqa: D102
+        (R, T, S), (dc, dp) = x, step
+        return pb.apply_step(R, T, S, dc, dp)

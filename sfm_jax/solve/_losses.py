@@ -8,8 +8,11 @@ the double-``where`` idiom so that it and its derivatives are finite at s = 0.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import jax.numpy as jnp
 
+Loss = Literal["squared", "huber", "cauchy"]
 LOSSES = ("squared", "huber", "cauchy")
 
 

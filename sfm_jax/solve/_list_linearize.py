@@ -9,9 +9,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._refine._losses import scale_factor
 from ._blockops import apply_t, camera_gram, outer, outer_sym, seg, unpack_sym
-from ._layout import Layout
+from ._losses import scale_factor
+from ._observation_layout import Layout
 
 
 class Blocks(eqx.Module):

@@ -5,21 +5,23 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._refine._schur import inv_sym3
 from ._blockops import (
     add_diag,
     apply,
     apply_t,
     bmv,
+    camera_gram,
+    chol_inv,
+    inv_sym3,
     mat_mul,
     mat_mul_t,
     outer,
     pad_rows,
     seg,
 )
-from ._layout import Layout
-from ._linearize import Blocks, Normal
-from ._pcg import pcg_solve, schur_diagonal
+from ._cg import conjugate_gradients
+from ._list_linearize import Blocks, Normal
+from ._observation_layout import Layout
 
 #: ``reduced_matrix`` forms the camera-pair blocks of a bucket in one batched product when the bucket has at
 #: most this many observation-pair slots, and in a loop over chunks of about this many beyond (the gathered
@@ -153,10 +155,11 @@ def solve(
     cg_rtol=0.1,
     cg_max_iter=100,
     schur_precision=None,
+    preconditioner="schur_jacobi",
 ):
     """Solve ``(H + mu D) d = -g`` by the Schur complement of the points.
 
-    The phases (timed separately by benchmarks/bundle_profile.py): :func:`point_inverse`,
+    The phases : :func:`point_inverse`,
     :func:`reduced_rhs`, then :func:`reduced_matrix` + :func:`dense_solve` (``"cholesky"``) or
     :func:`pcg_solve` (``"pcg"``), then :func:`back_substitute`. :func:`reduced_system` gives the formed
     reduced system itself (for covariances). ``schur_precision``: the ``precision`` of
@@ -174,7 +177,7 @@ def solve(
         iters = jnp.array(0)
     else:
         (xc, xs), iters = pcg_solve(
-            b, ne, lay, mu, diag, Binv, rhs_c, rhs_s, cg_rtol, cg_max_iter, schur_precision
+            b, ne, lay, mu, diag, Binv, rhs_c, rhs_s, cg_rtol, cg_max_iter, schur_precision, preconditioner
         )
     e = camera_step_residual(b, lay, xc, xs)
     dp = back_substitute(b, ne, lay, Binv, e)
@@ -191,3 +194,77 @@ def model_decrease(b: Blocks, ne: Normal, lay: Layout, xc, xs, dp, e=None):
     Jd = e + apply(b.Jp, dp[lay.pt])
     gd = jnp.sum(ne.gc * xc) + jnp.sum(ne.gp * dp) + jnp.sum(ne.gs * xs)
     return -gd - 0.5 * jnp.sum(Jd * Jd)
+
+
+def schur_diagonal(b: Blocks, ne: Normal, lay: Layout, mu, dcd, Binv):
+    """``(C, dc, dc)`` the diagonal camera blocks of the damped reduced system, in the problem's dtype.
+
+    ``U_c + mu diag(dcd_c) - sum_{i in c} Jc_i^T M_i Jc_i`` with ``M_i = Jp_i V_p^-1 Jp_i^T`` (2 x 2): the
+    same as ``sum W_i V^-1 W_i^T``, as one camera Gram product over two rows per observation instead of
+    three. Ceres' SCHUR_JACOBI preconditioner and the explicit system's diagonal.
+    """
+    M = mat_mul(mat_mul(b.Jp, Binv[lay.pt]), jnp.swapaxes(b.Jp, 1, 2))
+    return add_diag(ne.U, mu * dcd) - camera_gram(b.Jc, mat_mul(M, b.Jc), lay)
+
+
+def pcg_solve(
+    b: Blocks,
+    ne: Normal,
+    lay: Layout,
+    mu,
+    diag,
+    Binv,
+    rhs_c,
+    rhs_s,
+    cg_rtol,
+    cg_max_iter,
+    precision=None,
+    preconditioner="schur_jacobi",
+):
+    """PCG on the reduced system with implicit products and a block-Jacobi preconditioner.
+
+    ``cg_rtol`` is Ceres' ``eta`` in the quadratic-model stopping test of
+    :func:`~sfm_jax.solve.conjugate_gradients`. ``preconditioner``: ``"schur_jacobi"`` (the diagonal
+    camera blocks of the reduced system, Ceres' SCHUR_JACOBI) or ``"jacobi"`` (the damped camera blocks
+    ``U_c + mu D_c``, Ceres' JACOBI for ITERATIVE_SCHUR). ``precision``: a
+    dtype (e.g. ``"float32"``) for the point-elimination part ``W V^-1 W^T x`` of each product (the
+    per-observation work, memory-bound on CPU); the camera blocks ``A x``, the CG recurrences, the
+    preconditioner and the step stay in the input dtype. ``None``: all in the input dtype.
+
+    Returns ``((xc, xs), iterations)``.
+    """
+    C, P = lay.num_cameras, lay.num_points
+    dcd, _, dsd = diag
+    ns = ne.Uss.shape[0]
+    A = add_diag(ne.U, mu * dcd)
+    Ass = add_diag(ne.Uss, mu * dsd)
+    # block-Jacobi: the diagonal camera blocks of S (Ceres' SCHUR_JACOBI) and the shared block
+    D = schur_diagonal(b, ne, lay, mu, dcd, Binv) if preconditioner == "schur_jacobi" else A
+    Dinv = chol_inv(D)
+    if ns:
+        Wsp = seg(outer(b.Js, b.Jp), lay.pt, P, True)
+        WB = jnp.sum(Wsp[:, :, :, None] * Binv[:, None, :, :], axis=2)
+        Sss = Ass - jnp.sum(WB[:, :, None, :] * Wsp[:, None, :, :], axis=(0, -1))
+        Ssinv = chol_inv(Sss[None])[0]
+    else:
+        Ssinv = jnp.zeros((0, 0), A.dtype)
+
+    dt = A.dtype if precision is None else jnp.dtype(precision)
+    Jc, Jp, Js, Bi = (v.astype(dt) for v in (b.Jc, b.Jp, b.Js, Binv))
+
+    def matvec(x):
+        xc, xs = x
+        xl, sl = xc.astype(dt), xs.astype(dt)
+        e = apply(Jc, xl[lay.cam]) + apply(Js, jnp.broadcast_to(sl, (Js.shape[0], ns)))
+        h = seg(apply_t(Jp, e), lay.pt, P, True)
+        fo = apply(Jp, bmv(Bi, h)[lay.pt])
+        red_c = seg(apply_t(Jc, fo), lay.cam, C).astype(xc.dtype)
+        red_s = jnp.sum(apply_t(Js, fo), axis=0).astype(xs.dtype)
+        oc = bmv(A, xc) + bmv(ne.Ucs, jnp.broadcast_to(xs, (C, ns))) - red_c
+        os_ = jnp.sum(jnp.sum(ne.Ucs * xc[:, :, None], axis=1), axis=0) + Ass @ xs - red_s
+        return oc, os_
+
+    def precond(x):
+        return bmv(Dinv, x[0]), Ssinv @ x[1]
+
+    return conjugate_gradients(matvec, precond, (rhs_c, rhs_s), cg_rtol, cg_max_iter)

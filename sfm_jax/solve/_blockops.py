@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._layout import Layout
+from ._observation_layout import Layout
 
 
 def seg(x, idx, n, sorted_=False):
@@ -115,3 +115,22 @@ def add_diag(M, d):
     """``M + diag(d)`` for batches ``M`` ``(..., k, k)``, ``d`` ``(..., k)``."""
     eye = jnp.broadcast_to(jnp.eye(M.shape[-1], dtype=M.dtype), M.shape)
     return M + d[..., :, None] * eye
+
+
+def inv_sym3(B):
+    """Inverse of symmetric ``(..., 3, 3)`` matrices by the adjugate, written component-wise."""
+    a, b, c = B[..., 0, 0], B[..., 0, 1], B[..., 0, 2]
+    d, e = B[..., 1, 1], B[..., 1, 2]
+    f = B[..., 2, 2]
+    A00 = d * f - e * e
+    A01 = c * e - b * f
+    A02 = b * e - c * d
+    A11 = a * f - c * c
+    A12 = b * c - a * e
+    A22 = a * d - b * b
+    det = a * A00 + b * A01 + c * A02
+    r = 1.0 / det
+    row0 = jnp.stack([A00, A01, A02], axis=-1)
+    row1 = jnp.stack([A01, A11, A12], axis=-1)
+    row2 = jnp.stack([A02, A12, A22], axis=-1)
+    return jnp.stack([row0, row1, row2], axis=-2) * r[..., None, None]

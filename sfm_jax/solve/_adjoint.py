@@ -100,6 +100,4 @@ def default_adjoint(num_unknowns: int) -> optx.AbstractAdjoint:
     """
     if num_unknowns <= DENSE_ADJOINT_MAX:
         return ImplicitAdjoint()
-    return optx.ImplicitAdjoint(
-        linear_solver=lx.CG(rtol=1e-10, atol=1e-14, max_steps=10 * num_unknowns)
-    )
+    return optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=1e-10, atol=1e-14, max_steps=10 * num_unknowns))

@@ -17,7 +17,7 @@ The solvers linearise around the current rotations with increments ``delta`` (``
 so every Jacobian is taken at zero rotation increment. :func:`jacobian_blocks` gives the explicit
 per-observation Jacobian blocks from nine forward-mode products (one tangent per parameter component, shared
 by all frames or all points, which is exact because each residual depends on one frame and one point only);
-the joint solver uses the cheaper factored form of :mod:`._schur` (tested against it). The dense
+the grid system uses the cheaper factored form of :mod:`._grid_system` (tested against it). The dense
 ``2FP x (6F + 3P)`` Jacobian is never formed.
 """
 
@@ -27,7 +27,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..rotations import axis_angle_from_rotation, rotation_from_axis_angle
+from ._levenberg_marquardt import relative_axis_angle as relative_axis_angle
+from ._levenberg_marquardt import rotate as rotate
 from ._losses import scale_factor
 
 
@@ -46,17 +47,6 @@ class Problem(eqx.Module):
     """Scalar scale of the robust loss (normalized image units); unused for the squared loss."""
     loss: str = eqx.field(static=True, default="squared")
     """``"squared"``, ``"huber"`` or ``"cauchy"``."""
-
-
-def rotate(delta, R):
-    """``exp([delta_f]_x) R_f`` for ``delta`` ``(F, 3)`` and ``R`` ``(F, 3, 3)``."""
-    E = jax.vmap(rotation_from_axis_angle)(delta)
-    return jnp.einsum("fij,fjk->fik", E, R)
-
-
-def relative_axis_angle(R, R0):
-    """``omega`` with ``exp([omega_f]_x) R0_f = R_f``."""
-    return jax.vmap(axis_angle_from_rotation)(jnp.einsum("fij,fkj->fik", R, R0))
 
 
 def camera_coords(R, T, S):

@@ -10,14 +10,14 @@ eq. (42), per point s_p. Rotations are parametrised by axis-angle increments on 
 (``sfm_jax.rotations.rotation_from_axis_angle``), which has no gimbal singularity and is differentiable at
 zero, unlike eq. (44)'s Euler angles. Two methods:
 
-* ``method="joint"`` (default): Levenberg-Marquardt on all parameters at once, built on optimistix
-  (``optimistix.least_squares`` with the custom solver ``SchurLevenbergMarquardt``): per-observation
+* ``method="joint"`` (default): Levenberg-Marquardt on all parameters at once, the engine of
+  :mod:`sfm_jax.solve` (``optimistix.least_squares`` with its ``LevenbergMarquardt``): per-observation
   Jacobian blocks by forward-mode autodiff (of each residual pair with respect to its camera coordinates,
   with the rigid-motion chain rule exploited, so that 6 numbers per observation are stored instead of
   18), the point blocks eliminated by the Schur complement, the
   reduced camera system solved by Cholesky (small F) or by conjugate gradients with implicit Schur
-  products and a 6x6 block-Jacobi preconditioner (large F; the damped camera blocks as in Ceres'
-  ITERATIVE_SCHUR + JACOBI, or the diagonal blocks of the Schur complement), Ceres' damping update and
+  products and a 6x6 block-Jacobi preconditioner (large F; the diagonal blocks of the Schur complement,
+  Ceres' SCHUR_JACOBI, or the damped camera blocks, Ceres' JACOBI), Ceres' damping update and
   termination tests on every step. The dense 2FP x (6F + 3P) Jacobian is never formed.
 * ``method="alternating"``: the paper's method (section 5.2): a 6-parameter fit per frame with the shape
   fixed (all frames at once by ``jax.vmap``), then a 3-parameter fit per point with the motion fixed,
@@ -27,10 +27,10 @@ Both reach the same minimum; ``joint`` converges in far fewer iterations.
 
 Layouts (``layout=``, ``joint`` only): the dense ``(F, P)`` arrays above, with a weight of 0 for what is
 missing, cost ``O(F P)`` per pass whatever the number N of observations; at low density ``layout="sparse"``
-lists the N observed entries on the host once and solves with the bundle adjuster's engine
-(``sfm_jax.bundle``, through ``sfm_jax/_refine/_sparse.py``), ``O(N)`` time and memory with no ``(F, P)``
-array in the compiled solve. ``"auto"`` (default) picks sparse up to :data:`AUTO_SPARSE_MAX_DENSITY`
-observed, when the pattern is known on the host (benchmarks/bundle_vs_refine.py measured the crossover
+lists the N observed entries on the host once and solves them on the engine's observation lists
+(:class:`sfm_jax.solve.ListSystem`, the bundle adjuster's backend), ``O(N)`` time and memory with no
+``(F, P)`` array in the compiled solve. ``"auto"`` (default) picks sparse up to
+:data:`AUTO_SPARSE_MAX_DENSITY` observed, when the pattern is known on the host (the crossover lies
 between 10 % and 20 %).
 
 Results are differentiable with respect to ``tracks`` through the optimum by the implicit function theorem
@@ -46,9 +46,15 @@ Example::
     rec = sj.factorize(tracks, "paraperspective")
     refined = sj.refine(tracks, rec)
     refined.stats.rms, refined.stats.num_accepted
+    sj.refine(tracks, rec, options=sj.LMOptions(linear_solver="pcg", rtol=1e-8))
+
+Costs (``stats.initial_cost``, ``stats.final_cost``) are ``0.5 sum rho``, half of eq. (43), as in
+``bundle_adjust`` and Ceres.
 """
 
 from __future__ import annotations
+
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -56,52 +62,42 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import ArrayLike, Bool, Float
 
-from . import gauge as _gauge
-from ._adjoint import default_adjoint
-from ._refine import _sparse as sparse_layout
-from ._refine._losses import LOSSES
-from ._refine._solve import COLLAPSE_TOL as COLLAPSE_TOL
-from ._refine._solve import STATIC_TOL as STATIC_TOL
-from ._refine._solve import _degenerate as _degenerate
-from ._refine._solve import _solve as _solve
-from ._refine._solve import orthonormalize as _orthonormalize  # noqa: F401
-from ._refine._solve import pick as _pick
-from ._refine._solve import reconstruction_from as _reconstruction_from  # noqa: F401
-from ._refine._solve import refine_one as _refine_one
-from ._refine._stats import RefineStats as RefineStats
-from ._results import raise_if_failed
-from .reconstruction import Reconstruction
-
-# The private names of the solve imported above (_degenerate, _solve, _orthonormalize, _reconstruction_from)
-# stay importable from here for older code; the sparse layout (_refine/_sparse.py) imports them from _solve.
+from .. import gauge as _gauge
+from .._results import raise_if_failed
+from ..reconstruction import Reconstruction
+from ..runtime import scoped_blas_threads
+from ..solve import (
+    GridSystem,
+    Layout,
+    ListSystem,
+    LMOptions,
+    Loss,
+    auto_linear_solver,
+    default_adjoint,
+)
+from . import _observations as list_layout
+from ._program import COLLAPSE_TOL as COLLAPSE_TOL
+from ._program import STATIC_TOL as STATIC_TOL
+from ._program import GridObservations, Systems, pick, refine_start
 
 __all__ = [
     "refine",
-    "refine_sparse",
-    "RefineStats",
     "canonical_gauge",
     "METHODS",
-    "LINEAR_SOLVERS",
-    "PRECONDITIONERS",
-    "AUTO_CHOLESKY_MAX_FRAMES",
     "LAYOUTS",
     "AUTO_SPARSE_MAX_DENSITY",
     "COLLAPSE_TOL",
     "STATIC_TOL",
 ]
 
+Method = Literal["joint", "alternating"]
+LayoutName = Literal["auto", "dense", "sparse"]
 METHODS = ("joint", "alternating")
-LINEAR_SOLVERS = ("auto", "cholesky", "pcg")
-PRECONDITIONERS = ("jacobi", "schur_jacobi")
-#: ``linear_solver="auto"`` uses Cholesky on the formed reduced camera system up to this many frames,
-#: implicit-Schur PCG beyond (measured in benchmarks/refine.py).
-AUTO_CHOLESKY_MAX_FRAMES = 32
 LAYOUTS = ("auto", "dense", "sparse")
-#: ``layout="auto"`` refines over the list of observed entries (the bundle adjuster's sparse engine) when at
-#: most this fraction of the ``F x P`` entries is observed, on the dense ``(F, P)`` arrays above it
-#: (measured in benchmarks/bundle_vs_refine.py: at 100 frames x 1,000 points the dense layout is 1.35-1.45x
-#: faster at 20 % density, the sparse one 2.3-10x faster at 10 % and 17-19x at 5 %; dense is 9-11x faster
-#: fully visible).
+#: ``layout="auto"`` refines over the list of observed entries when at most this fraction of the
+#: ``F x P`` entries is observed, on the dense ``(F, P)`` grids above it (at 100 frames x 1,000 points the
+#: dense layout is 1.35-1.45x faster at 20 % density, the sparse one 2.3-10x faster at 10 % and 17-19x at
+#: 5 %; dense is 9-11x faster fully visible).
 AUTO_SPARSE_MAX_DENSITY = 0.15
 
 
@@ -128,25 +124,22 @@ def _check_init(init, F: int, P: int):
             )
 
 
+@scoped_blas_threads()
 def refine(
     tracks: Float[ArrayLike, "F P 2"],
     init: Reconstruction,
     *,
     mask: Bool[ArrayLike, "F P"] | None = None,
     weights: Float[ArrayLike, "F P"] | None = None,
-    method: str = "joint",
-    loss: str = "squared",
+    method: Method = "joint",
+    loss: Loss = "squared",
     loss_scale: float | Float[ArrayLike, ""] | None = None,
     max_steps: int | None = None,
-    rtol: float = 1e-6,
-    atol: float = 1e-10,
-    xtol: float = 1e-8,
-    linear_solver: str = "auto",
-    preconditioner: str = "jacobi",
+    options: LMOptions | None = None,
     try_mirror: bool = True,
     adjoint: optx.AbstractAdjoint | None = None,
     force: bool = False,
-    layout: str = "auto",
+    layout: LayoutName | Layout = "auto",
     throw: bool = True,
 ) -> Reconstruction:
     """Refine shape and motion under full perspective (Poelman & Kanade 1997 section 5).
@@ -159,64 +152,55 @@ def refine(
         mask: optional ``(F, P)`` bool, True where observed; combined with the NaN test of ``tracks``.
         weights: optional ``(F, P)`` inverse variances of the observations (as for ``factorize``); 0 drops
             one. Each error is scaled by ``sqrt(weight)``: costs and RMS are those of the whitened errors.
-        method: ``"joint"`` (all 6F + 3P parameters by Schur-complement LM) or ``"alternating"`` (the
-            paper's per-frame / per-point fits, section 5.2).
+        method: ``"joint"`` (all 6F + 3P parameters by the Schur-complement LM engine) or
+            ``"alternating"`` (the paper's per-frame / per-point fits, section 5.2).
         loss: ``"squared"`` (eq. 43), or the robust ``"huber"`` or ``"cauchy"`` applied to each
             observation's squared error norm.
         loss_scale: the robust loss's scale in normalized image units (where it turns from quadratic);
             default 2.5 sigma with sigma = median(|e_fp|) / 1.1774 at the start.
         max_steps: iteration limit: LM steps (``joint``, default 100) or sweeps (``alternating``, default
             500).
-        rtol: relative cost decrease at which an accepted step (``joint``) or sweep (``alternating``)
-            ends the solve (Ceres' ``function_tolerance``).
-        atol: ``joint`` also stops when the largest gradient component is at most ``atol``.
-        xtol: ``joint`` also stops when the step is below ``xtol * (|x| + xtol)``.
-        linear_solver: reduced camera solver for ``joint``: ``"cholesky"``, ``"pcg"`` or ``"auto"``
-            (Cholesky up to ``AUTO_CHOLESKY_MAX_FRAMES`` frames, PCG beyond).
-        preconditioner: block-Jacobi preconditioner of the ``"pcg"`` solver: ``"jacobi"`` (the damped 6x6
-            camera blocks, free to build; Ceres' JACOBI for ITERATIVE_SCHUR) or ``"schur_jacobi"`` (the
-            6x6 diagonal blocks of the reduced system: one more pass over the Jacobians per step, often
-            fewer iterations).
+        options: the engine's tuning (:class:`sfm_jax.solve.LMOptions`, shared with ``bundle_adjust``):
+            ``rtol`` (relative cost decrease that ends the solve, also the sweeps of ``alternating``),
+            ``atol``, ``xtol``, ``linear_solver`` (``"auto"``: Cholesky on the formed reduced system while
+            it is small, :func:`sfm_jax.solve.auto_linear_solver`), the CG settings and, for the sparse
+            layout, the precisions; default ``LMOptions()``.
         try_mirror: when ``init.mirror`` is set, also refine the mirror solution and keep the better.
         adjoint: how to differentiate through the solve; default ``optimistix.ImplicitAdjoint`` with a
             dense SVD solve of the Hessian (which has the 7-dimensional gauge null space) up to 3000
-            parameters, conjugate gradients beyond. The SVD case is the same pseudo-inverse solve without
-            optimistix's host callback (``sfm_jax._adjoint``), so that its programs persist in JAX's
-            compilation cache.
-        layout: how the observations are stored during the solve (``method="joint"`` only):
-            ``"dense"``: ``(F, P)`` arrays with a weight of 0 for what is missing, time and memory
-            ``O(F P)`` (the fastest layout when most entries are observed); ``"sparse"``: the list of the
-            N observed entries, built on the host from ``mask`` (and the NaN test of ``tracks``), solved
-            by the bundle adjuster's engine (``sfm_jax.bundle``), time and memory ``O(N)`` (and
-            ``O(sum_p n_p^2)`` for its direct solver) with no ``(F, P)`` array inside the solve;
-            ``"auto"`` (default): ``"sparse"`` when the observed fraction ``N / (F P)`` is at most
-            :data:`AUTO_SPARSE_MAX_DENSITY` and known on the host (``tracks`` and ``mask`` concrete),
-            ``"dense"`` otherwise (and always with ``weights``), so under ``jit``, ``vmap`` or ``grad`` with
-            traced tracks it stays dense.
-            ``"sparse"`` needs the pattern on the host: a concrete ``mask``, or concrete ``tracks``; with
-            traced ``tracks`` the mask alone decides and a NaN inside it gives ``RESULTS.nonfinite``. Both
-            layouts minimise the same cost with the same LM rules and return the same fields and codes
-            (they agree to about 1e-9 relative in cost); in the sparse layout ``linear_solver="auto"``
-            follows ``sj.bundle_adjust`` (Cholesky on the formed reduced system up to 2000 unknowns) and
-            ``"pcg"`` always uses the ``"schur_jacobi"`` preconditioner. Each new observation pattern
-            compiles its own program.
+            parameters, conjugate gradients beyond (:func:`sfm_jax.solve.default_adjoint`).
         force: refine even when ``init.result`` is a hard failure (``sfm_jax._results.is_hard_failure``:
             rank deficient, non-finite, insufficient data, degenerate, ...); without it such a start gives
             ``RESULTS.bad_init``. A soft code of ``init`` (a corrected, not positive definite Q; the mirror
             ambiguity; a step limit) never stops refinement; ``stats.init_result`` keeps it, so a caller
             can tell whether refinement recovered.
+        layout: how the observations are stored during the solve (``method="joint"`` only), as in
+            ``bundle_adjust``: ``"dense"``: ``(F, P)`` grids with a weight of 0 for what is missing
+            (:class:`sfm_jax.solve.GridSystem`), time and memory ``O(F P)`` (the fastest layout when most
+            entries are observed); ``"sparse"``: the list of the N observed entries, built on the host
+            from ``mask`` (and the NaN test of ``tracks``) (:class:`sfm_jax.solve.ListSystem`), time and
+            memory ``O(N)`` (and ``O(sum_p n_p^2)`` for its direct solver) with no ``(F, P)`` array inside
+            the solve; a :class:`sfm_jax.solve.Layout` of that list from an earlier call (its
+            ``stats``-free index arrays, reused); ``"auto"`` (default): ``"sparse"`` when the observed
+            fraction ``N / (F P)`` is at most :data:`AUTO_SPARSE_MAX_DENSITY` and known on the host
+            (``tracks`` and ``mask`` concrete), ``"dense"`` otherwise (and always with ``weights``), so
+            under ``jit``, ``vmap`` or ``grad`` with traced tracks it stays dense. ``"sparse"`` needs the
+            pattern on the host: a concrete ``mask``, or concrete ``tracks``; with traced ``tracks`` the
+            mask alone decides and a NaN inside it gives ``RESULTS.nonfinite``. Both layouts minimise the
+            same cost with the same engine and return the same fields and codes (they agree to about
+            1e-9 relative in cost). Each new observation pattern compiles its own program.
         throw: raise when the result is not successful: a plain ``ResultError`` when called eagerly, at
             run time through ``eqx.error_if`` under a user's ``jit``; use ``throw=False`` under
             ``jax.vmap`` and inspect ``result``.
 
     Returns:
         A ``Reconstruction`` with ``model="perspective"``, in the gauge of section 5.2, its ``stats`` a
-        :class:`RefineStats`, ``M`` and ``T`` the paraperspective linearisation of the refined cameras
-        (eqs. 20, 21), ``singular_values`` and ``Q`` carried over from ``init``, and ``mirror`` the refined
-        mirror solution (or None). ``result`` is ``RESULTS.successful``, ``not_converged`` (step limit),
-        ``stagnated`` or ``degenerate`` (the optimistix solve's own failure, kept by
-        :func:`sfm_jax._results.from_optimistix`: a diverging or stagnating solve, a singular linear solve),
-        ``insufficient_data`` (a frame with 1 or 2 or a point with a single
+        :class:`sfm_jax.SolverStats`, ``M`` and ``T`` the paraperspective linearisation of the refined
+        cameras (eqs. 20, 21), ``singular_values`` and ``Q`` carried over from ``init``, and ``mirror``
+        the refined mirror solution (or None). ``result`` is ``RESULTS.successful``, ``not_converged``
+        (step limit), ``stagnated`` or ``degenerate`` (the optimistix solve's own failure, kept by
+        :func:`sfm_jax._results.from_optimistix`: a diverging or stagnating solve, a singular linear
+        solve), ``insufficient_data`` (a frame with 1 or 2 or a point with a single
         observation: those parameters are set by the damping alone; frames and points with no
         observation at all are ignored and stay where ``init`` put them, as after
         :func:`reject_outliers`), ``behind_camera`` (an observed point at or behind its
@@ -227,18 +211,23 @@ def refine(
     Raises:
         ValueError: for bad shapes or options (at trace time).
     """
-    from ._checks import check_option, check_tracks, check_weights, warn_if_pixels
+    from .._checks import check_mask, check_option, check_tracks, check_weights, warn_if_pixels
 
     check_option("refine", "method", method, METHODS)
-    check_option("refine", "loss", loss, LOSSES)
-    check_option("refine", "linear_solver", linear_solver, LINEAR_SOLVERS)
-    check_option("refine", "preconditioner", preconditioner, PRECONDITIONERS)
+    check_option("refine", "loss", loss, ("squared", "huber", "cauchy"))
+    options = LMOptions() if options is None else options
+    if not isinstance(options, LMOptions):
+        raise ValueError(f"`refine(options=...)` must be a sfm_jax.solve.LMOptions; got {options!r}")
+    options.check("refine")
+    given_layout = layout if isinstance(layout, Layout) else None
+    if given_layout is not None:
+        layout = "sparse"
     check_option("refine", "layout", layout, LAYOUTS)
     if layout == "sparse" and method != "joint":
         raise ValueError(f"`refine(layout='sparse')` needs method='joint'; got method={method!r}")
     if layout == "sparse" and weights is not None:
         raise ValueError(
-            "`refine(layout='sparse')` takes no `weights` (the bundle engine weighs every observation "
+            "`refine(layout='sparse')` takes no `weights` (the list layout weighs every observation "
             "alike); got weights: use layout='dense' or 'auto', which is dense when weights are given"
         )
     if isinstance(tracks, jax.Array) or layout == "dense" or method != "joint":  # jax arrays: no copy
@@ -255,75 +244,70 @@ def refine(
             dtype = jnp.result_type(float)
     F, P = tracks.shape[:2]
     _check_init(init, F, P)
-    if mask is not None:
-        if not isinstance(mask, jax.Array | np.ndarray):  # lists, scalars: to NumPy (jax arrays stay put)
-            mask = np.asarray(mask)
-        if tuple(mask.shape) != (F, P):
-            raise ValueError(f"`refine(mask=...)` must have shape ({F}, {P}); got {tuple(mask.shape)}")
-    sparse = None
+    if isinstance(mask, jax.Array):
+        mask = check_mask("refine", mask, (F, P))
+    elif mask is not None:  # host masks stay on the host (the list layout reads the pattern there)
+        mask = np.asarray(mask).astype(bool)
+        if mask.shape != (F, P):
+            raise ValueError(f"`refine(mask=...)` must have shape {(F, P)}; got {mask.shape}")
+    linear_solver = options.linear_solver
+    data = None
     if method == "joint" and layout != "dense":
         if layout == "auto":
-            fraction = sparse_layout.observed_fraction(tracks, mask)
+            fraction = list_layout.observed_fraction(tracks, mask)
             use = weights is None and fraction is not None and fraction <= AUTO_SPARSE_MAX_DENSITY
         else:
             use = True
         if use:
-            pattern = sparse_layout.observation_pattern(tracks, mask)
+            pattern = list_layout.observation_pattern(tracks, mask)
             if pattern is None:
                 raise ValueError(
                     "`refine(layout='sparse')` must be able to list the observed entries on the host: "
                     "give a concrete `mask` (or concrete `tracks`); got traced tracks and "
                     f"{'no mask' if mask is None else 'a traced mask'}"
                 )
-            sparse = sparse_layout.prepare(tracks, pattern, init, linear_solver, dtype)
-            warn_if_pixels("refine", sparse.observations)
-            linear_solver = sparse.linear_solver
-    if sparse is None:
+            data, linear_solver = list_layout.prepare(
+                tracks, pattern, F, P, linear_solver, dtype, given_layout
+            )
+            warn_if_pixels("refine", data.obs)
+    if data is None:
         if not isinstance(tracks, jax.Array):
             tracks = check_tracks("refine", tracks, min_frames=2, min_points=3, check_values=False)
         if mask is not None:
             mask = jnp.asarray(mask)
         warn_if_pixels("refine", tracks, mask)
+        if weights is not None:  # the package's convention: (F, P) non-negative inverse variances
+            weights = check_weights("refine", weights, (F, P), dtype)
+        if linear_solver == "auto":
+            linear_solver = auto_linear_solver(6 * F, P * F * (F - 1) // 2, 6)
+        data = _grid_observations(tracks, mask, weights)
     if max_steps is None:
         max_steps = 100 if method == "joint" else 500
-    if linear_solver == "auto":
-        linear_solver = "cholesky" if F <= AUTO_CHOLESKY_MAX_FRAMES else "pcg"
     if adjoint is None:
         adjoint = default_adjoint(6 * F + 3 * P)
-    if weights is not None:  # the package's convention: (F, P) non-negative inverse variances
-        weights = check_weights("refine", weights, (F, P), dtype)
     if loss_scale is not None:
         loss_scale = jnp.asarray(loss_scale, dtype)
-    steps, rtol, atol, xtol = int(max_steps), float(rtol), float(atol), float(xtol)
+    cg: dict[str, Any] = dict(
+        linear_solver=linear_solver,
+        preconditioner=options.preconditioner,
+        cg_rtol=float(options.cg_rtol),
+        cg_max_iter=int(options.cg_max_iter),
+    )
+    lower = {
+        name: str(p) if jnp.dtype(p).itemsize < jnp.dtype(dtype).itemsize else None
+        for name, p in (("schur", options.schur_precision), ("jacobian", options.jacobian_precision))
+    }
+    systems = Systems(
+        grid_system=GridSystem(**cg),
+        list_system=ListSystem(**cg, schur_precision=lower["schur"]),
+        jacobian_dtype=lower["jacobian"],
+    )
     sv, Q = jnp.asarray(init.singular_values), jnp.asarray(init.Q)
 
     def one(rec: Reconstruction) -> Reconstruction:
         R0, t0, S0 = (jnp.asarray(a, dtype) for a in (rec.rotations, rec.positions, rec.points))
-        if sparse is not None:
-            return sparse_layout.refine_one(
-                sparse.observations,
-                sparse.camera_index,
-                sparse.point_index,
-                sparse.layout,
-                R0,
-                t0,
-                S0,
-                sv,
-                Q,
-                loss_scale,
-                init.result,
-                bool(force),
-                loss=loss,
-                linear_solver=linear_solver,
-                max_steps=steps,
-                rtol=rtol,
-                atol=atol,
-                xtol=xtol,
-                adjoint=adjoint,
-            )
-        return _refine_one(
-            tracks,
-            mask,
+        return refine_start(
+            data,
             R0,
             t0,
             S0,
@@ -332,39 +316,35 @@ def refine(
             loss_scale,
             init.result,
             bool(force),
-            weights=weights,
+            systems=systems,
             method=method,
             loss=loss,
-            linear_solver=linear_solver,
-            preconditioner=preconditioner,
-            max_steps=steps,
-            rtol=rtol,
-            atol=atol,
-            xtol=xtol,
+            max_steps=int(max_steps),
+            options=options,
             adjoint=adjoint,
         )
 
     main = one(init)
     # The mirror start runs the same compiled program again. One vmapped program over both starts was
-    # measured slower (benchmarks/refine_mirror_vmap.py: 1.3-1.8x the steady time, 1.3-2.8x the compile):
-    # a vmapped while loop runs until both starts stop, doing both starts' work in every iteration.
+    # measured slower (1.3-1.8x the steady time, 1.3-2.8x the compile): a vmapped while loop runs until
+    # both starts stop, doing both starts' work in every iteration.
     if try_mirror and init.mirror is not None:
         _check_init(init.mirror, F, P)
-        main = _pick(main, one(init.mirror))
+        main = pick(main, one(init.mirror))
+    main = jax.block_until_ready(main)  # the solve runs inside the BLAS-thread scope (a no-op on tracers)
     return raise_if_failed(main, main.result, throw, where="refine")
 
 
-def refine_sparse(
-    tracks: Float[ArrayLike, "F P 2"],
-    init: Reconstruction,
-    *,
-    mask: Bool[ArrayLike, "F P"] | None = None,
-    **options,
-) -> Reconstruction:
-    """``sj.refine(tracks, init, mask=mask, layout="sparse", **options)``.
-
-    Kept for the first version's callers (it was ``sj.bundle.refine_sparse``): the sparse layout lives in
-    ``sj.refine`` itself, with the same arguments, mirror handling (both starts refined, the better kept),
-    result codes and ``throw=``.
-    """
-    return refine(tracks, init, mask=mask, layout="sparse", **options)
+@jax.jit
+def _grid_observations(tracks, mask, weights) -> GridObservations:
+    """``(F, P)`` observations ``u``, ``v`` and weights ``w`` (``sqrt`` of inverse variances, 0 missing)."""
+    observed = jnp.all(jnp.isfinite(tracks), axis=-1)
+    if mask is not None:
+        observed = observed & mask.astype(bool)
+    w = observed.astype(tracks.dtype)
+    if weights is not None:  # residuals scaled by sqrt(weight) (double where: no NaN gradient)
+        ok = observed & (weights > 0)
+        w = jnp.where(ok, jnp.sqrt(jnp.where(ok, weights, 1.0)), 0.0)
+    u = jnp.where(observed, tracks[..., 0], 0.0)
+    v = jnp.where(observed, tracks[..., 1], 0.0)
+    return GridObservations(u=u, v=v, w=w)

@@ -1,0 +1,292 @@
+"""``bundle_adjust``: the Levenberg-Marquardt engine (:mod:`sfm_jax.solve`) over observation lists."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jaxtyping import ArrayLike, Float
+
+from .._results import RESULTS, raise_if_failed
+from ..camera_models import get_model
+from ..runtime import CPU_COMPILER_OPTIONS, jit_with_cpu_options, scoped_blas_threads
+from ..solve import (
+    Layout,
+    ListSystem,
+    LMOptions,
+    Loss,
+    SolverStats,
+    Spec,
+    auto_linear_solver,
+    default_adjoint,
+)
+from ..solve import num_pairs as _num_pairs
+from ..solve._list_linearize import camera_coords, residuals
+from ..solve._list_system import solve_list
+from ._layout import analyze as analyze
+from ._problem import BundleProblem, check_problem
+
+__all__ = ["bundle_adjust", "analyze", "BundleResult", "BEHIND"]
+
+BEHIND = ("drop", "keep")
+
+
+class BundleResult(eqx.Module):
+    """The outcome of :func:`bundle_adjust`."""
+
+    problem: BundleProblem
+    """The refined problem (same observations; refined cameras, intrinsics, points)."""
+    stats: SolverStats
+    """Costs, iteration counts and the time split."""
+    result: RESULTS
+    """``RESULTS.successful``, ``not_converged`` (step limit), ``stagnated``, ``degenerate`` or ``nonfinite``
+    (the engine's outcome, :class:`sfm_jax.solve.Solution`)."""
+
+
+def _rms_behind(x, base, obs_s, spec: Spec, lay: Layout):
+    R, T, kc, ks, S = x
+    sq = dataclasses.replace(spec, loss="squared")
+    r = residuals(R, T, kc, ks, S, base, obs_s, sq, lay, jnp.asarray(1.0, S.dtype))
+    return jnp.sqrt(jnp.mean(r * r)), jnp.sum(camera_coords(R, T, S, lay)[1][2] <= 0)
+
+
+def _solve_impl(obs, R0, T0, base, kc0, ks0, S0, lay, scale, *, spec, system, max_steps, options, adjoint):
+    obs_s = obs[lay.order]
+    sol = solve_list(
+        system,
+        obs_s,
+        (R0, T0, kc0, ks0, S0),
+        base,
+        lay,
+        spec,
+        scale,
+        max_steps=max_steps,
+        options=options,
+        adjoint=adjoint,
+    )
+    rms0, behind0 = _rms_behind((R0, T0, kc0, ks0, S0), base, obs_s, spec, lay)
+    rms, behind = _rms_behind(sol.x, base, obs_s, spec, lay)
+    result = RESULTS.where(~jnp.isfinite(sol.initial_cost), RESULTS.nonfinite, sol.result)
+    stats = SolverStats(
+        initial_cost=sol.initial_cost,
+        final_cost=sol.final_cost,
+        initial_rms=rms0,
+        rms=rms,
+        num_steps=sol.num_steps,
+        num_accepted=sol.num_accepted,
+        num_rejected=sol.num_rejected,
+        cg_iterations=sol.cg_iterations,
+        num_observations=jnp.asarray(obs.shape[0]),
+        num_behind_initial=behind0,
+        num_behind=behind,
+        result=result,
+        linear_solver=system.linear_solver,
+        layout="sparse",
+    )
+    return sol.x, stats
+
+
+_STATIC = ("spec", "system", "max_steps", "options", "adjoint")
+
+#: Compile options of the solve program (:data:`sfm_jax.runtime.CPU_COMPILER_OPTIONS`: no YNNPACK fusions;
+#: one LM step on problem-49 took 10 % less CPU without them).
+SOLVE_COMPILER_OPTIONS = CPU_COMPILER_OPTIONS
+
+
+_solve_filter = eqx.filter_jit(_solve_impl)
+_solve_tuned = jit_with_cpu_options(_solve_impl, _solve_filter, static_argnames=_STATIC)
+
+
+def _solve(*args, **kw):
+    """The solve as its own program with :data:`SOLVE_COMPILER_OPTIONS`, or by equinox's filtered jit.
+
+    The latter when the call is traced (under ``jit``, ``grad``, ``vmap``: compile options are only for
+    top-level programs; :func:`sfm_jax.runtime.jit_with_cpu_options`) or a static argument is not hashable
+    (e.g. an adjoint holding arrays).
+    """
+    try:
+        hash(tuple(kw[k] for k in _STATIC))
+    except TypeError:
+        return _solve_filter(*args, **kw)
+    return _solve_tuned(*args, **kw)
+
+
+def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):
+    K = len(model.names)
+    unknown = [n for n in fixed if n not in model.names]
+    if unknown:
+        raise ValueError(
+            f"`bundle_adjust(fixed=...)` must name intrinsics of camera_model={model.name!r} {model.names}; "
+            f"got {unknown}"
+        )
+    free = tuple(j for j, n in enumerate(model.names) if n not in fixed)
+    intr = jnp.asarray(problem.intrinsics)
+    if shared is None:
+        shared = intr.ndim == 1
+    if shared:
+        base = intr if intr.ndim == 1 else jnp.mean(intr, axis=0)
+    else:
+        base = jnp.broadcast_to(intr, (problem.num_cameras, K)) if intr.ndim == 1 else intr
+    return bool(shared), free, base
+
+
+def _spec(problem: BundleProblem, model, shared, fixed, loss, behind, jacobian_precision="float64") -> tuple:
+    """``(Spec, base intrinsics)`` of a problem: the free intrinsics, shared or per camera, and the rules."""
+    shared, free, base = _intrinsics_layout(problem, model, shared, tuple(fixed))
+    lower = jnp.dtype(jacobian_precision).itemsize < jnp.dtype(problem.points.dtype).itemsize
+    spec = Spec(
+        project=model.project,
+        num_intrinsics=len(model.names),
+        free=free,
+        shared=shared,
+        loss=loss,
+        behind=behind,
+        jacobian_dtype=str(jacobian_precision) if lower else None,  # only ever lowers the precision
+    )
+    return spec, base
+
+
+@scoped_blas_threads()
+def bundle_adjust(
+    problem: BundleProblem,
+    *,
+    camera_model: str | None = None,
+    shared_intrinsics: bool | None = None,
+    fixed: str | Sequence[str] = (),
+    loss: Loss = "squared",
+    loss_scale: float | Float[ArrayLike, ""] | None = None,
+    behind: str = "drop",
+    max_steps: int = 100,
+    options: LMOptions | None = None,
+    layout: Layout | str = "auto",
+    adjoint: optx.AbstractAdjoint | None = None,
+    throw: bool = True,
+) -> BundleResult:
+    """Bundle adjustment: minimise ``0.5 sum_i rho(|pi(X_i, k) - x_i|^2)`` over cameras, intrinsics, points.
+
+    The Levenberg-Marquardt engine of :mod:`sfm_jax.solve` (Ceres' damping and termination rules on
+    optimistix) over the problem's observation lists (:class:`sfm_jax.solve.ListSystem`): the point blocks
+    are eliminated by the Schur complement and the reduced system over cameras (6 + free per-camera
+    intrinsics each) and the shared-intrinsics block is solved by a dense Cholesky or by PCG with
+    implicit products. The solve is one compiled program with no host synchronisation; index preparation
+    (:func:`analyze`) runs once on the host. The OpenBLAS threads of the Cholesky factorisation are
+    limited to one for the call and restored after (:func:`sfm_jax.runtime.scoped_blas_threads`).
+
+    Args:
+        problem: a :class:`BundleProblem` (e.g. ``sj.io.load_bal(path)``).
+        camera_model: override ``problem.camera_model`` (a key of ``sfm_jax.camera_models.MODELS``).
+        shared_intrinsics: one set of intrinsics for all cameras (True), one per camera (False), or as
+            ``problem.intrinsics`` is laid out (None: 1-D shared, 2-D per camera). Per-camera intrinsics
+            made shared start from their mean.
+        fixed: names of intrinsics held fixed (e.g. ``("k2",)``, ``("cx", "cy")``); the rest are refined.
+        loss: ``"squared"``, ``"huber"`` or ``"cauchy"`` on each observation's squared error norm.
+        loss_scale: the robust loss's scale in the observations' units (default 2.5 x the robust sigma of
+            the initial errors).
+        behind: observations whose point is at or behind the camera (``Z <= 0``): ``"drop"`` (residual
+            0, re-evaluated at every iterate: COLMAP's and so Ceres-through-pycolmap's convention) or
+            ``"keep"`` (projected by the camera model's formula whatever the sign of ``Z``: BAL's
+            definition of the cost). ``stats.num_behind`` counts them either way.
+        max_steps: LM iteration limit.
+        options: the engine's tuning (:class:`sfm_jax.solve.LMOptions`: tolerances, linear solver, CG,
+            precisions); default ``LMOptions()``.
+        layout: how the observations are stored during the solve: ``"auto"`` or ``"sparse"`` (the
+            observation lists, analysed here), or a precomputed :func:`analyze` of this problem's lists
+            (reused across calls with the same observations; built with ``pairs=True`` for Cholesky).
+        adjoint: how to differentiate through the optimum; default ``optimistix.ImplicitAdjoint`` (dense
+            SVD solve up to 3000 parameters, CG beyond); the SVD case without optimistix's host
+            callback (:class:`sfm_jax.solve.ImplicitAdjoint`), so that its programs persist in JAX's
+            compilation cache.
+        throw: raise when the result is not successful: a plain ``ResultError`` when called eagerly, at
+            run time through ``eqx.error_if`` under a user's ``jit``.
+
+    Returns:
+        A :class:`BundleResult`, its ``stats`` a :class:`sfm_jax.SolverStats`.
+    """
+    t_start = time.perf_counter()
+    if camera_model is not None and isinstance(problem, BundleProblem):
+        get_model(camera_model, "bundle_adjust(camera_model=...)")
+        problem = dataclasses.replace(problem, camera_model=camera_model)
+    check_problem(problem)
+    from .._checks import check_option
+
+    options = LMOptions() if options is None else options
+    if not isinstance(options, LMOptions):
+        raise ValueError(f"`bundle_adjust(options=...)` must be a sfm_jax.solve.LMOptions; got {options!r}")
+    options.check("bundle_adjust")
+    check_option("bundle_adjust", "loss", loss, ("squared", "huber", "cauchy"))
+    check_option("bundle_adjust", "behind", behind, BEHIND)
+    if not isinstance(layout, Layout):
+        check_option("bundle_adjust", "layout", layout, ("auto", "sparse"))
+    if isinstance(fixed, str):
+        fixed = (fixed,)
+    model = get_model(problem.camera_model)
+    spec, base = _spec(problem, model, shared_intrinsics, fixed, loss, behind, options.jacobian_precision)
+    shared, free = spec.shared, spec.free
+    C = problem.num_cameras
+    linear_solver = options.linear_solver
+    if linear_solver == "auto":
+        n_pairs = _num_pairs(problem.point_index, problem.num_points)
+        linear_solver = auto_linear_solver(C * spec.dc + spec.ns, n_pairs, spec.dc)
+    t0 = time.perf_counter()
+    if not isinstance(layout, Layout):
+        layout = analyze(problem, pairs=linear_solver == "cholesky")
+        t_an = time.perf_counter() - t0
+    else:
+        t_an = 0.0
+        if linear_solver == "cholesky" and layout.pair_tabs is None:
+            raise ValueError(
+                "`bundle_adjust(layout=...)` must come from analyze(problem, pairs=True) for "
+                "linear_solver='cholesky'; got a layout without pairs"
+            )
+    dtype = problem.points.dtype
+    if shared:
+        kc0 = jnp.zeros((C, 0), dtype)
+        ks0 = base[jnp.asarray(free, jnp.int32)] if free else jnp.zeros((0,), dtype)
+    else:
+        kc0 = base[:, jnp.asarray(free, jnp.int32)] if free else jnp.zeros((C, 0), dtype)
+        ks0 = jnp.zeros((0,), dtype)
+    if adjoint is None:
+        adjoint = default_adjoint(6 * C + 3 * problem.num_points + kc0.size + ks0.size)
+    system = ListSystem(
+        linear_solver=linear_solver,
+        preconditioner=options.preconditioner,
+        cg_rtol=float(options.cg_rtol),
+        cg_max_iter=int(options.cg_max_iter),
+        schur_precision=None if jnp.dtype(options.schur_precision) == dtype else str(options.schur_precision),
+    )
+    t1 = time.perf_counter()
+    (R, T, kc, ks, S), stats = _solve(
+        problem.observations,
+        problem.rotations,
+        problem.translations,
+        base,
+        kc0,
+        ks0,
+        problem.points,
+        layout,
+        None if loss_scale is None else jnp.asarray(loss_scale, dtype),
+        spec=spec,
+        system=system,
+        max_steps=int(max_steps),
+        options=options,
+        adjoint=adjoint,
+    )
+    intr = base
+    if free:
+        idx = jnp.asarray(free, jnp.int32)
+        intr = intr.at[idx].set(ks) if shared else intr.at[:, idx].set(kc)
+    jax.block_until_ready(S)  # a no-op on tracers
+    t2 = time.perf_counter()
+    out = eqx.tree_at(
+        lambda p: (p.rotations, p.translations, p.intrinsics, p.points), problem, (R, T, intr, S)
+    )
+    stats = dataclasses.replace(
+        stats, time_analyze=t_an, time_solve=t2 - t1, time_total=time.perf_counter() - t_start
+    )
+    res = BundleResult(problem=out, stats=stats, result=stats.result)
+    return raise_if_failed(res, res.result, throw, where="bundle_adjust")

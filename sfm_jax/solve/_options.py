@@ -1,0 +1,88 @@
+"""The tuning knobs of the Levenberg-Marquardt engine, shared by ``refine`` and ``bundle_adjust``."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import equinox as eqx
+
+__all__ = [
+    "LMOptions",
+    "LinearSolver",
+    "Preconditioner",
+    "Precision",
+    "AUTO_CHOLESKY_MAX_UNKNOWNS",
+    "AUTO_MAX_PAIR_BYTES",
+    "auto_linear_solver",
+]
+
+LinearSolver = Literal["auto", "cholesky", "pcg"]
+Preconditioner = Literal["schur_jacobi", "jacobi"]
+Precision = Literal["float64", "float32"]
+
+#: ``linear_solver="auto"`` forms the reduced camera system and factors it when it has at most this many
+#: unknowns and its camera-pair blocks fit in :data:`AUTO_MAX_PAIR_BYTES`; PCG with implicit products
+#: beyond (benchmarks/bundle.py, benchmarks/refine.py).
+AUTO_CHOLESKY_MAX_UNKNOWNS = 2000
+AUTO_MAX_PAIR_BYTES = 1 << 30
+
+
+def auto_linear_solver(num_unknowns: int, num_pairs: int, block: int) -> Literal["cholesky", "pcg"]:
+    """The rule of ``linear_solver="auto"``: Cholesky for a small reduced system, PCG beyond.
+
+    Args:
+        num_unknowns: unknowns of the reduced system (cameras' and shared blocks').
+        num_pairs: camera-pair products that forming it takes (same-point observation pairs; ``P F^2 / 2``
+            on a grid).
+        block: the camera block size (6 + free per-camera intrinsics).
+    """
+    small = num_unknowns <= AUTO_CHOLESKY_MAX_UNKNOWNS
+    return "cholesky" if small and num_pairs * block * block * 8 <= AUTO_MAX_PAIR_BYTES else "pcg"
+
+
+class LMOptions(eqx.Module):
+    """Tuning of the Levenberg-Marquardt engine (``refine(options=...)``, ``bundle_adjust(options=...)``).
+
+    The defaults are the fastest settings that reach the float64 optimum on the benchmarks
+    (benchmarks/bundle.py, benchmarks/refine.py; tests/test_bundle.py checks Ceres' optimum).
+    """
+
+    rtol: float = 1e-6
+    """Relative cost decrease of an accepted step that ends the solve (Ceres' ``function_tolerance``)."""
+    atol: float = 1e-10
+    """Largest gradient component that ends the solve (``gradient_tolerance``)."""
+    xtol: float = 1e-8
+    """Relative step size that ends the solve (``parameter_tolerance``)."""
+    linear_solver: LinearSolver = "auto"
+    """The reduced camera system's solver: ``"cholesky"`` (formed and factored), ``"pcg"`` (conjugate
+    gradients with implicit products) or ``"auto"`` (:func:`auto_linear_solver`)."""
+    preconditioner: Preconditioner = "schur_jacobi"
+    """PCG's block-Jacobi preconditioner: ``"schur_jacobi"`` (the diagonal camera blocks of the reduced
+    system, Ceres' SCHUR_JACOBI: one more pass over the observations per step, fewer iterations) or
+    ``"jacobi"`` (the damped camera blocks, Ceres' JACOBI for ITERATIVE_SCHUR, free to build)."""
+    cg_rtol: float = 0.1
+    """PCG's forcing term (Ceres' ``eta``): CG stops when the relative decrease of the quadratic model in
+    one iteration, times the iteration count, is below it (Nash and Sofer's test)."""
+    cg_max_iter: int = 100
+    """PCG's iteration limit per LM step."""
+    schur_precision: Precision = "float64"
+    """Observation lists only: the dtype of the per-observation products of the Schur complement (PCG's
+    ``W V^-1 W^T x``, or the Cholesky path's off-diagonal camera-pair blocks). The camera blocks, the
+    diagonal blocks, the CG recurrences, the factorisation, the step, the costs and the gain ratio stay in
+    the problem's dtype: the LM step only needs to be a good descent direction."""
+    jacobian_precision: Precision = "float64"
+    """Observation lists only: the dtype in which the per-observation Jacobian blocks are evaluated and
+    stored (about half the linearisation's time in float32). The residuals, the costs, the gain ratio and
+    every sum of the blocks' products stay in the problem's dtype; only ever lowers the precision."""
+
+    def check(self, fn: str) -> None:
+        """Raise ``ValueError`` naming ``fn(options=...)`` for an option outside its ``Literal``."""
+        from .._checks import check_option
+
+        for name, allowed in (
+            ("linear_solver", ("auto", "cholesky", "pcg")),
+            ("preconditioner", ("schur_jacobi", "jacobi")),
+            ("schur_precision", ("float64", "float32")),
+            ("jacobian_precision", ("float64", "float32")),
+        ):
+            check_option(fn, f"options.{name}", getattr(self, name), allowed)

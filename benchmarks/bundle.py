@@ -50,19 +50,22 @@ PROBLEMS = {
 }
 CERES_REFERENCE = {"problem-49": 13308.48, "shrink-1800": 2945.24}
 CERES_SOLVERS = ["DENSE_SCHUR", "SPARSE_SCHUR", "ITERATIVE_SCHUR"]
-OURS = ["cholesky", "cholesky-f32", "cholesky-f32j", "pcg", "pcg-f32", "pcg-f32j"]
-#: ``bundle_adjust`` options of each of our rows (``-f32``: ``schur_precision="float32"``; ``-f32j``: and
-#: ``jacobian_precision="float32"``, float32 Jacobian blocks)
+OURS = ["defaults", "cholesky", "cholesky-f32", "cholesky-f32j", "pcg", "pcg-f32", "pcg-f32j"]
+_F64 = {"schur_precision": "float64", "jacobian_precision": "float64"}
+#: ``sj.LMOptions`` of each of our rows (``defaults``: ``LMOptions()``; ``-f32``:
+#: ``schur_precision="float32"``; ``-f32j``: and ``jacobian_precision="float32"``, float32 Jacobian
+#: blocks; the others float64)
 OUR_OPTIONS: dict[str, dict[str, Any]] = {
-    "cholesky": {"linear_solver": "cholesky"},
-    "cholesky-f32": {"linear_solver": "cholesky", "schur_precision": "float32"},
+    "defaults": {},
+    "cholesky": {"linear_solver": "cholesky", **_F64},
+    "cholesky-f32": {**_F64, "linear_solver": "cholesky", "schur_precision": "float32"},
     "cholesky-f32j": {
         "linear_solver": "cholesky",
         "schur_precision": "float32",
         "jacobian_precision": "float32",
     },
-    "pcg": {"linear_solver": "pcg"},
-    "pcg-f32": {"linear_solver": "pcg", "schur_precision": "float32"},
+    "pcg": {"linear_solver": "pcg", **_F64},
+    "pcg-f32": {**_F64, "linear_solver": "pcg", "schur_precision": "float32"},
     "pcg-f32j": {"linear_solver": "pcg", "schur_precision": "float32", "jacobian_precision": "float32"},
 }
 

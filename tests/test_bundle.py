@@ -74,11 +74,15 @@ def test_reaches_ceres_optimum_on_shrink_1800():
     assert int(res.stats.num_steps) <= 20
     np.testing.assert_allclose(res.stats.final_cost, cost(res.problem), rtol=1e-10)
     # the PCG solver reaches the same optimum
-    pcg = bundle_adjust(prob, options=LMOptions(linear_solver="pcg"))
+    pcg = bundle_adjust(
+        prob, options=LMOptions(linear_solver="pcg", schur_precision="float64", jacobian_precision="float64")
+    )
     assert float(pcg.stats.final_cost) <= 2945.24 * (1 + 1e-4)
     assert int(pcg.stats.cg_iterations) > 0
     # and so does PCG with float32 point-elimination products (costs and steps still in float64)
-    pcg32 = bundle_adjust(prob, options=LMOptions(linear_solver="pcg", schur_precision="float32"))
+    pcg32 = bundle_adjust(
+        prob, options=LMOptions(linear_solver="pcg", schur_precision="float32", jacobian_precision="float64")
+    )
     assert float(pcg32.stats.final_cost) <= 2945.24 * (1 + 1e-4)
     assert pcg32.problem.points.dtype == jnp.float64
     chol32 = bundle_adjust(prob, options=LMOptions(linear_solver="cholesky", schur_precision="float32"))
@@ -155,10 +159,10 @@ def test_float32_schur_products_reach_the_float64_optimum(solver):
         10, 150, track_length=(3, 7), camera_model="radial", shared=False, perturb=0.02, seed=4
     )
     kw: dict[str, Any] = dict(fixed=("cx", "cy", "k2"), max_steps=60)
-    r64 = bundle_adjust(init, options=LMOptions(linear_solver=solver, rtol=1e-12), **kw)
-    r32 = bundle_adjust(
-        init, options=LMOptions(linear_solver=solver, rtol=1e-12, schur_precision="float32"), **kw
-    )
+    f64: dict[str, Any] = dict(schur_precision="float64", jacobian_precision="float64")
+    r64 = bundle_adjust(init, options=LMOptions(linear_solver=solver, rtol=1e-12, **f64), **kw)
+    f32: dict[str, Any] = dict(f64, schur_precision="float32")
+    r32 = bundle_adjust(init, options=LMOptions(linear_solver=solver, rtol=1e-12, **f32), **kw)
     assert r32.result == RESULTS.successful
     assert (int(r32.stats.cg_iterations) > 0) == (solver == "pcg")
     np.testing.assert_allclose(r32.stats.final_cost, r64.stats.final_cost, rtol=1e-8)
@@ -182,7 +186,8 @@ def test_float32_jacobian_blocks_reach_the_float64_optimum(solver, shared, loss)
     )
     # (one shared focal length converges slowly in both precisions: 70 to 100 steps at rtol=1e-12)
     kw: dict[str, Any] = dict(fixed=("cx", "cy", "k2"), max_steps=150, loss=loss)
-    r64 = bundle_adjust(init, options=LMOptions(linear_solver=solver, rtol=1e-12), **kw)
+    f64: dict[str, Any] = dict(schur_precision="float64", jacobian_precision="float64")
+    r64 = bundle_adjust(init, options=LMOptions(linear_solver=solver, rtol=1e-12, **f64), **kw)
     fast = LMOptions(
         linear_solver=solver, rtol=1e-12, schur_precision="float32", jacobian_precision="float32"
     )
@@ -193,6 +198,28 @@ def test_float32_jacobian_blocks_reach_the_float64_optimum(solver, shared, loss)
     np.testing.assert_allclose(r32.stats.initial_cost, r64.stats.initial_cost, rtol=1e-14)
     # the minimum is flat along the intrinsics (f 3e-6, k1 5e-5 relative apart at rtol=1e-12): same cost
     np.testing.assert_allclose(r32.problem.intrinsics, r64.problem.intrinsics, rtol=1e-3)
+
+
+def test_default_precisions_are_float32_under_pcg_only():
+    # "auto": float32 products and Jacobian blocks where PCG solves (they reach the float64 optimum: the
+    # tests above and below, and Ceres' on shrink-1800), the problem's dtype under Cholesky
+    o = LMOptions()
+    assert o.precisions("pcg", jnp.float64) == ("float32", "float32")
+    assert o.precisions("cholesky", jnp.float64) == (None, None)
+    assert o.precisions("pcg", jnp.float32) == (None, None)
+    assert LMOptions(schur_precision="float64").precisions("pcg", jnp.float64) == (None, "float32")
+
+
+def test_default_precisions_reach_the_float64_optimum():
+    _, init = synthetic_sequence(
+        10, 150, track_length=(3, 7), camera_model="radial", shared=False, perturb=0.02, seed=4
+    )
+    kw: dict[str, Any] = dict(fixed=("cx", "cy", "k2"), max_steps=150)
+    f64: dict[str, Any] = dict(schur_precision="float64", jacobian_precision="float64")
+    r64 = bundle_adjust(init, options=LMOptions(linear_solver="pcg", rtol=1e-12, **f64), **kw)
+    rdef = bundle_adjust(init, options=LMOptions(linear_solver="pcg", rtol=1e-12), **kw)
+    assert rdef.result == RESULTS.successful and int(rdef.stats.cg_iterations) > 0
+    np.testing.assert_allclose(rdef.stats.final_cost, r64.stats.final_cost, rtol=1e-8)
 
 
 def test_jacobian_precision_is_checked():

@@ -135,10 +135,9 @@ def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):
     return bool(shared), free, base
 
 
-def _spec(problem: BundleProblem, model, shared, fixed, loss, behind, jacobian_precision="float64") -> tuple:
+def _spec(problem: BundleProblem, model, shared, fixed, loss, behind) -> tuple:
     """``(Spec, base intrinsics)`` of a problem: the free intrinsics, shared or per camera, and the rules."""
     shared, free, base = _intrinsics_layout(problem, model, shared, tuple(fixed))
-    lower = jnp.dtype(jacobian_precision).itemsize < jnp.dtype(problem.points.dtype).itemsize
     spec = Spec(
         project=model.project,
         num_intrinsics=len(model.names),
@@ -146,7 +145,6 @@ def _spec(problem: BundleProblem, model, shared, fixed, loss, behind, jacobian_p
         shared=shared,
         loss=loss,
         behind=behind,
-        jacobian_dtype=str(jacobian_precision) if lower else None,  # only ever lowers the precision
     )
     return spec, base
 
@@ -225,13 +223,15 @@ def bundle_adjust(
     if isinstance(fixed, str):
         fixed = (fixed,)
     model = get_model(problem.camera_model)
-    spec, base = _spec(problem, model, shared_intrinsics, fixed, loss, behind, options.jacobian_precision)
-    shared, free = spec.shared, spec.free
+    spec, base = _spec(problem, model, shared_intrinsics, fixed, loss, behind)
     C = problem.num_cameras
     linear_solver = options.linear_solver
     if linear_solver == "auto":
         n_pairs = _num_pairs(problem.point_index, problem.num_points)
         linear_solver = auto_linear_solver(C * spec.dc + spec.ns, n_pairs, spec.dc)
+    schur_dtype, jacobian_dtype = options.precisions(linear_solver, problem.points.dtype)
+    spec = dataclasses.replace(spec, jacobian_dtype=jacobian_dtype)
+    shared, free = spec.shared, spec.free
     t0 = time.perf_counter()
     if not isinstance(layout, Layout):
         layout = analyze(problem, pairs=linear_solver == "cholesky")
@@ -257,7 +257,7 @@ def bundle_adjust(
         preconditioner=options.preconditioner,
         cg_rtol=float(options.cg_rtol),
         cg_max_iter=int(options.cg_max_iter),
-        schur_precision=None if jnp.dtype(options.schur_precision) == dtype else str(options.schur_precision),
+        schur_precision=schur_dtype,
     )
     t1 = time.perf_counter()
     (R, T, kc, ks, S), stats = _solve(

@@ -293,14 +293,11 @@ def refine(
         cg_rtol=float(options.cg_rtol),
         cg_max_iter=int(options.cg_max_iter),
     )
-    lower = {
-        name: str(p) if jnp.dtype(p).itemsize < jnp.dtype(dtype).itemsize else None
-        for name, p in (("schur", options.schur_precision), ("jacobian", options.jacobian_precision))
-    }
+    schur_dtype, jacobian_dtype = options.precisions(linear_solver, dtype)
     systems = Systems(
         grid_system=GridSystem(**cg),
-        list_system=ListSystem(**cg, schur_precision=lower["schur"]),
-        jacobian_dtype=lower["jacobian"],
+        list_system=ListSystem(**cg, schur_precision=schur_dtype),
+        jacobian_dtype=jacobian_dtype,
     )
     sv, Q = jnp.asarray(init.singular_values), jnp.asarray(init.Q)
 

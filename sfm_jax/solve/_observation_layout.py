@@ -15,10 +15,10 @@ class Layout(eqx.Module):
     """Index arrays prepared once on the host (see ``analyze``); observations sorted by point.
 
     Two padded layouts turn the camera sums into batched matrix products (XLA:CPU runs those at speed,
-    while element-wise products of small blocks are bound by memory traffic): ``cam_tabs`` list each camera's observations (cameras bucketed by
-    count), and ``pair_tabs`` lists, for every block of the reduced camera system that two cameras share,
-    the pairs of observations of their common points, bucketed by count (powers of two) so that padding at
-    most doubles the work.
+    while element-wise products of small blocks are bound by memory traffic): ``cam_tabs`` list each
+    camera's observations (cameras bucketed by count), and ``pair_tabs`` lists, for every block of the
+    reduced camera system that two cameras share, the pairs of observations of their common points,
+    bucketed by count (powers of two) so that padding at most doubles the work.
     Padding entries index a zero row appended after the ``N`` observations.
     """
 

@@ -18,7 +18,7 @@ __all__ = [
 
 LinearSolver = Literal["auto", "cholesky", "pcg"]
 Preconditioner = Literal["schur_jacobi", "jacobi"]
-Precision = Literal["float64", "float32"]
+Precision = Literal["auto", "float64", "float32"]
 
 #: ``linear_solver="auto"`` forms the reduced camera system and factors it when it has at most this many
 #: unknowns and its camera-pair blocks fit in :data:`AUTO_MAX_PAIR_BYTES`; PCG with implicit products
@@ -65,15 +65,35 @@ class LMOptions(eqx.Module):
     one iteration, times the iteration count, is below it (Nash and Sofer's test)."""
     cg_max_iter: int = 100
     """PCG's iteration limit per LM step."""
-    schur_precision: Precision = "float64"
+    schur_precision: Precision = "auto"
     """Observation lists only: the dtype of the per-observation products of the Schur complement (PCG's
     ``W V^-1 W^T x``, or the Cholesky path's off-diagonal camera-pair blocks). The camera blocks, the
     diagonal blocks, the CG recurrences, the factorisation, the step, the costs and the gain ratio stay in
-    the problem's dtype: the LM step only needs to be a good descent direction."""
-    jacobian_precision: Precision = "float64"
+    the problem's dtype: the LM step only needs to be a good descent direction. ``"auto"``: float32 with
+    PCG, float64 with Cholesky (:meth:`precisions`)."""
+    jacobian_precision: Precision = "auto"
     """Observation lists only: the dtype in which the per-observation Jacobian blocks are evaluated and
     stored (about half the linearisation's time in float32). The residuals, the costs, the gain ratio and
-    every sum of the blocks' products stay in the problem's dtype; only ever lowers the precision."""
+    every sum of the blocks' products stay in the problem's dtype; only ever lowers the precision.
+    ``"auto"``: as :attr:`schur_precision`."""
+
+    def precisions(self, linear_solver: str, dtype) -> tuple[str | None, str | None]:
+        """``(schur, jacobian)`` dtypes for a problem in ``dtype`` solved by ``linear_solver``.
+
+        None where it is the problem's own dtype (a precision only ever lowers it). ``"auto"`` is float32
+        under PCG: on BAL problem-49 float32 products and Jacobian blocks end at 13,308.447 against
+        float64's 13,308.454 (Ceres: 13,308.48) in 12 % less CPU time; under Cholesky the float32
+        camera-pair blocks stop 1.4e-5 relative above the float64 optimum, so ``"auto"`` keeps float64
+        there (benchmarks/results/engine_ab.md).
+        """
+        import numpy as np
+
+        out = []
+        for p in (self.schur_precision, self.jacobian_precision):
+            if p == "auto":
+                p = "float32" if linear_solver == "pcg" else "float64"
+            out.append(str(p) if np.dtype(p).itemsize < np.dtype(dtype).itemsize else None)
+        return out[0], out[1]
 
     def check(self, fn: str) -> None:
         """Raise ``ValueError`` naming ``fn(options=...)`` for an option outside its ``Literal``."""
@@ -82,7 +102,7 @@ class LMOptions(eqx.Module):
         for name, allowed in (
             ("linear_solver", ("auto", "cholesky", "pcg")),
             ("preconditioner", ("schur_jacobi", "jacobi")),
-            ("schur_precision", ("float64", "float32")),
-            ("jacobian_precision", ("float64", "float32")),
+            ("schur_precision", ("auto", "float64", "float32")),
+            ("jacobian_precision", ("auto", "float64", "float32")),
         ):
             check_option(fn, f"options.{name}", getattr(self, name), allowed)

@@ -136,7 +136,8 @@ def test_reject_and_resolve_loop_compiles_the_solver_once():
 def test_reconstruct_robust_rejects_the_faulty_tracks():
     ex = sj.data.load_example()
     truth = sj.data.example_truth()
-    out = sj.reconstruct_robust(ex.normalized(), "paraperspective", mask=ex.mask, num_starts=3)
+    # throw=False is the pipeline's own (refine's meaning), not passed on to factorize a second time
+    out = sj.reconstruct_robust(ex.normalized(), "paraperspective", mask=ex.mask, num_starts=3, throw=False)
     keep = np.asarray(out.keep)
     assert not keep[truth["outliers"]].any()
     assert keep.sum() >= ex.num_points - 4

@@ -254,7 +254,7 @@ def bundle_adjust(
         adjoint = default_adjoint(6 * C + 3 * problem.num_points + kc0.size + ks0.size)
     system = ListSystem(
         linear_solver=linear_solver,
-        preconditioner=options.preconditioner,
+        preconditioner=options.preconditioner_for("list"),
         cg_rtol=float(options.cg_rtol),
         cg_max_iter=int(options.cg_max_iter),
         schur_precision=schur_dtype,

@@ -288,15 +288,14 @@ def refine(
     if loss_scale is not None:
         loss_scale = jnp.asarray(loss_scale, dtype)
     cg: dict[str, Any] = dict(
-        linear_solver=linear_solver,
-        preconditioner=options.preconditioner,
-        cg_rtol=float(options.cg_rtol),
-        cg_max_iter=int(options.cg_max_iter),
+        linear_solver=linear_solver, cg_rtol=float(options.cg_rtol), cg_max_iter=int(options.cg_max_iter)
     )
     schur_dtype, jacobian_dtype = options.precisions(linear_solver, dtype)
     systems = Systems(
-        grid_system=GridSystem(**cg),
-        list_system=ListSystem(**cg, schur_precision=schur_dtype),
+        grid_system=GridSystem(**cg, preconditioner=options.preconditioner_for("grid")),
+        list_system=ListSystem(
+            **cg, preconditioner=options.preconditioner_for("list"), schur_precision=schur_dtype
+        ),
         jacobian_dtype=jacobian_dtype,
     )
     sv, Q = jnp.asarray(init.singular_values), jnp.asarray(init.Q)

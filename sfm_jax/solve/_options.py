@@ -17,7 +17,7 @@ __all__ = [
 ]
 
 LinearSolver = Literal["auto", "cholesky", "pcg"]
-Preconditioner = Literal["schur_jacobi", "jacobi"]
+Preconditioner = Literal["auto", "schur_jacobi", "jacobi"]
 Precision = Literal["auto", "float64", "float32"]
 
 #: ``linear_solver="auto"`` forms the reduced camera system and factors it when it has at most this many
@@ -56,10 +56,13 @@ class LMOptions(eqx.Module):
     linear_solver: LinearSolver = "auto"
     """The reduced camera system's solver: ``"cholesky"`` (formed and factored), ``"pcg"`` (conjugate
     gradients with implicit products) or ``"auto"`` (:func:`auto_linear_solver`)."""
-    preconditioner: Preconditioner = "schur_jacobi"
+    preconditioner: Preconditioner = "auto"
     """PCG's block-Jacobi preconditioner: ``"schur_jacobi"`` (the diagonal camera blocks of the reduced
-    system, Ceres' SCHUR_JACOBI: one more pass over the observations per step, fewer iterations) or
-    ``"jacobi"`` (the damped camera blocks, Ceres' JACOBI for ITERATIVE_SCHUR, free to build)."""
+    system, Ceres' SCHUR_JACOBI: one more pass over the observations per step, fewer iterations),
+    ``"jacobi"`` (the damped camera blocks, Ceres' JACOBI for ITERATIVE_SCHUR, free to build) or
+    ``"auto"``: ``"jacobi"`` on ``(F, P)`` grids, where the extra pass costs more than the iterations it
+    saves (``refine`` 500 x 2000: 0.76 against 0.86 s CPU, benchmarks/results/engine_ab.md), and
+    ``"schur_jacobi"`` on observation lists (:meth:`preconditioner_for`)."""
     cg_rtol: float = 0.1
     """PCG's forcing term (Ceres' ``eta``): CG stops when the relative decrease of the quadratic model in
     one iteration, times the iteration count, is below it (Nash and Sofer's test)."""
@@ -76,6 +79,12 @@ class LMOptions(eqx.Module):
     stored (about half the linearisation's time in float32). The residuals, the costs, the gain ratio and
     every sum of the blocks' products stay in the problem's dtype; only ever lowers the precision.
     ``"auto"``: as :attr:`schur_precision`."""
+
+    def preconditioner_for(self, layout: Literal["grid", "list"]) -> Literal["schur_jacobi", "jacobi"]:
+        """The preconditioner on a grid or a list system (``"auto"`` resolved)."""
+        if self.preconditioner != "auto":
+            return self.preconditioner
+        return "jacobi" if layout == "grid" else "schur_jacobi"
 
     def precisions(self, linear_solver: str, dtype) -> tuple[str | None, str | None]:
         """``(schur, jacobian)`` dtypes for a problem in ``dtype`` solved by ``linear_solver``.
@@ -101,7 +110,7 @@ class LMOptions(eqx.Module):
 
         for name, allowed in (
             ("linear_solver", ("auto", "cholesky", "pcg")),
-            ("preconditioner", ("schur_jacobi", "jacobi")),
+            ("preconditioner", ("auto", "schur_jacobi", "jacobi")),
             ("schur_precision", ("auto", "float64", "float32")),
             ("jacobian_precision", ("auto", "float64", "float32")),
         ):

@@ -50,19 +50,22 @@ PROBLEMS = {
 }
 CERES_REFERENCE = {"problem-49": 13308.48, "shrink-1800": 2945.24}
 CERES_SOLVERS = ["DENSE_SCHUR", "SPARSE_SCHUR", "ITERATIVE_SCHUR"]
-OURS = ["cholesky", "cholesky-f32", "cholesky-f32j", "pcg", "pcg-f32", "pcg-f32j"]
-#: ``bundle_adjust`` options of each of our rows (``-f32``: ``schur_precision="float32"``; ``-f32j``: and
-#: ``jacobian_precision="float32"``, float32 Jacobian blocks)
+OURS = ["defaults", "cholesky", "cholesky-f32", "cholesky-f32j", "pcg", "pcg-f32", "pcg-f32j"]
+_F64 = {"schur_precision": "float64", "jacobian_precision": "float64"}
+#: ``sj.LMOptions`` of each of our rows (``defaults``: ``LMOptions()``; ``-f32``:
+#: ``schur_precision="float32"``; ``-f32j``: and ``jacobian_precision="float32"``, float32 Jacobian
+#: blocks; the others float64)
 OUR_OPTIONS: dict[str, dict[str, Any]] = {
-    "cholesky": {"linear_solver": "cholesky"},
-    "cholesky-f32": {"linear_solver": "cholesky", "schur_precision": "float32"},
+    "defaults": {},
+    "cholesky": {"linear_solver": "cholesky", **_F64},
+    "cholesky-f32": {**_F64, "linear_solver": "cholesky", "schur_precision": "float32"},
     "cholesky-f32j": {
         "linear_solver": "cholesky",
         "schur_precision": "float32",
         "jacobian_precision": "float32",
     },
-    "pcg": {"linear_solver": "pcg"},
-    "pcg-f32": {"linear_solver": "pcg", "schur_precision": "float32"},
+    "pcg": {"linear_solver": "pcg", **_F64},
+    "pcg-f32": {**_F64, "linear_solver": "pcg", "schur_precision": "float32"},
     "pcg-f32j": {"linear_solver": "pcg", "schur_precision": "float32", "jacobian_precision": "float32"},
 }
 
@@ -80,13 +83,13 @@ def _ours_worker(path, solver, cache, repeats=3):
         warnings.simplefilter("ignore")
         prob = sj.io.load_bal(path)
     t = time.perf_counter()
-    res = sj.bundle_adjust(prob, **OUR_OPTIONS[solver])
+    res = sj.bundle_adjust(prob, options=sj.LMOptions(**OUR_OPTIONS[solver]))
     jax.block_until_ready(res.problem.points)
     one_shot = time.perf_counter() - t
     steady, steady_cpu = [], []
     for _ in range(repeats):
         t, c = time.perf_counter(), time.process_time()
-        r = sj.bundle_adjust(prob, **OUR_OPTIONS[solver])
+        r = sj.bundle_adjust(prob, options=sj.LMOptions(**OUR_OPTIONS[solver]))
         jax.block_until_ready(r.problem.points)
         steady.append(time.perf_counter() - t)
         steady_cpu.append(time.process_time() - c)
@@ -121,7 +124,7 @@ def _second_process_worker(path, solver, cache):
         warnings.simplefilter("ignore")
         prob = sj.io.load_bal(path)
     t = time.perf_counter()
-    res = sj.bundle_adjust(prob, **OUR_OPTIONS[solver])
+    res = sj.bundle_adjust(prob, options=sj.LMOptions(**OUR_OPTIONS[solver]))
     jax.block_until_ready(res.problem.points)
     return {"second_process_s": time.perf_counter() - t, "loadavg": os.getloadavg()}
 
@@ -143,7 +146,10 @@ def _scale_worker(num_obs):
     )
     t_gen = time.perf_counter() - t
     opts: dict[str, Any] = dict(
-        linear_solver="pcg", fixed=("f", "cx", "cy"), max_steps=3, throw=False, rtol=0.0, atol=0.0, xtol=0.0
+        options=sj.LMOptions(linear_solver="pcg", rtol=0.0, atol=0.0, xtol=0.0),
+        fixed=("f", "cx", "cy"),
+        max_steps=3,
+        throw=False,
     )
     t = time.perf_counter()
     lay = analyze(init, pairs=False)

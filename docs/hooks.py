@@ -368,19 +368,6 @@ def _bundle_scale(d: dict) -> dict[str, str]:
     return out
 
 
-def _bundle_vs_refine(d: dict) -> dict[str, str]:
-    out = {"auto_density": str(d["meta"]["AUTO_SPARSE_MAX_DENSITY"])}
-    for r in d["rows"]:
-        key = f"{r['F']}x{r['P']}.{round(100 * r['density'])}"
-        out[f"{key}.dense_s"] = num(r["dense"]["steady_s"], 2)
-        out[f"{key}.sparse_s"] = num(r["sparse"]["steady_s"], 2)
-        ratio = r["dense_over_sparse"]
-        out[f"{key}.faster"] = ("sparse " + times(ratio)) if ratio >= 1 else ("dense " + times(1 / ratio))
-    for r in d.get("memory", {}).get("rows", []):
-        out[f"memory.{r['layout']}.peak_rss_mb"] = f"{r['peak_rss_mb']:,.0f}"
-    return out
-
-
 def _studies(d: dict) -> dict[str, str]:
     out = {}
     for name, st in d["studies"].items():
@@ -506,7 +493,6 @@ FIGURES: dict[str, Callable[[dict], dict[str, str]]] = {
     "refine": _refine,
     "bundle": _bundle,
     "bundle_scale": _bundle_scale,
-    "bundle_vs_refine": _bundle_vs_refine,
     "studies": _studies,
     "lowrank": _lowrank,
     "flow": _flow,

@@ -1,13 +1,13 @@
 """sfm_jax: differentiable structure from motion in JAX.
 
-Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine`` (the function
-:func:`sfm_jax.refinement.refine`), ``sj.bundle_adjust``, ``sj.reject_outliers``, ``sj.project``,
+Flat API: ``import sfm_jax as sj`` then ``sj.factorize``, ``sj.refine``, ``sj.bundle_adjust`` (with
+their shared engine options ``sj.LMOptions``), ``sj.reject_outliers``, ``sj.project``,
 ``sj.measurement_matrix``, ``sj.normalize_tracks``, the data types ``sj.Tracks`` and
 ``sj.Reconstruction``, the result codes ``sj.RESULTS`` with ``sj.ResultError`` (what ``throw=True``
 raises) and ``sj.PixelCoordinatesWarning``; topic modules ``sj.synthetic``, ``sj.evaluation``,
 ``sj.uniqueness``, ``sj.flow``, ``sj.sensitivity``, ``sj.studies``, ``sj.plotting``, ``sj.io``,
-``sj.tracking``, ``sj.lucas_kanade``, ``sj.runtime`` (opt-in process settings: compilation cache, BLAS
-threads). ``__all__`` lists every public name.
+``sj.tracking``, ``sj.lucas_kanade``, ``sj.runtime`` (process settings: compilation cache, BLAS
+threads), ``sj.solve`` (the Levenberg-Marquardt engine). ``__all__`` lists every public name.
 """
 
 from . import bundle as bundle
@@ -24,15 +24,11 @@ from . import io as io
 from . import lowrank as lowrank
 from . import lucas_kanade as lucas_kanade
 from . import plotting as plotting  # matplotlib is imported when a figure is first drawn
-
-# The deprecated module sfm_jax.refine is imported first (binding the package attribute to it); the
-# attribute is rebound to the function below, and a later `import sfm_jax.refine` finds the module in
-# sys.modules and leaves the attribute alone.
-from . import refine as _refine_module  # noqa: F401, I001
 from . import robust as robust
 from . import rotations as rotations
 from . import runtime as runtime
 from . import sensitivity as sensitivity
+from . import solve as solve
 from . import studies as studies
 from . import synthetic as synthetic
 from . import tracking as tracking
@@ -57,13 +53,13 @@ from .factorization import factorize as factorize
 from .images_to_cameras import ImageReconstruction as ImageReconstruction
 from .images_to_cameras import reconstruct_images as reconstruct_images
 from .reconstruction import Reconstruction as Reconstruction
-from .reconstruction import SolverStats as SolverStats
-from .refinement import RefineStats as RefineStats
 from .refinement import refine as refine
 from .robust import OutlierRejection as OutlierRejection
 from .robust import RobustReconstruction as RobustReconstruction
 from .robust import reconstruct_robust as reconstruct_robust
 from .robust import reject_outliers as reject_outliers
+from .solve import LMOptions as LMOptions
+from .solve import SolverStats as SolverStats
 from .tracks import Tracks as Tracks
 
 __all__ = [
@@ -85,6 +81,7 @@ __all__ = [
     "rotations",
     "runtime",
     "sensitivity",
+    "solve",
     "studies",
     "synthetic",
     "tracking",
@@ -107,7 +104,7 @@ __all__ = [
     "factorize",
     "Reconstruction",
     "SolverStats",
-    "RefineStats",
+    "LMOptions",
     "refine",
     "OutlierRejection",
     "RobustReconstruction",

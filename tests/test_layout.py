@@ -13,20 +13,18 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "sfm_jax"
 
 LAYERS = [
-    ["_version", "_results", "_numeric", "_checks", "runtime", "_adjoint"],
+    ["_version", "_results", "_numeric", "_checks", "runtime"],
     ["_format", "rotations", "lucas_kanade"],
-    ["camera", "intrinsics"],
+    ["camera", "intrinsics", "solve"],  # solve: the Levenberg-Marquardt engine
     ["reconstruction", "tracks"],
     ["gauge", "synthetic", "lowrank"],
     ["factorization", "evaluation", "sensitivity"],
     ["uniqueness"],
-    ["solve"],
-    ["_refine"],
     ["bundle"],
     ["io"],
     ["tracking"],
     ["refinement", "flow"],
-    ["refine", "robust", "calibration"],
+    ["robust", "calibration"],
     ["studies", "data"],
     ["plotting"],
     ["images_to_cameras"],

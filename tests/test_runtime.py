@@ -8,9 +8,14 @@ def test_limit_blas_threads_reads_the_environment(monkeypatch):
     seen = []
     monkeypatch.setattr(runtime.ctypes, "CDLL", lambda lib: seen.append(lib) or _FakeLib(seen))
     monkeypatch.setenv("SFM_JAX_BLAS_THREADS", "3")
-    count = runtime.limit_blas_threads()
-    assert count == len([s for s in seen if isinstance(s, str)])
-    assert all(n == 3 for n in seen if isinstance(n, int))
+    runtime._openblas.cache_clear()  # the libraries are looked up once per process
+    try:
+        count = runtime.limit_blas_threads()
+    finally:
+        runtime._openblas.cache_clear()
+    libs = [s for s in seen if isinstance(s, str)]
+    assert libs and count == len(libs)
+    assert [n for n in seen if isinstance(n, int)] == [3] * len(libs)
 
 
 class _FakeLib:
@@ -19,6 +24,9 @@ class _FakeLib:
 
     def scipy_openblas_set_num_threads(self, n):
         self.seen.append(n)
+
+    def scipy_openblas_get_num_threads(self):
+        return 1
 
 
 def test_the_command_line_opts_in(monkeypatch, capsys):

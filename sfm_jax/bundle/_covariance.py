@@ -20,9 +20,11 @@ import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float
 
 from ..intrinsics import get_model
-from . import _linear as ln
+from ..solve._list_linearize import linearize, normal_equations
+from ..solve._list_reduced import reduced_system
+from ._adjust import _spec
+from ._layout import analyze
 from ._problem import BundleProblem, check_problem
-from ._solve import _intrinsics_layout, analyze
 
 __all__ = ["IntrinsicsCovariance", "intrinsics_covariance", "CameraCovariance", "camera_covariance", "GAUGES"]
 
@@ -79,15 +81,8 @@ def intrinsics_covariance(
     check_problem(problem, "intrinsics_covariance")
     model = get_model(problem.camera_model)
     fixed = model.fixed if fixed is None else (fixed,) if isinstance(fixed, str) else fixed
-    shared, free, base = _intrinsics_layout(problem, model, shared_intrinsics, tuple(fixed))
-    spec = ln.Spec(
-        project=model.project,
-        num_intrinsics=len(model.names),
-        free=free,
-        shared=shared,
-        loss="squared",
-        behind=behind,
-    )
+    spec, base = _spec(problem, model, shared_intrinsics, tuple(fixed), "squared", behind)
+    free = spec.free
     lay = analyze(problem, pairs=True)
     names = tuple(model.names[j] for j in free)
     return _cov(problem, base, spec, lay, None if sigma is None else jnp.asarray(sigma), tuple(free), names)
@@ -97,12 +92,10 @@ def _information(problem, base, spec, lay, kc, ks):
     """The reduced information ``S`` (cameras and shared intrinsics) and the linearisation's blocks."""
     obs = problem.observations[lay.order]
     one = jnp.asarray(1.0, problem.points.dtype)
-    b = ln.linearize(
-        problem.rotations, problem.translations, kc, ks, problem.points, base, obs, spec, lay, one
-    )
-    ne = ln.normal_equations(b, lay)
+    b = linearize(problem.rotations, problem.translations, kc, ks, problem.points, base, obs, spec, lay, one)
+    ne = normal_equations(b, lay)
     zeros = (jnp.zeros_like(ne.gc), jnp.zeros_like(ne.gp), jnp.zeros_like(ne.gs))
-    S, _ = ln.reduced_system(b, ne, lay, 0.0, zeros)
+    S, _ = reduced_system(b, ne, lay, 0.0, zeros)
     return S, b
 
 
@@ -216,15 +209,8 @@ def camera_covariance(
         )
     model = get_model(problem.camera_model)
     fixed = model.fixed if fixed is None else (fixed,) if isinstance(fixed, str) else fixed
-    shared, free, base = _intrinsics_layout(problem, model, shared_intrinsics, tuple(fixed))
-    spec = ln.Spec(
-        project=model.project,
-        num_intrinsics=len(model.names),
-        free=free,
-        shared=shared,
-        loss="squared",
-        behind=behind,
-    )
+    spec, base = _spec(problem, model, shared_intrinsics, tuple(fixed), "squared", behind)
+    free = spec.free
     lay = analyze(problem, pairs=True)
     return _camera_cov(
         problem, base, spec, lay, None if sigma is None else jnp.asarray(sigma), tuple(free), gauge

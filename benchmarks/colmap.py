@@ -180,15 +180,8 @@ def ours_solve(problem, options):
     import sfm_jax as sj
 
     t0 = time.perf_counter()
-    r = sj.bundle_adjust(
-        problem,
-        **options,
-        rtol=TOL["function"],
-        atol=TOL["gradient"],
-        xtol=TOL["parameter"],
-        max_steps=TOL["max_steps"],
-        throw=False,
-    )
+    lm = sj.LMOptions(rtol=TOL["function"], atol=TOL["gradient"], xtol=TOL["parameter"], **options)
+    r = sj.bundle_adjust(problem, options=lm, max_steps=TOL["max_steps"], throw=False)
     jax.block_until_ready(r.problem.points)
     return time.perf_counter() - t0, r
 

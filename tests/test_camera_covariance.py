@@ -119,8 +119,8 @@ def _monte_carlo(truth, trials, seed=0):
     errs = []
     for _ in range(trials):
         noisy = dataclasses.replace(truth, observations=clean + NOISE * rng.normal(size=clean.shape))
-        res = sj.bundle_adjust(noisy, fixed=("f", "cx", "cy"), layout=lay, rtol=1e-10, xtol=1e-10,
-                               throw=False)
+        res = sj.bundle_adjust(noisy, fixed=("f", "cx", "cy"), layout=lay,
+                               options=sj.LMOptions(rtol=1e-10, xtol=1e-10), throw=False)
         t = np.asarray(res.problem.positions)
         errs.append(_align(t, np.asarray(truth.positions)) - np.asarray(truth.positions))
     return np.array(errs)  # (trials, C, 3)

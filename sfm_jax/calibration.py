@@ -2,8 +2,7 @@
 
 A pipeline over the layers below it: ``factorize`` (paraperspective), ``refine`` at a fallback focal length,
 then ``sj.bundle_adjust`` with the focal length free and shared, and ``sj.bundle.intrinsics_covariance`` for
-its first-order standard deviation (issue 15, "self-calibration that tells the truth"). It was
-``sj.bundle.estimate_focal``, which still works with a DeprecationWarning.
+its first-order standard deviation.
 """
 
 from __future__ import annotations

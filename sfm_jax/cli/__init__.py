@@ -186,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_cache_options(p)
     p.set_defaults(func=_cmd_reconstruct)
 
-    from ._track import add_parser as _add_track  # sfm-jax track IMAGES... --out DIR (issue 13)
+    from ._track import add_parser as _add_track  # sfm-jax track IMAGES... --out DIR
 
     _add_track(sub, _positive_int, _positive_float, _add_cache_options)
     from ._adjust import add_parser as _add_adjust  # sfm-jax adjust MODEL_DIR --out DIR

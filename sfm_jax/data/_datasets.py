@@ -7,23 +7,6 @@ from pathlib import Path
 
 from ..tracks import Tracks
 
-__all__ = [
-    "example_path",
-    "load_example",
-    "example_truth",
-    "hotel_path",
-    "load_hotel",
-    "HOTEL_FOCAL_ASSUMED",
-    "HOTEL_IMAGE_SIZE",
-    "HOTEL_PRINCIPAL_POINT",
-    "dino_path",
-    "dino_matrix",
-    "load_dino",
-    "DINO_FOCAL_NOMINAL",
-    "DINO_PRINCIPAL_POINT",
-    "DINO_RANK4_RMS",
-]
-
 HOTEL_IMAGE_SIZE = (512, 480)
 """Width and height of the hotel images in pixels."""
 HOTEL_PRINCIPAL_POINT = (256.0, 240.0)

@@ -33,7 +33,7 @@ from ._adjacency import relative_depth as relative_depth
 from ._covariance import MotionCovariance as MotionCovariance
 from ._covariance import covariance as covariance
 from ._estimate import FlowEstimate as FlowEstimate
-from ._estimate import estimate as estimate  # dense LK flow from two images (issue 13)
+from ._estimate import estimate as estimate  # dense LK flow from two images
 from ._fit import FlowFit as FlowFit
 from ._fit import fit as fit
 from ._forward import flow_field as flow_field

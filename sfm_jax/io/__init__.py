@@ -1,4 +1,4 @@
-"""Files: feature tracks in, reconstructions and point clouds out (issue 7).
+"""Files: feature tracks in, reconstructions and point clouds out.
 
 Tracks
     :func:`load_tracks` / :func:`save_tracks` read and write three layouts, chosen by the file's suffix
@@ -44,12 +44,12 @@ COLMAP sparse models and view synthesis (docs/colmap.md)
 
 from ..tracks import Tracks as Tracks  # the data type of the files below (sfm_jax.tracks)
 from ..tracks import tracks_from_normalized as tracks_from_normalized
-from ._bal import load_bal as load_bal  # BAL files (issue 15)
+from ._bal import load_bal as load_bal  # BAL files
 from ._bal import save_bal as save_bal
 from ._colmap import ColmapModel as ColmapModel  # COLMAP sparse models
 from ._colmap import load_colmap as load_colmap
 from ._colmap import save_colmap as save_colmap
-from ._images import load_images as load_images  # image sequences (issue 13)
+from ._images import load_images as load_images  # image sequences
 from ._intrinsics import load_intrinsics as load_intrinsics
 from ._intrinsics import save_intrinsics as save_intrinsics
 from ._intrinsics import sidecar_path as sidecar_path

@@ -16,20 +16,6 @@ import jax.numpy as jnp
 
 from ._pyramid import pyramid, sample_points, window_patch
 
-__all__ = [
-    "Levels",
-    "level_images",
-    "write_levels",
-    "gradient_stack",
-    "margin_for",
-    "lk_batch",
-    "lk_batch_levels",
-    "implicit_displacement",
-    "affine_template",
-    "affine_dissimilarity",
-]
-
-
 FIRST_PASS = 3
 """Gauss-Newton steps that every feature of a batch takes together before the stragglers are compacted."""
 FIRST_PASS_SMALL = 5

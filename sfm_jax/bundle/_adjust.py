@@ -136,7 +136,12 @@ def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):
 
 
 def _spec(problem: BundleProblem, model, shared, fixed, loss, behind) -> tuple:
-    """``(Spec, base intrinsics)`` of a problem: the free intrinsics, shared or per camera, and the rules."""
+    """``(Spec, base intrinsics)`` of a problem: the free intrinsics, shared or per camera, and the rules.
+
+    ``fixed``: names held fixed, one name, or None for the camera model's
+    :attr:`~sfm_jax.intrinsics.CameraModel.fixed`.
+    """
+    fixed = model.fixed if fixed is None else (fixed,) if isinstance(fixed, str) else fixed
     shared, free, base = _intrinsics_layout(problem, model, shared, tuple(fixed))
     spec = Spec(
         project=model.project,
@@ -223,8 +228,7 @@ def bundle_adjust(
     if not isinstance(layout, Layout):
         check_option("bundle_adjust", "layout", layout, ("auto", "sparse"))
     model = get_model(problem.camera_model)
-    fixed = model.fixed if fixed is None else (fixed,) if isinstance(fixed, str) else fixed
-    spec, base = _spec(problem, model, shared_intrinsics, tuple(fixed), loss, behind)
+    spec, base = _spec(problem, model, shared_intrinsics, fixed, loss, behind)
     C = problem.num_cameras
     linear_solver = options.linear_solver
     if linear_solver == "auto":

@@ -80,8 +80,7 @@ def intrinsics_covariance(
     """
     check_problem(problem, "intrinsics_covariance")
     model = get_model(problem.camera_model)
-    fixed = model.fixed if fixed is None else (fixed,) if isinstance(fixed, str) else fixed
-    spec, base = _spec(problem, model, shared_intrinsics, tuple(fixed), "squared", behind)
+    spec, base = _spec(problem, model, shared_intrinsics, fixed, "squared", behind)
     free = spec.free
     lay = analyze(problem, pairs=True)
     names = tuple(model.names[j] for j in free)
@@ -208,8 +207,7 @@ def camera_covariance(
             f"`camera_covariance(problem=...)` must have at least 2 cameras; got {problem.num_cameras}"
         )
     model = get_model(problem.camera_model)
-    fixed = model.fixed if fixed is None else (fixed,) if isinstance(fixed, str) else fixed
-    spec, base = _spec(problem, model, shared_intrinsics, tuple(fixed), "squared", behind)
+    spec, base = _spec(problem, model, shared_intrinsics, fixed, "squared", behind)
     free = spec.free
     lay = analyze(problem, pairs=True)
     return _camera_cov(

@@ -244,7 +244,7 @@ def _reconstruct(args, out: Path) -> int:
     # observations set to missing), not dropped, so every round solves a problem of the same shape and
     # the loop compiles its solvers once (as sj.reconstruct_robust does); they are left out on saving.
     for k in range(rounds):
-        tag = f" {k + 1}" if k else ""  # round 1 reads as before
+        tag = f" {k + 1}" if k else ""  # the first rejection pass is labelled without a number
 
         with progress(f"reject outliers (factor {args.reject_factor:g})", key=f"reject{tag}"):
             mask = None if bool(used.mask.all()) else jnp.asarray(used.mask)

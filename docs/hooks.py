@@ -34,6 +34,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
+#: Results of the one-off comparisons in ``benchmarks/experiments/``, kept beside their scripts.
+EXPERIMENT_RESULTS = ROOT / "benchmarks" / "experiments" / "results"
+
+
+def _results_file(stem: str, suffix: str) -> Path:
+    """``STEM.SUFFIX`` of a benchmark script or, failing that, of an experiment (may not exist)."""
+    path = RESULTS / f"{stem}{suffix}"
+    return path if path.exists() else EXPERIMENT_RESULTS / f"{stem}{suffix}"
 _INCLUDE = re.compile(r"<!-- include (?P<path>\S+)(?: skip=(?P<skip>\d+))? -->")
 FIGURE = re.compile(r"<!-- figure (?P<stem>[\w-]+):(?P<key>[\w.,/+-]+) -->")
 RESULTS_TABLE = re.compile(r"<!-- results-table (?P<stem>[\w-]+) -->")
@@ -504,8 +512,8 @@ FIGURES: dict[str, Callable[[dict], dict[str, str]]] = {
 
 @functools.cache
 def figures(stem: str) -> dict[str, str]:
-    """Every figure of ``benchmarks/results/STEM.json``, by key."""
-    path = RESULTS / f"{stem}.json"
+    """Every figure of ``benchmarks/results/STEM.json`` (or ``benchmarks/experiments/results/``), by key."""
+    path = _results_file(stem, ".json")
     if stem not in FIGURES or not path.exists():
         raise FigureError(f"no benchmark results {path.relative_to(ROOT)} in docs/hooks.py FIGURES")
     return FIGURES[stem](json.loads(path.read_text()))
@@ -521,10 +529,11 @@ def figure(stem: str, key: str) -> str:
 
 
 def results_table(stem: str) -> str:
-    """``benchmarks/results/STEM.md``, headings one level deeper."""
-    if not (RESULTS / f"{stem}.md").exists():
+    """``benchmarks/results/STEM.md`` (or ``benchmarks/experiments/results/``), headings one level deeper."""
+    path = _results_file(stem, ".md")
+    if not path.exists():
         raise FigureError(f"<!-- results-table {stem} -->: no benchmarks/results/{stem}.md")
-    return include(f"benchmarks/results/{stem}.md")
+    return include(str(path.relative_to(ROOT)))
 
 
 def fill_figures(markdown: str) -> str:

@@ -10,30 +10,34 @@ import re
 import tempfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
 RESULTS = BENCH / "results"
+EXPERIMENTS = BENCH / "experiments"
+FOLDERS = (RESULTS, EXPERIMENTS / "results")
 
 # Paths of temporary folders on Linux, macOS and Windows, and the one of this machine.
 _TEMP = re.compile(r"(?:^|[\"'\s(=])(?:/tmp/|/var/tmp/|/var/folders/|/private/var/folders/)|\\Temp\\|\\tmp\\")
 
 
-def _scripts() -> set[str]:
-    folders = (BENCH, BENCH / "experiments")
-    return {p.stem for d in folders for p in d.glob("*.py") if not p.stem.startswith("_")}
+def _scripts(folder: Path) -> set[str]:
+    return {p.stem for p in folder.glob("*.py") if not p.stem.startswith("_")}
 
 
-def test_every_result_is_named_after_a_script():
-    scripts = _scripts()
-    files = sorted(p for p in RESULTS.iterdir() if not p.name.startswith("."))
-    assert files, "benchmarks/results/ is empty"
-    orphans = [p.name for p in files if p.stem not in scripts or p.suffix not in (".json", ".md")]
-    assert not orphans, f"results without a benchmark script of that name: {orphans}"
+@pytest.mark.parametrize("scripts, results", [(BENCH, RESULTS), (EXPERIMENTS, EXPERIMENTS / "results")])
+def test_every_result_is_named_after_a_script(scripts, results):
+    names = _scripts(scripts)
+    files = sorted(p for p in results.iterdir() if not p.name.startswith("."))
+    assert files, f"{results.relative_to(ROOT)} is empty"
+    orphans = [p.name for p in files if p.stem not in names or p.suffix not in (".json", ".md")]
+    assert not orphans, f"results in {results.relative_to(ROOT)} without a script of that name: {orphans}"
 
 
 def test_results_hold_no_temporary_paths():
     own = tempfile.gettempdir().rstrip("/\\")
-    for path in sorted(RESULTS.iterdir()):
+    for path in sorted(p for d in FOLDERS for p in d.iterdir()):
         text = path.read_text()
         assert not _TEMP.search(text), f"{path.name} holds a temporary-folder path"
         if own not in ("", "/tmp"):
@@ -41,7 +45,7 @@ def test_results_hold_no_temporary_paths():
 
 
 def test_results_json_parse():
-    for path in sorted(RESULTS.glob("*.json")):
+    for path in sorted(p for d in FOLDERS for p in d.glob("*.json")):
         assert isinstance(json.loads(path.read_text()), dict), path.name
 
 

@@ -33,7 +33,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = ROOT / "benchmarks" / "experiments" / "results"
 BAL = Path("/work/shared/data/bal/problem-49-7776-pre.txt")
 
 WORKER = r"""

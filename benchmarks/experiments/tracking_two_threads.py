@@ -11,7 +11,7 @@ Usage::
 
     python benchmarks/experiments/tracking_two_threads.py [--repeats 3]
 
-Writes ``benchmarks/results/tracking_two_threads.json`` and ``.md``.
+Writes ``benchmarks/experiments/results/tracking_two_threads.json`` and ``.md``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-RESULTS = HERE.parent / "results"
+RESULTS = HERE / "results"
 SETTINGS = [(7, 2), (15, 3)]
 
 

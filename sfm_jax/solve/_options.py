@@ -61,7 +61,7 @@ class LMOptions(eqx.Module):
     system, Ceres' SCHUR_JACOBI: one more pass over the observations per step, fewer iterations),
     ``"jacobi"`` (the damped camera blocks, Ceres' JACOBI for ITERATIVE_SCHUR, free to build) or
     ``"auto"``: ``"jacobi"`` on ``(F, P)`` grids, where the extra pass costs more than the iterations it
-    saves (``refine`` 500 x 2000: 0.76 against 0.86 s CPU, benchmarks/results/engine_ab.md), and
+    saves (``refine`` 500 x 2000: 0.76 against 0.86 s CPU, benchmarks/experiments/results/engine_ab.md), and
     ``"schur_jacobi"`` on observation lists (:meth:`preconditioner_for`)."""
     cg_rtol: float = 0.1
     """PCG's forcing term (Ceres' ``eta``): CG stops when the relative decrease of the quadratic model in
@@ -93,7 +93,7 @@ class LMOptions(eqx.Module):
         under PCG: on BAL problem-49 float32 products and Jacobian blocks end at 13,308.447 against
         float64's 13,308.454 (Ceres: 13,308.48) in 12 % less CPU time; under Cholesky the float32
         camera-pair blocks stop 1.4e-5 relative above the float64 optimum, so ``"auto"`` keeps float64
-        there (benchmarks/results/engine_ab.md).
+        there (benchmarks/experiments/results/engine_ab.md).
         """
         import numpy as np
 

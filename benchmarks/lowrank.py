@@ -5,22 +5,22 @@ Problems:
 * ``dino``: the Oxford dinosaur (``sfm_jax/data/dino.txt``, real data: 72 x 319, 23% observed, 77%
   missing), rank 4 with no centring; best known RMS 1.084673 (Hong & Fitzgibbon 2015). "Success" is an
   RMS within 1e-4 relative of it. Also ``affine_low_rank`` (the rank-3 affine fit under
-  ``factorize(..., mask=)``) and an ablation for "what mattered": the old initial damping (1e-4). (The
-  old orientation, ``side="rows"``, is no longer run: it compiled for 470 s; see the lowrank docstring.)
+  ``factorize(..., mask=)``).
 * ``band80``: a 60 x 200 rank-3 matrix with 0.01 noise, 80% missing in a band (features entering and
   leaving, a flyover).
 * ``hotel_band75``: the real CMU hotel tracks (``sfm_jax/data/hotel_tracks.csv``, 102 x 491) with 75% of
   the entries removed in a band (the hotel notebook's case); rank 4 and affine.
 
 For each: compile time (first batch of 20 starts minus a steady one), seconds per random start at steady
-state (starts one after another, the default; one vmapped batch of 20 for comparison), median accepted
-iterations,
-and how many of ``LOWRANK_STARTS`` (100) random starts reach the optimum: the known one for the dinosaur,
+state (starts one after another, the default; one vmapped batch of ``LOWRANK_VMAP_STARTS`` (20) for
+comparison), median accepted iterations, and how many of ``LOWRANK_STARTS`` (100) random starts
+(``LOWRANK_ABLATION_STARTS``, 40, for ``affine_low_rank``) reach the optimum: the known one for the dinosaur,
 else the best cost found by any method on that model (within 1e-6 relative). Baselines a user would
 write, in the same run, from random starts: alternating least squares in NumPy (batched normal
-equations, stopping at a relative decrease of 1e-10 or 2,000 sweeps) and ``scipy.optimize.least_squares``
-(trf, sparse Jacobian, lsmr) on the joint (U, V) objective. The machine load is recorded before and
-after. Writes ``benchmarks/results/lowrank.json`` and ``lowrank.md``.
+equations, stopping at a relative decrease of 1e-10 or 2,000 sweeps; ``LOWRANK_ALS_STARTS``, 5, starts)
+and ``scipy.optimize.least_squares`` (trf, sparse Jacobian, lsmr) on the joint (U, V) objective
+(``LOWRANK_SCIPY_STARTS``, 3). The counts used are in the results. The machine load is recorded before
+and after. Writes ``benchmarks/results/lowrank.json`` and ``lowrank.md``.
 """
 
 import json
@@ -343,6 +343,7 @@ def main():
         (OUT / f"lowrank.part{part}.json").write_text(json.dumps(out, indent=1))
         return
     write(out)
+    (OUT / "lowrank.progress.json").unlink(missing_ok=True)
 
 
 def merge_parts():
@@ -366,6 +367,13 @@ def merge_parts():
         p.unlink()
 
 
+def _compile(seconds) -> str:
+    """The compile column: nan for the baselines, '-' for a negative (load-distorted) difference."""
+    if seconds is None:
+        return "nan"
+    return f"{seconds:.1f}" if seconds >= 0 else "-"
+
+
 def write(out):
     (OUT / "lowrank.json").write_text(json.dumps(out, indent=1))
     la, lb = out["machine"]["loadavg_start"], out["machine"]["loadavg_end"]
@@ -378,7 +386,9 @@ def write(out):
         "",
         '"reached": starts that reach the optimum (dinosaur: RMS within 1e-4 of 1.084673; otherwise the '
         "best cost found by any method on that model, within 1e-6 relative). Time per start excludes "
-        "compilation (reported separately); sfm_jax starts run one after another (batches of 20 calls) "
+        "compilation (reported separately: the first batch minus a steady one, '-' where a change of "
+        "machine load between the two made the difference negative); sfm_jax starts run one after another "
+        "(batches of 20 calls) "
         "unless noted. "
         '"status": successful / not_converged / stagnated counts.',
         "",
@@ -399,7 +409,7 @@ def write(out):
             lines.append(
                 f"| {r['method']} | {r['reached']} / {r['starts']} | {r['per_start_s']:.3f} | "
                 f"{r.get('per_start_cpu_s', float('nan')):.3f} | "
-                f"{r.get('compile_s', float('nan')):.1f} | {r.get('median_iterations', float('nan')):.0f} | "
+                f"{_compile(r.get('compile_s'))} | {r.get('median_iterations', float('nan')):.0f} | "
                 f"{r.get('best_rms', float('nan')):.6f} | {st} |"
             )
         lines.append("")
@@ -410,5 +420,7 @@ def write(out):
 if __name__ == "__main__":
     if sys.argv[1:] == ["--merge"]:
         merge_parts()
+    elif sys.argv[1:] == ["--table"]:  # rewrite lowrank.md from lowrank.json
+        write(json.loads((OUT / "lowrank.json").read_text()))
     else:
         main()

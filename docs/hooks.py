@@ -401,8 +401,6 @@ def _lowrank(d: dict) -> dict[str, str]:
                 if "default: DRW2P" in m
                 else "vmapped"
                 if "vmapped" in m
-                else "previous"
-                if "previous engine" in m
                 else "affine"
                 if "affine_low_rank" in m
                 else "als"

@@ -35,6 +35,9 @@ markdown_extensions:
   - pymdownx.arithmatex:
       generic: true
 
+extra_css:
+  - stylesheets/extra.css
+
 extra_javascript:                 # MathJax is shipped in docs/assets/mathjax (its README): no network needed
   - javascripts/mathjax.js
   - assets/mathjax/tex-chtml.js

@@ -10,8 +10,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 #: the benchmarks of benchmarks/README.md (the one-off measurements in experiments/ are run by hand)
-SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow", "tracking", "tracking_temple"]
-SCRIPTS += ["bundle", "bundle_scale", "colmap", "images_to_cameras"]
+SCRIPTS = ["factorization", "lowrank", "refine", "layout_crossover", "studies", "flow", "tracking"]
+SCRIPTS += ["tracking_temple", "bundle", "bundle_scale", "colmap", "images_to_cameras"]
 
 
 def main(argv: list[str]) -> int:

@@ -46,7 +46,7 @@ _INCLUDE = re.compile(r"<!-- include (?P<path>\S+)(?: skip=(?P<skip>\d+))? -->")
 FIGURE = re.compile(r"<!-- figure (?P<stem>[\w-]+):(?P<key>[\w.,/+-]+) -->")
 RESULTS_TABLE = re.compile(r"<!-- results-table (?P<stem>[\w-]+) -->")
 
-# Public modules whose docstrings are scanned (the integrator adds new modules here, one name each; a name
+# Public modules whose docstrings are scanned (a new public module adds its name here, one line each; a name
 # that does not import yet is skipped).
 MODULES = (
     "sfm_jax",
@@ -422,6 +422,33 @@ def _lowrank(d: dict) -> dict[str, str]:
     return out
 
 
+def _layout_crossover(d: dict) -> dict[str, str]:
+    rows = d["rows"]
+    out = {
+        "frames": str(d["frames"]),
+        "points": f"{d['points']:,}",
+    }
+    for r in rows:
+        k = f"{100 * r['requested_density']:g}pct"
+        dense, sparse = r["dense"], r["sparse"]
+        ratio = r["dense_over_sparse"]
+        per_iteration = ratio * sparse["iterations"] / dense["iterations"]
+        out |= {
+            f"{k}.dense_s": num(dense["steady_s"], 2),
+            f"{k}.sparse_s": num(sparse["steady_s"], 2),
+            f"{k}.faster": "list" if ratio > 1 else "grids",
+            f"{k}.speedup": times(max(ratio, 1 / ratio)),
+            f"{k}.per_iteration_faster": "list" if per_iteration > 1 else "grids",
+            f"{k}.per_iteration_speedup": times(max(per_iteration, 1 / per_iteration)),
+            f"{k}.iterations": f"{dense['iterations']} / {sparse['iterations']}",
+            f"{k}.linear_solvers": f"{dense['linear_solver']} / {sparse['linear_solver']}",
+            f"{k}.sparse_compile_s": num(sparse["compile_s"], 2),
+            f"{k}.cost_rel_diff": f"{r['cost_rel_diff']:.0e}",
+        }
+    out["max_cost_rel_diff"] = f"{max(r['cost_rel_diff'] for r in rows):.0e}"
+    return out
+
+
 def _flow(d: dict) -> dict[str, str]:
     out = {}
     for r in d["rows"]:
@@ -501,6 +528,7 @@ FIGURES: dict[str, Callable[[dict], dict[str, str]]] = {
     "bundle_scale": _bundle_scale,
     "studies": _studies,
     "lowrank": _lowrank,
+    "layout_crossover": _layout_crossover,
     "flow": _flow,
     "tracking": _tracking,
     "tracking_temple": _tracking_temple,

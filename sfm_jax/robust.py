@@ -18,9 +18,9 @@ each re-factorization::
         rec = factorize(tracks, mask=m)                       # re-factorize: a fresh affine fit
         latest = refine(tracks, rec, mask=m)                  # perspective refinement (section 5)
 
-Re-factorizing matters on real tracks: a single rejection followed by refinement from the first,
-contaminated factorization was measured to leave 36% camera errors on a 36-frame KLT turntable with
-slipping features, against about 1 to 2% of the scene size with the loop run twice.
+Re-factorizing matters on real tracks: the first factorization was fitted with the slipping features
+still in, so refining from it starts from cameras those features pulled away; a fresh affine fit on the
+kept features gives the refinement a start they have not biased.
 
 **One compilation.** Rejected features are *masked* (their observations set to missing), not dropped, so
 every round solves a problem of the same shape: the low-rank solver's pattern padding is sticky per

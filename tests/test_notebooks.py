@@ -10,7 +10,8 @@ Quick mode: each notebook has one code cell tagged ``parameters`` near the top t
 ``SFM_JAX_NOTEBOOK_QUICK``. The test sets it to 1, which shrinks trial, step and sample counts (and, in
 ``noise_study``, the covariance scenes); the code path is the same, so every notebook is covered by the
 default run at a fraction of its full cost, most of which is compilation. The stored outputs are the
-full-size run: re-store them with ``jupyter nbconvert --to notebook --execute --inplace notebooks/*.ipynb``
+full-size run: re-store them with ``jupyter nbconvert --to notebook --execute --inplace
+--ExecutePreprocessor.record_timing=False notebooks/*.ipynb`` (no execution timestamps stored)
 (quick mode unset; ``SFM_JAX_NOTEBOOK_SCALE`` scales the full-size counts up; x64 is on in each first cell).
 """
 

@@ -149,7 +149,9 @@ def _iterate(state, inputs, *, iterations, first_pass, tail, **kw):
     ``iterations`` steps. Instead a cascade: ``first_pass`` steps for the whole batch, then the features
     still active are gathered into batches a quarter as large (``first_pass`` steps each), down to
     ``tail`` features that iterate until they are done; the last stage repeats until no feature is
-    active. Each feature takes exactly the steps it would take alone (same result per feature).
+    active; a stage's batches repeat while more features are active than the next stage holds (on
+    templeRing's views a third of the features are still iterating after the first pass, on the hotel's a
+    few). Each feature takes exactly the steps it would take alone (same result per feature).
     """
     step = jax.vmap(functools.partial(_lk_step, **kw))
 
@@ -187,8 +189,12 @@ def _iterate(state, inputs, *, iterations, first_pass, tail, **kw):
     state = run(state, inputs, first_pass)
     size = n // 4
     while CASCADE and size > tail:
-        state = jax.lax.cond(
-            jnp.any(active(state)), lambda s, size=size: compacted(s, size, first_pass), lambda s: s, state
+        # this stage's batches repeat while more features are active than the next stage holds
+        below = max(size // 4, tail)
+        state = jax.lax.while_loop(
+            lambda s, below=below: jnp.sum(active(s)) > below,
+            lambda s, size=size: compacted(s, size, first_pass),
+            state,
         )
         size //= 4
     return jax.lax.while_loop(lambda st: jnp.any(active(st)), lambda st: compacted(st, tail, None), state)

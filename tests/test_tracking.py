@@ -1,4 +1,4 @@
-"""sfm_jax.tracking: Shi-Tomasi detection and the pyramidal KLT tracker (issue 13).
+"""sfm_jax.tracking: Shi-Tomasi detection and the pyramidal KLT tracker.
 
 Ground truth: a textured plane under known homographies (sfm_jax.tracking.homography_sequence); the CMU
 hotel images against the course's reference KLT tracks; finite differences for the implicit gradient.
@@ -99,6 +99,43 @@ def test_detect_constant_image_has_no_corners():
     c = tracking.detect(np.full((40, 50), 0.5), max_features=20, quality=0.01, min_distance=3.0)
     assert int(c.count) == 0
     assert np.all(np.isnan(np.asarray(c.points)))
+
+
+def _greedy_corners(score, max_features, quality, min_distance, candidates, exclude):
+    """Independent NumPy statement of the selection rule: 3 x 3 maxima above the threshold, strongest first
+    (ties by raster index), kept when ``min_distance`` from the excluded points and from those kept before."""
+    h, w = score.shape
+    m = np.pad(score, 1, constant_values=-np.inf)
+    neigh = np.max([m[i : i + h, j : j + w] for i in range(3) for j in range(3)], axis=0)
+    thr = quality * score.max()
+    local = np.where((score >= neigh) & (score >= thr) & (score > 0), score, 0.0).reshape(-1)
+    order = np.argsort(-local, kind="stable")[:candidates]
+    md2 = np.float32(min_distance) ** 2
+    kept: list[np.ndarray] = []
+    for i in order:
+        if local[i] <= 0 or len(kept) == max_features:
+            break
+        c = np.array([i % w, i // w], np.float32)
+        others = np.concatenate([exclude, np.array(kept, np.float32).reshape(-1, 2)])
+        if np.all(np.sum((others - c) ** 2, axis=1) >= md2):
+            kept.append(c)
+    return np.array(kept, np.float32).reshape(-1, 2)
+
+
+@pytest.mark.parametrize("candidates", [300, 4096])  # 4096: the path that first tries half the candidates
+def test_select_corners_follows_the_greedy_rule_with_exclusion(candidates):
+    from sfm_jax.tracking._detect import select_corners
+
+    rng = np.random.default_rng(3)
+    score = rng.random((96, 120)).astype(np.float32) ** 4
+    exclude = rng.uniform(0, 110, (40, 2)).astype(np.float32)
+    exclude[30:] = np.nan  # empty slots
+    got = select_corners(
+        jnp.asarray(score), 150, 0.01, 6.5, candidates=candidates, exclude=jnp.asarray(exclude)
+    )
+    want = _greedy_corners(score, 150, 0.01, 6.5, candidates, exclude[:30])
+    assert int(got.count) == len(want) > 20
+    np.testing.assert_array_equal(np.asarray(got.points)[: len(want)], want)
 
 
 @pytest.mark.parametrize(
@@ -227,6 +264,17 @@ def test_redetect_every_detects_only_on_those_frames(sequence):
     starts = np.nonzero((res.status == tracking.TrackStatus.NEW).any(axis=1))[0]
     assert starts[0] == 0 and len(starts) > 1
     assert np.all(starts % 3 == 0), starts
+
+
+def test_affine_every_checks_only_those_frames(occluded_sequence):
+    images = occluded_sequence.images.astype(np.float32)
+    kw = dict(window=11, levels=2, fb_threshold=None, max_dissimilarity=0.7, max_features=60)
+    every = tracking.track(images, **kw, affine_every=2)
+    checked = np.isfinite(every.dissimilarity).any(axis=1)
+    assert not checked[1::2].any() and checked[2::2].all()
+    lost = np.nonzero((every.status == tracking.TrackStatus.LOST_DISSIMILAR).any(axis=1))[0]
+    assert len(lost) and np.all(lost % 2 == 0), lost
+    assert np.isfinite(tracking.track(images, **kw).dissimilarity[1:]).any(axis=1).all()
 
 
 # --------------------------------------------------------------------------------------------------

@@ -5,10 +5,12 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
 from .._checks import check_mask
 from ..lucas_kanade import separable_filter
+from ..runtime import use_default_compilation_cache
 
 __all__ = ["Corners", "detect", "min_eigenvalue", "select_corners"]
 
@@ -66,30 +68,65 @@ def select_corners(score, max_features, quality, min_distance, *, candidates, ex
     thr = jnp.maximum(quality * best, floor)
     local = jnp.where((score >= neigh) & (score >= thr) & (score > 0), score, 0.0)
     k = min(int(candidates), h * w)
-    vals, idx = jax.lax.top_k(local.reshape(-1), k)
-    cand = jnp.stack([(idx % w).astype(dtype), (idx // w).astype(dtype)], axis=-1)
     md2 = jnp.asarray(min_distance, dtype) ** 2
-    ok = vals > 0
-    if exclude is not None:
-        ex = jnp.where(jnp.isfinite(exclude), exclude, jnp.asarray(1e9, dtype)).astype(dtype)
-        d2 = jnp.sum((cand[:, None, :] - ex[None, :, :]) ** 2, axis=-1)
-        ok = ok & jnp.all(d2 >= md2, axis=1)
+    near = None if exclude is None else _near(exclude.astype(dtype), (h, w), min_distance, md2)
 
-    def body(i, state):
-        pts, sc, n = state
-        c = cand[i]
-        d2 = jnp.sum((pts - c[None, :]) ** 2, axis=-1)
-        good = ok[i] & (n < max_features) & jnp.all(d2 >= md2)
-        slot = jnp.minimum(n, max_features - 1)
-        pts = jnp.where(good, pts.at[slot].set(c), pts)
-        sc = jnp.where(good, sc.at[slot].set(vals[i]), sc)
-        return pts, sc, n + good.astype(jnp.int32)
+    def pick(k):
+        """The greedy selection among the ``k`` strongest local maxima."""
+        vals, idx = jax.lax.top_k(local.reshape(-1), k)
+        cand = jnp.stack([(idx % w).astype(dtype), (idx // w).astype(dtype)], axis=-1)
+        ok = vals > 0
+        if near is not None:
+            ok = ok & ~near[idx]
+        last = jnp.sum(vals > 0)  # the candidates are sorted: the ones past the last maximum are 0
 
-    far = jnp.full((max_features, 2), 1e9, dtype)
-    pts, sc, n = jax.lax.fori_loop(0, k, body, (far, jnp.zeros((max_features,), dtype), jnp.int32(0)))
+        def body(state):
+            i, pts, sc, n = state
+            c = cand[i]
+            d2 = jnp.sum((pts - c[None, :]) ** 2, axis=-1)
+            good = ok[i] & jnp.all(d2 >= md2)
+            slot = jnp.minimum(n, max_features - 1)
+            pts = jnp.where(good, pts.at[slot].set(c), pts)
+            sc = jnp.where(good, sc.at[slot].set(vals[i]), sc)
+            return i + 1, pts, sc, n + good.astype(jnp.int32)
+
+        far = jnp.full((max_features, 2), 1e9, dtype)
+        init = (jnp.int32(0), far, jnp.zeros((max_features,), dtype), jnp.int32(0))
+        _, pts, sc, n = jax.lax.while_loop(lambda s: (s[0] < last) & (s[3] < max_features), body, init)
+        return pts, sc, n
+
+    # the top-k costs about k: when the local maxima fit in half the candidates (the usual case), the
+    # half-size selection gives the same corners
+    if k >= 2048:
+        fits = jnp.sum(local > 0) <= k // 2
+        pts, sc, n = jax.lax.cond(fits, lambda: pick(k // 2), lambda: pick(k))
+    else:
+        pts, sc, n = pick(k)
     valid = jnp.arange(max_features) < n
     pts = jnp.where(valid[:, None], pts, jnp.nan)
     return Corners(points=pts, score=sc, count=n)
+
+
+def _near(points, size, min_distance, md2):
+    """``(H * W,)`` bool: the pixels closer than ``min_distance`` to a point ``(N, 2)`` (NaN rows ignored).
+
+    Each point marks the pixels of its ``(2r + 1)^2`` neighbourhood (r = ceil(min_distance) + 1) whose
+    squared distance is below ``md2``: a scatter of N (2r + 1)^2 entries instead of the distances from every
+    candidate to every point.
+    """
+    h, w = size
+    dtype = points.dtype
+    r = int(np.ceil(float(min_distance))) + 1
+    off = jnp.arange(-r, r + 1, dtype=dtype)
+    fin = jnp.all(jnp.isfinite(points), axis=1)
+    p = jnp.where(fin[:, None], points, jnp.zeros((), dtype))
+    base = jnp.floor(p)
+    pu = base[:, 0, None, None] + off[None, None, :]  # (N, 1, 2r + 1)
+    pv = base[:, 1, None, None] + off[None, :, None]  # (N, 2r + 1, 1)
+    d2 = (pu - p[:, 0, None, None]) ** 2 + (pv - p[:, 1, None, None]) ** 2
+    hit = fin[:, None, None] & (d2 < md2) & (pu >= 0) & (pu <= w - 1) & (pv >= 0) & (pv <= h - 1)
+    flat = jnp.where(hit, pv.astype(jnp.int32) * w + pu.astype(jnp.int32), h * w)
+    return jnp.zeros((h * w,), bool).at[flat.reshape(-1)].set(True, mode="drop")
 
 
 def _check_detect_args(image, max_features, quality, min_distance, block_size, mask):
@@ -143,6 +180,7 @@ def detect(
     """
     image = jnp.asarray(image)
     _check_detect_args(image, max_features, quality, min_distance, block_size, mask)
+    use_default_compilation_cache()
     if image.dtype == jnp.uint8:
         image = image.astype(jnp.float32) / 255.0
     elif not jnp.issubdtype(image.dtype, jnp.floating):

@@ -49,6 +49,7 @@ class TrackOptions:
     max_dissimilarity: float | None = 0.7
     affine_window: int | None = 15
     affine_iterations: int = 2
+    affine_every: int = 1
     max_features: int = 500
     quality: float = 0.01
     min_distance: float = 7.0
@@ -72,6 +73,7 @@ class TrackOptions:
             "redetect_every",
             "chunk",
             "affine_iterations",
+            "affine_every",
         ):
             v = getattr(self, name)
             if not (isinstance(v, int | np.integer) and not isinstance(v, bool) and v >= 1):

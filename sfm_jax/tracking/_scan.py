@@ -261,18 +261,28 @@ def _step(opts, target, detect, carry: _Carry, image):
     )
     qd = p + d
     if opts.max_dissimilarity is not None:
-        dis, Dn = affine_dissimilarity(
-            carry.tmpl,
-            carry.hinv,
-            sg(nxt.atlas),
-            sg(qs),
-            D,
-            margin=margin,
-            iterations=opts.affine_iterations,
-            column=nxt.base,
-        )
+
+        def check(_):
+            return affine_dissimilarity(
+                carry.tmpl,
+                carry.hinv,
+                sg(nxt.atlas),
+                sg(qs),
+                D,
+                margin=margin,
+                iterations=opts.affine_iterations,
+                column=nxt.base,
+            )
+
+        if opts.affine_every == 1:
+            checked = jnp.ones((), bool)
+            dis, Dn = check(None)
+        else:  # the check's frames only; in the others dis is NaN and D is kept
+            checked = carry.frame % opts.affine_every == 0
+            dis, Dn = jax.lax.cond(checked, check, lambda _: (nan, D), None)
         D = jnp.where(alive[:, None], Dn, D)
-        status, lost = mark(status, lost, ~(dis <= opts.max_dissimilarity), TrackStatus.LOST_DISSIMILAR)
+        far = checked & ~(dis <= opts.max_dissimilarity)
+        status, lost = mark(status, lost, far, TrackStatus.LOST_DISSIMILAR)
     status = jnp.where(alive, status, jnp.int8(TrackStatus.INACTIVE))
     # the given start points begin here (frame 0) when inside the image
     started = carry.seed & _inside(carry.pos, h, w)

@@ -17,6 +17,7 @@ import numpy as np
 from jax.typing import DTypeLike
 from jaxtyping import Array, ArrayLike, Float, Int8, Real
 
+from ..runtime import use_default_compilation_cache
 from ._frames import _check_points, as_frames
 from ._result import _OBSERVED, TrackOptions, TrackResult, TrackStatus
 from ._scan import _scan_jit, _start, _step
@@ -46,6 +47,7 @@ def track_points(
     """
     opts = _options("track_points", options, fields)
     opts = dataclasses.replace(opts, redetect=False).checked()
+    use_default_compilation_cache()
     images = jnp.asarray(images)
     if images.ndim != 3 or images.shape[0] < 2:
         raise ValueError(
@@ -88,10 +90,13 @@ def track(
     * ``max_dissimilarity`` (None = off): Shi & Tomasi's (1994) check: the window in frame t + 1, aligned
       by an affine warp (with gain and bias) to the feature's first appearance, must still look like it
       (dissimilarity sqrt(1 - ncc^2) at most the threshold; ``affine_window`` pixels, default ``window``).
-      It runs every frame on every live feature: ``affine_iterations`` inverse compositional Gauss-Newton
-      steps (Baker & Matthews 2004) from the previous frame's warp, whose matrix depends on the first
-      appearance only and is computed once per track; a step costs one bilinear sample of the window, a
-      fraction of the LK's cost (benchmarks/tracking.py, the kernel table and the default-call rows).
+      By default it runs every frame on every live feature: ``affine_iterations`` inverse compositional
+      Gauss-Newton steps (Baker & Matthews 2004) from the previous frame's warp, whose matrix depends on
+      the first appearance only and is computed once per track; a step costs one bilinear sample of the
+      window, a fraction of the LK's cost (benchmarks/tracking.py, the kernel table and the default-call
+      rows).
+      With ``affine_every`` = k > 1 it runs in every k-th frame only (NaN ``dissimilarity`` in the
+      others), its steps then starting from the warp of k frames before.
 
     Then, with ``redetect``, Shi-Tomasi corners (:func:`sfm_jax.tracking.detect` with ``quality``,
     ``min_distance``, ``block_size``) start new tracks away from the live ones whenever fewer than
@@ -110,12 +115,17 @@ def track(
             (15, the side of the square window in pixels), ``levels`` (3, pyramid levels above full
             resolution, OpenCV's maxLevel), ``iterations`` (30), ``epsilon`` (0.01 px), ``min_eigenvalue``
             (1e-5), ``fb_threshold`` (1.0 px), ``max_dissimilarity`` (0.7), ``affine_window`` (15 px;
-            None = ``window``), ``affine_iterations`` (2), ``max_features`` (500), ``quality`` (0.01),
-            ``min_distance`` (7 px), ``block_size`` (3), ``border`` (3 px), ``redetect`` (default: True
-            when ``points`` is None), ``redetect_every`` (1), ``chunk`` (16 frames per compiled scan).
+            None = ``window``), ``affine_iterations`` (2), ``affine_every`` (1), ``max_features`` (500),
+            ``quality`` (0.01), ``min_distance`` (7 px), ``block_size`` (3), ``border`` (3 px),
+            ``redetect`` (default: True when ``points`` is None), ``redetect_every`` (1), ``chunk`` (16
+            frames per compiled scan).
 
     Returns:
         :class:`TrackResult`; the given points are its first ``P0`` columns, in order.
+
+    Uses a persistent compilation cache unless opted out (``SFM_JAX_CACHE=0``; see
+    :func:`sfm_jax.runtime.use_default_compilation_cache`): the frame scan compiles once per image size,
+    option set and chunk length, and a later process loads it.
 
     Raises:
         ValueError: for empty or malformed image inputs, mixed sizes, bad points or options.
@@ -124,6 +134,7 @@ def track(
     if opts.redetect is None:
         opts = dataclasses.replace(opts, redetect=points is None)
     opts = opts.checked()
+    use_default_compilation_cache()
     frames = as_frames(images, dtype, keep_uint8=True)
     if frames.dtype not in (np.uint8, np.float32, np.float64, jnp.float32, jnp.float64):
         frames = frames.astype(np.float32)

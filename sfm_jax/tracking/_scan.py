@@ -151,7 +151,7 @@ def _start(opts, shape, dtype, points, num_given):
     else:
         a = opts.awin
         tmpl, hinv = np.zeros((capacity, 3, a, a), dtype), np.zeros((capacity, 8, 8), dtype)
-    as_j = jnp.asarray  # device arrays from NumPy: a transfer, no compiled program
+    as_j = jax.device_put  # device arrays from NumPy: a transfer (jnp.asarray compiles a copy per shape)
     return _Carry(
         prev=Levels(atlas=as_j(atlas), geometry=tuple(geometry), base=as_j(np.int32(off))),
         pos=as_j(points),

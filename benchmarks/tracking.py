@@ -5,8 +5,10 @@
   OpenCV's equivalent pipeline (``goodFeaturesToTrack`` 500 / 0.01 / 7 refilled every frame away from live
   features, ``calcOpticalFlowPyrLK`` window 15, maxLevel 3, forward and backward with a 1 px threshold;
   ``tracking_temple._opencv_tracks``), on the hotel (51 frames, 480x512) and on templeRing (46 frames,
-  536x432), in interleaved rounds; on the hotel also the defaults with one option changed (the affine
-  check's iterations, the check off), in the same rounds.
+  536x432), in interleaved rounds; also the defaults with one option changed (the affine check every
+  second frame, the check off on the hotel), in the same rounds.
+* **the first call** of ``track(frames)`` (10 and 51 hotel frames) in a new process, with the library's
+  persistent compilation cache empty and then warm.
 * **the affine check's kernel** (``affine_dissimilarity`` on 512 hotel corners, frame 0 -> 3) at 1, 2 and 4
   Gauss-Newton steps against the previous forward-additive kernel (kept here as the reference): CPU per
   call, and how many features the two put on different sides of the 0.7 threshold.
@@ -190,10 +192,47 @@ def bench_hotel(repeats, settings=None):
 
 DEFAULT_VARIANTS: tuple[tuple[str, dict[str, Any]], ...] = (
     ("defaults", {}),
-    ("affine_iterations=1", dict(affine_iterations=1)),
-    ("affine_iterations=4", dict(affine_iterations=4)),
+    ("affine_every=2", dict(affine_every=2)),
     ("max_dissimilarity=None (forward-backward only)", dict(max_dissimilarity=None)),
 )
+
+_FIRST_CALL = r"""
+import json, sys, time
+from pathlib import Path
+import sfm_jax as sj
+folder = Path(sj.data.__file__).parent / "hotel"
+frames = sj.io.load_images([folder / f"hotel.seq{i}.png" for i in range(int(sys.argv[1]))])
+t0 = time.perf_counter()
+sj.tracking.track(frames)
+first = time.perf_counter() - t0
+t0 = time.perf_counter()
+sj.tracking.track(frames)
+print(json.dumps({"first_s": first, "steady_s": time.perf_counter() - t0}))
+"""
+
+
+def bench_first_call(frame_counts=(10, 51)):
+    """``track(frames)``'s first call in a new process: with an empty persistent cache, then with it warm.
+
+    Each case runs in a fresh subprocess whose ``SFM_JAX_CACHE`` names a new temporary directory (the
+    library's default cache, :func:`sfm_jax.runtime.use_default_compilation_cache`); the second process
+    finds the first one's programs there. 10 frames is the size of benchmarks/compile.py's ``track`` case.
+    """
+    import subprocess
+    import tempfile
+
+    rows = []
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["PYTHONPATH"] = os.pathsep.join([str(HERE.parent), env.get("PYTHONPATH", "")])
+    for n in frame_counts:
+        with tempfile.TemporaryDirectory() as cache:
+            env["SFM_JAX_CACHE"] = cache
+            for state in ("empty cache", "warm cache"):
+                out = subprocess.run([sys.executable, "-c", _FIRST_CALL, str(n)], env=env, check=True,
+                                     capture_output=True, text=True).stdout
+                rows.append({"frames": n, "cache": state, **json.loads(out.strip().splitlines()[-1])})
+                print(rows[-1], flush=True)
+    return rows
 
 
 def bench_default(rounds):
@@ -207,7 +246,7 @@ def bench_default(rounds):
     hotel = _hotel()[0]
     temple = load_temple_ring()[0]
     cases = [("hotel", hotel, v) for v in DEFAULT_VARIANTS]
-    cases.append(("templeRing", temple, DEFAULT_VARIANTS[0]))
+    cases += [("templeRing", temple, v) for v in DEFAULT_VARIANTS[:2]]
     rows = {}
     for data, images, (name, kw) in cases:
         t0 = time.perf_counter()
@@ -415,7 +454,7 @@ def bench_turntable():
     }
 
 
-def _markdown(meta, hotel, syn, turntable=None, default=None, kernel=None):
+def _markdown(meta, hotel, syn, turntable=None, default=None, kernel=None, first=None):
     lines = [
         "# Tracking benchmark (benchmarks/tracking.py)",
         "",
@@ -445,6 +484,20 @@ def _markdown(meta, hotel, syn, turntable=None, default=None, kernel=None):
                 f"{1e3 * r['steady_s']:.0f} | {1e3 * r['steady_cpu_s']:.0f} | "
                 f"{r['ratio_to_opencv']:.2f}x ({r['cpu_ratio_to_opencv']:.2f}x) | {comp} |"
             )
+        lines.append("")
+    if first:
+        lines += [
+            "## The first call of `track(frames)` in a new process (hotel frames, every default)",
+            "",
+            "Wall seconds of the first and second call in a fresh process, whose persistent compilation "
+            "cache (the library's default, `SFM_JAX_CACHE`) is a new empty directory, then in a second "
+            "process that finds it filled by the first.",
+            "",
+            "| frames | cache | first call (s) | second call (s) |",
+            "|---|---|---|---|",
+        ]
+        for r in first:
+            lines.append(f"| {r['frames']} | {r['cache']} | {r['first_s']:.1f} | {r['steady_s']:.2f} |")
         lines.append("")
     if kernel:
         lines += [
@@ -532,6 +585,7 @@ def main(argv=None):
     parser.add_argument("--no-settings", action="store_true", help="skip the hotel settings part")
     parser.add_argument("--no-kernel", action="store_true", help="skip the affine kernel part")
     parser.add_argument("--no-turntable", action="store_true", help="skip the turntable part")
+    parser.add_argument("--no-first-call", action="store_true", help="skip the first-call part")
     parser.add_argument("--out", default="tracking", help="results file stem under benchmarks/results")
     parser.add_argument("--no-synthetic", action="store_true", help="skip the synthetic accuracy part")
     parser.add_argument(
@@ -543,6 +597,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     load_before = load_now()
     settings = None if args.settings is None else [tuple(int(v) for v in x.split("/")) for x in args.settings]
+    first = None if args.no_first_call else bench_first_call()
     default = bench_default(args.rounds)
     kernel = None if args.no_kernel else bench_affine_kernel()
     hotel = None if args.no_settings else bench_hotel(args.repeats, settings)
@@ -550,10 +605,10 @@ def main(argv=None):
     turn = None if args.no_turntable else bench_turntable()
     meta = run_meta(load_before, rounds=args.rounds)
     RESULTS.mkdir(exist_ok=True)
-    out = {"meta": meta, "default": default, "affine_kernel": kernel, "hotel": hotel, "synthetic": syn,
-           "turntable": turn}
+    out = {"meta": meta, "first_call": first, "default": default, "affine_kernel": kernel, "hotel": hotel,
+           "synthetic": syn, "turntable": turn}
     (RESULTS / f"{args.out}.json").write_text(json.dumps(out, indent=2))
-    md = _markdown(meta, hotel, syn, turn, default, kernel)
+    md = _markdown(meta, hotel, syn, turn, default, kernel, first)
     (RESULTS / f"{args.out}.md").write_text(md)
     print(md)
     return 0

@@ -109,7 +109,7 @@ def _reconstruct(pix, mask, cams, loss):
 
     t0 = time.perf_counter()
     xy = normalize_per_view(pix, mask, cams["K"])
-    rob = sj.reconstruct_robust(jnp.asarray(xy), mask=jnp.asarray(mask), refine_kwargs=dict(loss=loss))
+    rob = sj.reconstruct_robust(jnp.asarray(xy), mask=jnp.asarray(mask), loss=loss)
     rec = rob.reconstruction
     out = {}
     for name, r in (("factorization", rob.factorization), ("refined", rec)):
@@ -130,9 +130,10 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--losses", default="huber", help="comma-separated refinement losses (huber,squared)")
     parser.add_argument(
-        "--affine-iterations",
-        default="",
-        help="comma-separated affine_iterations for extra sfm_jax rows (the defaults' row is always run)",
+        "--extra",
+        default="affine_every=2",
+        help="comma-separated NAME=INT track options, one extra sfm_jax row each (the defaults' row is "
+        "always run), e.g. affine_every=2,affine_iterations=1",
     )
     args = parser.parse_args(argv)
     import cv2
@@ -155,10 +156,11 @@ def main(argv=None):
     ours = (np.asarray(tr.pixels), np.asarray(tr.mask), {"track_s": time.perf_counter() - t0,
                                                           "track_first_s": first})
     runs = [("sfm_jax", ours)]
-    for k in [int(x) for x in args.affine_iterations.split(",") if x]:
+    for item in [x for x in args.extra.split(",") if x]:
+        name, value = item.split("=")
         t0 = time.perf_counter()
-        tr = tracking.track(images, affine_iterations=k).to_tracks(min_length=3)
-        runs.append((f"sfm_jax, affine_iterations={k}",
+        tr = tracking.track(images, **{name: int(value)}).to_tracks(min_length=3)
+        runs.append((f"sfm_jax, {item}",
                      (np.asarray(tr.pixels), np.asarray(tr.mask), {"track_s": time.perf_counter() - t0})))
     t0 = time.perf_counter()
     pix, mask = _opencv_tracks(cv2, images)

@@ -454,13 +454,26 @@ def _tracking(d: dict) -> dict[str, str]:
             out[f"{k}.cpu_ratio"] = times(r["cpu_ratio_to_opencv"])
     compiles = [r["compile_s"] for r in hotel if r["compile_s"] is not None]
     out["compile_range_s"] = f"{num(min(compiles), 2)}-{num(max(compiles), 2)}"
+    for r in d.get("default") or ():
+        who = "opencv" if r["tracker"] == "opencv" else r["options"].split(" ")[0].replace("=", "_")
+        k = f"default.{r['data']}.{who}"
+        out |= {
+            f"{k}.ms": num(1e3 * r["steady_s"], 3),
+            f"{k}.cpu_ms": num(1e3 * r["steady_cpu_s"], 3),
+            f"{k}.ratio": times(r["ratio_to_opencv"]),
+            f"{k}.cpu_ratio": times(r["cpu_ratio_to_opencv"]),
+        }
+    for r in d.get("first_call") or ():
+        k = f"first_call.{r['frames']}.{r['cache'].split(' ')[0]}"
+        out[f"{k}.s"] = num(r["first_s"], 2)
     return out
 
 
 def _tracking_temple(d: dict) -> dict[str, str]:
     out = {}
     for r in d["rows"]:
-        k = f"{r['tracker'].lower()}.{r['loss']}"
+        t = r["tracker"].lower().replace(", ", "+").replace("=", "_")  # "sfm_jax, affine_every=2" too
+        k = f"{t}.{r['loss']}"
         out |= {
             f"{k}.position": pct(r["refined_position"]),
             f"{k}.position_max": pct(r["refined_position_max"], 2),
@@ -468,7 +481,6 @@ def _tracking_temple(d: dict) -> dict[str, str]:
             f"{k}.factorization_position": pct(r["factorization_position"]),
             f"{k}.rms_px": f"{r['rms_px']:.2f}",
         }
-        t = r["tracker"].lower()
         out |= {
             f"{t}.tracks": f"{r['tracks']:,}",
             f"{t}.median_length": f"{r['median_length']:.0f}",

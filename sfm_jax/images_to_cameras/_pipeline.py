@@ -345,7 +345,7 @@ def reconstruct_images(
         Kw = np.stack([_turn_K(K_in[f], W, H) if turned[f] else K_in[f] for f in perm])
     K = Kw[sub]
     xy = np.where(mask[..., None], _normalize(pix, K[:, None]), 0.0)
-    rob = reconstruct_robust(xy, mask=mask, refine_kwargs=dict(loss=loss))
+    rob = reconstruct_robust(xy, mask=mask, loss=loss)
     rec = rob.reconstruction
     keep = np.asarray(rob.keep)
     mask = mask & keep[None]

@@ -48,7 +48,7 @@ CERES = ("auto", "DENSE_SCHUR", "SPARSE_SCHUR")
 
 def make_model() -> tuple[Path, dict]:
     """COLMAP's reconstruction of the temple ring (cached): its directory and how it was made."""
-    import pycolmap
+    from _pycolmap_sfm import run_sfm
 
     model = WORK / "sparse" / "0"
     info_path = WORK / "model_info.json"
@@ -56,32 +56,8 @@ def make_model() -> tuple[Path, dict]:
         return model, json.loads(info_path.read_text())
     shutil.rmtree(WORK, ignore_errors=True)
     WORK.mkdir(parents=True)
-    db = WORK / "database.db"
     names = sorted(p.name for p in IMAGES.glob("temple_*.png"))
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "SIMPLE_RADIAL"
-    # one thread each (the machine is shared)
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = 1
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = 1
-    mapping = pycolmap.IncrementalPipelineOptions()
-    mapping.num_threads = 1
-    t0 = time.perf_counter()
-    pycolmap.extract_features(
-        db,
-        IMAGES,
-        image_names=names,
-        camera_mode=pycolmap.CameraMode.SINGLE,
-        reader_options=reader,
-        extraction_options=extraction,
-        device=pycolmap.Device.cpu,
-    )
-    t1 = time.perf_counter()
-    pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
-    t2 = time.perf_counter()
-    recs = pycolmap.incremental_mapping(db, IMAGES, WORK / "sparse", options=mapping)
-    t3 = time.perf_counter()
+    recs, times = run_sfm(WORK, IMAGES, names, camera_model="SIMPLE_RADIAL")
     best = max(recs, key=lambda k: recs[k].num_reg_images())
     if best != 0:
         shutil.move(str(WORK / "sparse" / str(best)), str(WORK / "sparse" / "best"))
@@ -91,9 +67,7 @@ def make_model() -> tuple[Path, dict]:
         "registered": recs[best].num_reg_images(),
         "points": recs[best].num_points3D(),
         "observations": recs[best].compute_num_observations(),
-        "extract_s": t1 - t0,
-        "match_s": t2 - t1,
-        "map_s": t3 - t2,
+        **times,
         "threads": 1,
         "directory": str(model.relative_to(ROOT)) if model.is_relative_to(ROOT) else str(model),
     }

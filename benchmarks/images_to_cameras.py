@@ -29,6 +29,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -53,54 +54,22 @@ def _score(R, pos, cams):
     }
 
 
-def _colmap(mapper: str, cams, names, *, focal_known: bool):
-    import pycolmap
+def _colmap(mapper: Literal["incremental", "global"], cams, names, *, focal_known: bool):
+    from _pycolmap_sfm import run_sfm
 
     work = Path(tempfile.mkdtemp(prefix="colmap_"))
     try:
-        db = work / "database.db"
         K = cams["K"].mean(0)  # fx, fy, cx, cy (0-based pixel centres)
-        reader = pycolmap.ImageReaderOptions()
-        if focal_known:
-            reader.camera_model = "PINHOLE"
-            reader.camera_params = f"{K[0]},{K[1]},{K[2] + 0.5},{K[3] + 0.5}"  # COLMAP: first pixel at 0.5
-        else:
-            reader.camera_model = "SIMPLE_RADIAL"
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = 1
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = 1
-        t0 = time.perf_counter()
-        pycolmap.extract_features(
-            db,
+        recs, times = run_sfm(
+            work,
             IMAGES,
-            image_names=names,
-            camera_mode=pycolmap.CameraMode.SINGLE,
-            reader_options=reader,
-            extraction_options=extraction,
-            device=pycolmap.Device.cpu,
+            names,
+            camera_model="PINHOLE" if focal_known else "SIMPLE_RADIAL",
+            # COLMAP: the first pixel's centre at 0.5
+            camera_params=f"{K[0]},{K[1]},{K[2] + 0.5},{K[3] + 0.5}" if focal_known else None,
+            mapper=mapper,
+            refine_intrinsics=not focal_known,
         )
-        t1 = time.perf_counter()
-        pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
-        t2 = time.perf_counter()
-        if mapper == "incremental":
-            opts = pycolmap.IncrementalPipelineOptions()
-            opts.num_threads = 1
-            if focal_known:
-                opts.ba_refine_focal_length = False
-                opts.ba_refine_principal_point = False
-                opts.ba_refine_extra_params = False
-            recs = pycolmap.incremental_mapping(db, IMAGES, work / "sparse", options=opts)
-        else:
-            opts = pycolmap.GlobalPipelineOptions()
-            opts.num_threads = 1
-            if focal_known:
-                ba = opts.mapper.bundle_adjustment
-                ba.refine_focal_length = False
-                ba.refine_principal_point = False
-                ba.refine_extra_params = False
-            recs = pycolmap.global_mapping(db, IMAGES, work / "sparse", options=opts)
-        t3 = time.perf_counter()
         rec = recs[max(recs, key=lambda k: recs[k].num_reg_images())]
         F = len(names)
         R, pos = np.full((F, 3, 3), np.nan), np.full((F, 3), np.nan)
@@ -114,7 +83,7 @@ def _colmap(mapper: str, cams, names, *, focal_known: bool):
             pos[f] = -R[f].T @ np.asarray(T.translation)
             focal = float(rec.cameras[img.camera_id].params[0])
         out = _score(R, pos, cams)
-        out.update(extract_s=t1 - t0, match_s=t2 - t1, map_s=t3 - t2, total_s=t3 - t0, focal=focal)
+        out.update(**times, total_s=sum(times.values()), focal=focal)
         return out
     finally:
         shutil.rmtree(work, ignore_errors=True)

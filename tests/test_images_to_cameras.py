@@ -13,7 +13,7 @@ import sfm_jax as sj
 from sfm_jax import tracking
 from sfm_jax.images_to_cameras._keypoints import refine_keypoints
 from sfm_jax.images_to_cameras._order import order_by_similarity, sequence_breaks
-from sfm_jax.images_to_cameras._patches import align_affine, extract_patches, frame_stacks
+from sfm_jax.images_to_cameras._patches import align_affine, frame_stacks, sample_windows
 from sfm_jax.images_to_cameras._reobserve import merge_tracks, reobserve
 
 MARGIN = 24
@@ -53,10 +53,26 @@ def test_align_affine_recovers_a_known_shift(seq):
     """A window aligned 1.3 px away from where it was cut out comes back to the true position."""
     stacks = frame_stacks(seq.images, MARGIN)
     q = np.array([[100.0, 75.0], [90.3, 70.6], [110.2, 80.1]])
-    tpl = extract_patches(stacks[0], q, margin=MARGIN, window=15)
-    pos, D, ncc, _ = align_affine(tpl, stacks[0], q + [1.3, -0.9], margin=MARGIN)
+    tpl = sample_windows(stacks, np.zeros(3, int), q, margin=MARGIN, window=15)
+    pos, D, ncc = align_affine(tpl, stacks[0], q + [1.3, -0.9], margin=MARGIN)
     np.testing.assert_allclose(pos, q, atol=0.02)
     assert np.all(ncc > 0.999) and np.all(np.abs(D) < 0.01)
+
+
+def test_sample_windows_derivatives_are_those_of_the_warped_window(seq):
+    """The derivative channels equal central differences of the intensity window, warped by D."""
+    stacks = frame_stacks(seq.images, MARGIN)
+    q = np.array([[100.0, 75.0], [80.4, 60.7]])
+    D = np.array([[0.08, -0.05, 0.03, -0.1], [0.0, 0.12, -0.07, 0.04]])
+    t = sample_windows(stacks, np.array([2, 5]), q, D, margin=MARGIN, window=9)
+    h = 0.05  # the window coordinates shifted by +-h along u (v): q + (I + D)(w + h e_u)
+    for k, col in ((1, 0), (2, 1)):
+        dq = h * (np.eye(2)[col] + D.reshape(2, 2, 2)[:, :, col])
+        plus = sample_windows(stacks, np.array([2, 5]), q + dq, D, margin=MARGIN, window=9)[:, 0]
+        minus = sample_windows(stacks, np.array([2, 5]), q - dq, D, margin=MARGIN, window=9)[:, 0]
+        fd = (plus - minus) / (2 * h)
+        # the Scharr derivative is a smoothed one: compare where the window is smooth enough
+        assert np.corrcoef(fd.ravel(), t[:, k].ravel())[0, 1] > 0.95
 
 
 def test_reobserve_finds_points_at_their_true_pixels(seq):

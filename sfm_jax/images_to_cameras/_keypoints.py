@@ -17,7 +17,7 @@ import dataclasses
 
 import numpy as np
 
-from ._patches import align_affine, extract_patches
+from ._patches import align_affine, normalize_windows, sample_windows
 
 __all__ = ["KeypointRefinement", "reference_frames", "refine_keypoints"]
 
@@ -74,29 +74,31 @@ def refine_keypoints(
     F, P = mask.shape
     cols = np.arange(P)
     has = mask[ref, cols] & (mask.sum(0) >= 2)
-    tmpl = np.zeros((P, window, window), np.float32)
-    for g in np.unique(ref[has]):
-        s = np.nonzero(has & (ref == g))[0]
-        t = extract_patches(stacks[g], pixels[g, s], margin=margin, window=window)
-        t = t - t.mean(axis=(1, 2), keepdims=True)
-        tmpl[s] = t / np.maximum(np.linalg.norm(t.reshape(len(s), -1), axis=1), 1e-12)[:, None, None]
+    tmpl = np.zeros((P, 3, window, window), np.float32)
+    s = np.nonzero(has)[0]
+    tmpl[s] = normalize_windows(
+        sample_windows(stacks, ref[s], pixels[ref[s], s], margin=margin, window=window)
+    )
     work = mask & has[None] & (np.arange(F)[:, None] != ref[None])
     D = np.zeros((F, P, 4), np.float32)
     q = pixels.copy()
     ncc = np.zeros((F, P), np.float32)
     for k in range(passes):
-        acc = tmpl.copy()  # the reference's own window
         for f in range(F):
             s = np.nonzero(work[f])[0]
             if len(s) == 0:
                 continue
-            qn, Dn, c, z = align_affine(
-                tmpl[s], stacks[f], pixels[f, s], D[f, s], margin=margin, max_shift=max_shift + 0.5
+            q[f, s], D[f, s], ncc[f, s] = align_affine(
+                tmpl[s], stacks[f], pixels[f, s], D[f, s], margin=margin
             )
-            q[f, s], D[f, s], ncc[f, s] = qn, Dn, c
-            acc[s] += np.where((c >= min_ncc)[:, None, None], z, 0.0)
-        if k + 1 < passes:
-            tmpl = acc / np.maximum(np.linalg.norm(acc.reshape(P, -1), axis=1), 1e-12)[:, None, None]
+        if k + 1 < passes:  # the track's mean window: the reference's and the aligned ones that correlate
+            fi, pi = np.nonzero(work & (ncc >= min_ncc))
+            z = normalize_windows(
+                sample_windows(stacks, fi, q[fi, pi], D[fi, pi], margin=margin, window=window)
+            )
+            acc = tmpl.copy()
+            np.add.at(acc, pi, z)
+            tmpl = normalize_windows(acc)
     shift = np.linalg.norm(q - pixels, axis=-1)
     moved = work & (ncc >= min_ncc) & (shift <= max_shift) & np.isfinite(shift)
     out = np.where(moved[..., None], q, pixels)

@@ -1,10 +1,12 @@
-"""Image patches of a sequence and their affine alignment with gain and bias (the search kernel).
+"""Image windows of a sequence and their affine alignment with gain and bias (the search kernel).
 
 Frames are kept as padded gradient stacks ``(3, H + 2m, W + 2m)`` (intensity, dI/du, dI/dv; the tracker's
-layout, ``sfm_jax.tracking``). :func:`align_affine` aligns a template window to a frame by Gauss-Newton on
-the warp ``x = q + e + (I + D) w`` with a gain and a bias, the model of Shi & Tomasi's dissimilarity check
-(CVPR 1994, eq. 7 with the photometric terms of Jin, Favaro & Soatto 2001) that the tracker runs, and returns
-the aligned position ``q + e`` with the normalised cross-correlation of the aligned windows.
+layout, ``sfm_jax.tracking``). :func:`sample_windows` takes the windows ``(N, 3, w, w)`` of observations
+in their frames, affinely warped and with their derivatives in window coordinates; :func:`align_affine`
+aligns such templates to a frame with the tracker's own kernel,
+:func:`sfm_jax.lucas_kanade.affine_align` (Shi & Tomasi's dissimilarity check, CVPR 1994, eq. 7 with a
+gain and a bias, solved inverse compositionally: Baker & Matthews 2004, section 3.2), and returns the
+aligned positions with the normalised cross-correlation of the aligned windows.
 """
 
 from __future__ import annotations
@@ -15,9 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..lucas_kanade import gradient_stack, sample_points, window_patch
+from ..lucas_kanade import affine_align, affine_template, gradient_stack, sample_points
 
-__all__ = ["frame_stacks", "extract_patches", "align_affine", "pad_rows", "CHUNK"]
+__all__ = ["frame_stacks", "sample_windows", "normalize_windows", "align_affine", "pad_rows", "CHUNK"]
 
 
 @functools.partial(jax.jit, static_argnames=("margin",))
@@ -30,14 +32,6 @@ def frame_stacks(frames: np.ndarray, margin: int) -> jax.Array:
     f = np.asarray(frames)
     f = f.astype(np.float32) / 255.0 if f.dtype == np.uint8 else f.astype(np.float32)
     return _stacks(jnp.asarray(f), margin)
-
-
-@functools.partial(jax.jit, static_argnames=("margin", "window"))
-def _patches(stack, q, *, margin, window):
-    lim = margin - (window + 1) / 2.0
-    h, w = stack.shape[1] - 2 * margin, stack.shape[2] - 2 * margin
-    q = jnp.stack([jnp.clip(q[:, 0], -lim, w - 1 + lim), jnp.clip(q[:, 1], -lim, h - 1 + lim)], -1)
-    return jax.vmap(lambda p: window_patch(stack, margin, p, window, channels=1)[0])(q)
 
 
 def pad_rows(a: np.ndarray, n: int, fill=0.0) -> np.ndarray:
@@ -56,55 +50,81 @@ def _chunks(n: int):
     return [slice(i, min(i + CHUNK, n)) for i in range(0, n, CHUNK)]
 
 
-def extract_patches(stack: jax.Array, q: np.ndarray, *, margin: int, window: int) -> np.ndarray:
-    """``(N, window, window)`` float32 intensity windows of one frame's stack centred at ``q`` ``(N, 2)``."""
+def _offsets(w, dtype):
+    off = jnp.arange(w, dtype=dtype) - (w - 1) / 2.0
+    wv, wu = jnp.meshgrid(off, off, indexing="ij")
+    return wu.reshape(1, -1), wv.reshape(1, -1)
+
+
+@functools.partial(jax.jit, static_argnames=("margin", "window"))
+def _windows(stack, q, D, *, margin, window):
+    n = q.shape[0]
+    wu, wv = _offsets(window, q.dtype)
+    xu = q[:, 0:1] + (1 + D[:, 0:1]) * wu + D[:, 1:2] * wv
+    xv = q[:, 1:2] + D[:, 2:3] * wu + (1 + D[:, 3:4]) * wv
+    i, ju, jv = sample_points(stack, margin, jnp.stack([xu, xv], axis=-1))  # each (N, w*w)
+    # the derivatives of T(w) = J(q + (I + D) w) with respect to the window coordinates w
+    tu = ju * (1 + D[:, 0:1]) + jv * D[:, 2:3]
+    tv = ju * D[:, 1:2] + jv * (1 + D[:, 3:4])
+    return jnp.stack([i, tu, tv], axis=1).reshape(n, 3, window, window)
+
+
+def sample_windows(
+    stacks: jax.Array,
+    frames: np.ndarray,
+    q: np.ndarray,
+    D: np.ndarray | None = None,
+    *,
+    margin: int,
+    window: int,
+) -> np.ndarray:
+    """``(N, 3, w, w)`` float32 windows of observations: frame ``frames[i]`` at ``q[i]`` warped by ``D[i]``.
+
+    Args:
+        stacks: ``(F, 3, H + 2m, W + 2m)`` frame stacks (:func:`frame_stacks`).
+        frames: ``(N,)`` int, the frame of each window.
+        q: ``(N, 2)`` window centres (pixels).
+        D: ``(N, 4)`` affine parts (row-major 2 x 2; default 0): the window pixel ``w`` is sampled at
+            ``q + (I + D) w``.
+        margin: the stacks' padding.
+        window: the window side in pixels.
+
+    Returns:
+        Intensity and its derivatives with respect to the window coordinates (u, then v).
+    """
+    frames = np.asarray(frames)
     q = np.asarray(q, np.float32)
-    out = np.zeros((len(q), window, window), np.float32)
-    for s in _chunks(len(q)):
-        qp = jnp.asarray(pad_rows(q[s], CHUNK))
-        out[s] = np.asarray(_patches(stack, qp, margin=margin, window=window))[: s.stop - s.start]
+    D = np.zeros((len(q), 4), np.float32) if D is None else np.asarray(D, np.float32)
+    out = np.zeros((len(q), 3, window, window), np.float32)
+    for g in np.unique(frames):
+        rows = np.nonzero(frames == g)[0]
+        for s in _chunks(len(rows)):
+            r = rows[s]
+            got = _windows(
+                stacks[g],
+                jnp.asarray(pad_rows(q[r], CHUNK)),
+                jnp.asarray(pad_rows(D[r], CHUNK)),
+                margin=margin,
+                window=window,
+            )
+            out[r] = np.asarray(got)[: len(r)]
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("margin", "iterations", "max_shift"))
-def _align(template, stack, q, D, *, margin, iterations, max_shift):
-    n, w, _ = template.shape
-    dtype = q.dtype
-    half = (w - 1) / 2.0
-    off = jnp.arange(w, dtype=dtype) - half
-    wv, wu = jnp.meshgrid(off, off, indexing="ij")
-    wu, wv = wu.reshape(1, -1), wv.reshape(1, -1)
-    T = template.reshape(n, -1)
+def normalize_windows(t: np.ndarray) -> np.ndarray:
+    """Windows ``(N, 3, w, w)`` with zero-mean intensity, all channels scaled to unit intensity norm."""
+    c = t.copy()
+    c[:, 0] -= c[:, 0].mean(axis=(1, 2), keepdims=True)
+    norm = np.linalg.norm(c[:, 0].reshape(len(c), -1), axis=1)
+    return c / np.maximum(norm, 1e-12)[:, None, None, None]
 
-    def warp(D, e):
-        xu = q[:, 0:1] + e[:, 0:1] + (1 + D[:, 0:1]) * wu + D[:, 1:2] * wv
-        xv = q[:, 1:2] + e[:, 1:2] + D[:, 2:3] * wu + (1 + D[:, 3:4]) * wv
-        return jnp.stack([xu, xv], axis=-1)
 
-    def step(state, _):
-        D, e = state
-        s = sample_points(stack, margin, warp(D, e))  # (3, N, w*w)
-        Jx, Ju, Jv = s[0], s[1], s[2]
-        A = jnp.stack([Ju * wu, Ju * wv, Jv * wu, Jv * wv, Ju, Jv, -T, -jnp.ones_like(T)], axis=-1)
-        N = jnp.einsum("npi,npj->nij", A, A)
-        b = jnp.einsum("npi,np->ni", A, -Jx)
-        tr = jnp.trace(N, axis1=1, axis2=2)[:, None, None]
-        N = N + (1e-6 * tr + 1e-12) * jnp.eye(8, dtype=dtype)[None]
-        x = jnp.linalg.solve(N, b[..., None])[..., 0]
-        D = jnp.clip(D + x[:, :4], -0.5, 0.5)
-        e = jnp.clip(e + x[:, 4:6], -max_shift, max_shift)
-        return (D, e), None
-
-    (D, e), _ = jax.lax.scan(step, (D, jnp.zeros((n, 2), dtype)), None, length=iterations)
-    Jx = sample_points(stack[:1], margin, warp(D, e))[0]
-    Jc = Jx - jnp.mean(Jx, axis=1, keepdims=True)
-    Tc = T - jnp.mean(T, axis=1, keepdims=True)
-    num = jnp.sum(Jc * Tc, axis=1)
-    den = jnp.sqrt(jnp.sum(Jc * Jc, axis=1) * jnp.sum(Tc * Tc, axis=1))
-    ok = den > 1e-12
-    ncc = jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
-    z = Jc / jnp.maximum(jnp.linalg.norm(Jc, axis=1, keepdims=True), 1e-12)
-    return q + e, D, ncc, z.reshape(n, w, w)
+@functools.partial(jax.jit, static_argnames=("margin", "iterations"))
+def _align(template, stack, q, D, *, margin, iterations):
+    inverse = affine_template(template)
+    dis, D, e = affine_align(template, inverse, stack, q, D, margin=margin, iterations=iterations)
+    ncc = jnp.where(dis < 1.0, jnp.sqrt(jnp.clip(1.0 - dis * dis, 0.0, 1.0)), 0.0)
+    return q + e, D, ncc
 
 
 def align_affine(
@@ -115,24 +135,23 @@ def align_affine(
     *,
     margin: int,
     iterations: int = 10,
-    max_shift: float = 4.0,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Align templates ``(N, w, w)`` to one frame's stack, started at ``q`` ``(N, 2)`` pixels.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Align templates ``(N, 3, w, w)`` (:func:`sample_windows`) to one frame's stack, started at ``q``.
 
-    Gauss-Newton on ``J(q + e + (I + D) w) = gain T(w) + bias`` over ``D`` (2 x 2, row-major, clipped to
-    +-0.5), ``e`` (clipped to ``max_shift`` pixels), gain and bias.
+    ``iterations`` inverse-compositional Gauss-Newton steps of :func:`sfm_jax.lucas_kanade.affine_align` on
+    ``J(q + e + (I + D) w) = gain T(w) + bias`` over ``D`` (2 x 2, row-major, clipped to +-0.5, started at
+    ``D`` ``(N, 4)``, default 0), the shift ``e`` (clipped to half the window), gain and bias.
 
     Returns:
-        ``(positions (N, 2), D (N, 4), ncc (N,), patches (N, w, w))``: the aligned window centres, the
-        affine parts, the normalised cross-correlation of the aligned windows (1 for a perfect match) and
-        the aligned windows of the frame, zero-mean and of unit norm.
+        ``(positions (N, 2), D (N, 4), ncc (N,))``: the aligned window centres, the affine parts and the
+        normalised cross-correlation of the aligned windows (1 for a perfect match, 0 for none or a
+        negative one).
     """
-    n, w = len(q), template.shape[-1]
+    n = len(q)
     q = np.asarray(q, np.float32)
     template = np.asarray(template, np.float32)
     D = np.zeros((n, 4), np.float32) if D is None else np.asarray(D, np.float32)
-    pos, Dn = np.zeros((n, 2)), np.zeros((n, 4), np.float32)
-    ncc, z = np.zeros(n, np.float32), np.zeros((n, w, w), np.float32)
+    pos, Dn, ncc = np.zeros((n, 2)), np.zeros((n, 4), np.float32), np.zeros(n, np.float32)
     for s in _chunks(n):
         k = s.stop - s.start
         out = _align(
@@ -142,7 +161,6 @@ def align_affine(
             jnp.asarray(pad_rows(D[s], CHUNK)),
             margin=margin,
             iterations=iterations,
-            max_shift=float(max_shift),
         )
-        pos[s], Dn[s], ncc[s], z[s] = (np.asarray(a)[:k] for a in out)
-    return pos, Dn, ncc, z
+        pos[s], Dn[s], ncc[s] = (np.asarray(a)[:k] for a in out)
+    return pos, Dn, ncc

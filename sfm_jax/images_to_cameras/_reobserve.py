@@ -2,12 +2,12 @@
 
 After a first reconstruction each point is projected into the frames where it lies in front of the camera
 and inside the image but was not tracked. Its reference window (from the observed frame whose viewing
-direction of the point is closest to the new frame's) is aligned there, affine with gain and bias
-(:func:`sfm_jax.images_to_cameras._patches.align_affine`), started at the projection. An observation is
-accepted when the aligned windows correlate (NCC at least ``min_ncc``) and it lies within ``gate`` pixels of
-the projection. Two tracks found at the same pixel of one frame, and consistent wherever both are observed,
-are one 3D point: they are merged. A feature that comes back into view at the end of a turntable ring is so
-tied to its first track, which closes the loop.
+direction of the point is closest to the new frame's) is aligned there, affine with gain and bias, started
+at the projection (:func:`sfm_jax.images_to_cameras._patches.align_affine`, the tracker's affine check). An
+observation is accepted when the aligned windows correlate (NCC at least ``min_ncc``) and it lies within
+``gate`` pixels of the projection. Two tracks found at the same pixel of one frame, and consistent wherever
+both are observed, are one 3D point: they are merged. A feature that comes back into view at the end of a
+turntable ring is so tied to its first track, which closes the loop.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import dataclasses
 
 import numpy as np
 
-from ._patches import align_affine, extract_patches
+from ._patches import align_affine, sample_windows
 
 __all__ = ["ReobserveRound", "project_pixels", "reobserve", "merge_tracks"]
 
@@ -102,16 +102,13 @@ def reobserve(
         ref[better], best[better] = g, cos[better]
     ok = ref >= 0
     fc, pc, ref = fc[ok], pc[ok], ref[ok]
-    templates = np.zeros((len(fc), window, window), np.float32)
-    for g in np.unique(ref):
-        s = ref == g
-        templates[s] = extract_patches(stacks[g], pixels[g, pc[s]], margin=margin, window=window)
+    templates = sample_windows(stacks, ref, pixels[ref, pc], margin=margin, window=window)
     pixels, mask = pixels.copy(), mask.copy()
     added = 0
     for f in np.unique(fc):
         s = np.nonzero(fc == f)[0]
         q0 = proj[f, pc[s]]
-        q, _, ncc, _ = align_affine(templates[s], stacks[f], q0, margin=margin, max_shift=gate + 1.0)
+        q, _, ncc = align_affine(templates[s], stacks[f], q0, margin=margin)
         good = (ncc >= min_ncc) & (np.linalg.norm(q - q0, axis=1) <= gate)
         pixels[f, pc[s[good]]] = q[good]
         mask[f, pc[s[good]]] = True

@@ -9,6 +9,7 @@ its implicit derivative (:func:`implicit_displacement`) and Shi & Tomasi's affin
 """
 
 from ._kernels import Levels as Levels
+from ._kernels import affine_align as affine_align
 from ._kernels import affine_dissimilarity as affine_dissimilarity
 from ._kernels import affine_template as affine_template
 from ._kernels import gradient_stack as gradient_stack
@@ -37,6 +38,7 @@ __all__ = [
     "implicit_displacement",
     "affine_template",
     "affine_dissimilarity",
+    "affine_align",
     "separable_filter",
     "pyr_down",
     "pyramid",

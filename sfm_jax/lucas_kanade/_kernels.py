@@ -418,6 +418,18 @@ def affine_template(template):
 def affine_dissimilarity(
     template, inverse, stack0, q, D, *, margin, iterations=1, column: int | jax.Array = 0
 ):
+    """Shi & Tomasi's affine check of ``template`` against a frame: :func:`affine_align` less the shift.
+
+    Returns:
+        ``(dissimilarity (N,), D (N, 4))``.
+    """
+    dis, D, _ = affine_align(
+        template, inverse, stack0, q, D, margin=margin, iterations=iterations, column=column
+    )
+    return dis, D
+
+
+def affine_align(template, inverse, stack0, q, D, *, margin, iterations=1, column: int | jax.Array = 0):
     """Shi & Tomasi's affine check of ``template`` ``(N, 3, w, w)`` (the first appearance) against a frame.
 
     Aligns the template to the level-0 stack at ``q`` ``(N, 2)`` by an affine warp x = q + e + (1 + D) w
@@ -429,9 +441,10 @@ def affine_dissimilarity(
     ``iterations`` steps start from the previous ``D`` ``(N, 4)`` and the translation ``q``.
 
     Returns:
-        ``(dissimilarity (N,), D (N, 4))``: dissimilarity = sqrt(1 - ncc^2) of the aligned patches, 0 for a
-        perfect match and about 1 for unrelated texture; D the new affine part (row-major 2x2). ``column``:
-        where the frame starts in ``stack0`` (:attr:`Levels.base`).
+        ``(dissimilarity (N,), D (N, 4), e (N, 2))``: dissimilarity = sqrt(1 - ncc^2) of the aligned patches,
+        0 for a perfect match and about 1 for unrelated texture; D the new affine part (row-major 2x2); e
+        the shift of the window centre from ``q`` (clipped to half the window). ``column``: where the frame
+        starts in ``stack0`` (:attr:`Levels.base`).
     """
     n, _, w, _ = template.shape
     dtype = q.dtype
@@ -489,4 +502,4 @@ def affine_dissimilarity(
     ncc = jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
     dis = jnp.sqrt(jnp.clip(1.0 - ncc * ncc, 0.0, 1.0))
     dis = jnp.where(ncc < 0, 1.0, dis)
-    return dis, D
+    return dis, D, e

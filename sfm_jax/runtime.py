@@ -16,6 +16,7 @@ import contextlib
 import ctypes
 import functools
 import glob
+import math
 import os
 import threading
 from collections.abc import Iterator
@@ -31,6 +32,10 @@ __all__ = [
     "CPU_COMPILER_OPTIONS",
     "cpu_compiler_options",
     "jit_with_cpu_options",
+    "QUICK_COMPILE_OPTIONS",
+    "QUICK_COMPILE_MAX_ELEMENTS",
+    "jit_quick_when_small",
+    "uses_compilation_cache",
 ]
 
 #: XLA:CPU compile options of the package's hot programs (``bundle_adjust``'s solve, ``track``'s frame scan).
@@ -41,7 +46,32 @@ __all__ = [
 CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
+#: XLA:CPU compile options of programs compiled for a small problem (:func:`jit_quick_when_small`): LLVM
+#: at ``-O0`` and XLA's classic loop emitters instead of its MLIR fusion emitters. On the example tracks
+#: (24 x 40) the three programs of ``factorize(..., mask=)`` compiled 3-6x faster with them and ran a few
+#: milliseconds longer (benchmarks/compile.py); on large problems the optimized code pays back its
+#: compile time, so these apply only below :data:`QUICK_COMPILE_MAX_ELEMENTS`.
+QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+
+#: The size (array elements over a program's arguments) up to which :func:`jit_quick_when_small` compiles
+#: with :data:`QUICK_COMPILE_OPTIONS`: about ten times the shipped example tracks' ``factorize`` call.
+QUICK_COMPILE_MAX_ELEMENTS = 100_000
+
+
 @functools.cache
+def _accepted_options(options: tuple) -> tuple:
+    """``options`` where this jaxlib and backend accept them (probed once per option set), else ``()``."""
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return ()
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(1.0).compile()
+    except Exception:  # an XLA without the option: compile with the defaults
+        return ()
+    return options
+
+
 def cpu_compiler_options() -> tuple:
     """:data:`CPU_COMPILER_OPTIONS` as ``(name, value)`` pairs where this jaxlib and backend accept them.
 
@@ -49,24 +79,16 @@ def cpu_compiler_options() -> tuple:
     programs then compile with XLA's defaults). Options only apply to top-level ``jax.jit`` programs; a
     caller falls back to a plain jit when it is being traced.
     """
-    import jax
-
-    if jax.default_backend() != "cpu":
-        return ()
-    try:
-        jax.jit(lambda x: x + 1, compiler_options=CPU_COMPILER_OPTIONS).lower(1.0).compile()
-    except Exception:  # an XLA without the option: compile with the defaults
-        return ()
-    return tuple(CPU_COMPILER_OPTIONS.items())
+    return _accepted_options(tuple(CPU_COMPILER_OPTIONS.items()))
 
 
-def jit_with_cpu_options(fun, fallback, **jit_kwargs):
+def jit_with_cpu_options(fun, fallback, *, options: dict | None = None, **jit_kwargs):
     """``fun`` compiled by ``jax.jit(**jit_kwargs)`` with :func:`cpu_compiler_options`, else ``fallback``.
 
     The returned callable runs the tuned program when it is called at top level; under an enclosing
     transformation (traced arguments, or a jit over closed-over data: compile options are refused on a
     nested jit), or where no option applies, it calls ``fallback`` (the same function, jitted plainly) with
-    the same arguments.
+    the same arguments. ``options`` replaces :data:`CPU_COMPILER_OPTIONS` (probed the same way).
     """
     import jax
     from jax.core import Tracer
@@ -75,9 +97,11 @@ def jit_with_cpu_options(fun, fallback, **jit_kwargs):
     def tuned(options: tuple):
         return jax.jit(fun, compiler_options=dict(options), **jit_kwargs)
 
+    wanted = None if options is None else tuple(sorted(options.items()))
+
     @functools.wraps(fun)
     def call(*args, **kwargs):
-        options = cpu_compiler_options()
+        options = cpu_compiler_options() if wanted is None else _accepted_options(wanted)
         if options and not any(isinstance(x, Tracer) for x in jax.tree.leaves((args, kwargs))):
             try:
                 return tuned(options)(*args, **kwargs)
@@ -85,6 +109,45 @@ def jit_with_cpu_options(fun, fallback, **jit_kwargs):
                 if "compiler_options" not in str(err):
                     raise
         return fallback(*args, **kwargs)
+
+    return call
+
+
+def jit_quick_when_small(fun, *, max_elements: int | None = None, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` that compiles small problems with :data:`QUICK_COMPILE_OPTIONS`.
+
+    A call whose array arguments hold at most ``max_elements`` elements in all (default
+    :data:`QUICK_COMPILE_MAX_ELEMENTS`) runs the quickly compiled program; a larger one, or one under an
+    enclosing transformation, runs the plain jit. The size is static (shapes), so one problem size always
+    gets the same program and a pipeline that repeats a shape compiles once. The two option sets differ
+    only in rounding (LLVM's instruction selection), never in the algorithm.
+    """
+    import jax
+
+    limit = QUICK_COMPILE_MAX_ELEMENTS if max_elements is None else int(max_elements)
+    plain = jax.jit(fun, **jit_kwargs)
+    quick = jit_with_cpu_options(fun, plain, options=QUICK_COMPILE_OPTIONS, **jit_kwargs)
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        size = 0
+        for x in jax.tree.leaves((args, kwargs)):
+            shape = getattr(x, "shape", None)
+            if shape is not None:
+                size += math.prod(shape)
+        return (quick if size <= limit else plain)(*args, **kwargs)
+
+    call.plain = plain  # type: ignore[attr-defined]
+    return call
+
+
+def uses_compilation_cache(fun):
+    """Decorate a public entry point: it calls :func:`use_default_compilation_cache` before it runs."""
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        use_default_compilation_cache()
+        return fun(*args, **kwargs)
 
     return call
 

@@ -155,3 +155,41 @@ def sampson_distances(p0, p1, R0, t0, R1, t1, K0, K1):
     Fx0, Ftx1 = x0 @ F.T, x1 @ F
     norm = np.sqrt(Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2)
     return np.abs(np.sum(x1 * Fx0, 1)) / norm
+
+
+class count_compilations:
+    """Context manager counting the XLA compilations of its block (``jax.log_compiles``): ``.names``."""
+
+    def __enter__(self):
+        import logging
+
+        import jax
+
+        self.names: list[str] = []
+        outer = self
+
+        class _Handler(logging.Handler):
+            def emit(self, record):
+                message = record.getMessage()
+                if message.startswith("Finished XLA compilation of "):
+                    outer.names.append(message.split(" of ", 1)[1].split(" in ")[0])
+
+        self._logger = logging.getLogger("jax")
+        self._handler = _Handler(logging.DEBUG)
+        self._level = self._logger.level
+        self._logger.addHandler(self._handler)
+        self._logger.setLevel(logging.DEBUG)
+        self._context = jax.log_compiles(True)
+        self._context.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self._context.__exit__(*exc)
+        self._logger.removeHandler(self._handler)
+        self._logger.setLevel(self._level)
+        return False
+
+    @property
+    def count(self) -> int:
+        """Number of programs compiled in the block."""
+        return len(self.names)

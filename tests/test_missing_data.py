@@ -1,12 +1,10 @@
 """End to end: sj.factorize(tracks, model, mask=...) on band-shaped missing data (section 7.2)."""
 
-from typing import Any, cast
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import assert_recovered, is_success
+from helpers import assert_recovered, count_compilations, is_success
 
 import sfm_jax as sj
 
@@ -115,22 +113,34 @@ def test_factorize_point_seen_once_is_insufficient():
 
 
 def test_reject_and_resolve_loop_compiles_the_solver_once():
-    """Rejected features are masked, not dropped: every round reuses the compiled low-rank solver."""
-    from sfm_jax import lowrank
-
+    """Rejected features are masked, not dropped: every round reuses the one compiled factorize program."""
     ex = sj.data.load_example()
-    tracks = ex.normalized(fill=0.0)
+    tracks = jnp.asarray(ex.normalized(fill=0.0))
     mask = np.asarray(ex.mask)
     rec = sj.factorize(tracks, "paraperspective", mask=jnp.asarray(mask), throw=False, num_starts=3)
-    solve = cast(Any, lowrank._api._starts_jit)  # a jax.jit wrapper; _cache_size is not in its type
-    size = solve._cache_size()
     masks = [mask]
-    for _ in range(3):
-        mask = np.asarray(sj.reject_outliers(tracks, rec, 2.0, mask=mask).mask)
-        masks.append(mask)
-        rec = sj.factorize(tracks, "paraperspective", mask=jnp.asarray(mask), throw=False, num_starts=3)
+    with count_compilations() as compiled:
+        for _ in range(3):
+            mask = np.asarray(sj.reject_outliers(tracks, rec, 2.0, mask=mask).mask)
+            masks.append(mask)
+            rec = sj.factorize(tracks, "paraperspective", mask=jnp.asarray(mask), throw=False, num_starts=3)
     assert masks[1].sum() < masks[0].sum()  # the loop did reject (the example has two faulty tracks)
-    assert solve._cache_size() == size
+    assert [n for n in compiled.names if "factorize" in n or "missing" in n or "starts" in n] == []
+
+
+def test_factorize_with_another_mask_of_the_same_shape_compiles_nothing():
+    """One compiled program per shape: a second call with a different mask (and weights) compiles nothing."""
+    ex = sj.data.load_example()
+    tracks = np.asarray(ex.normalized(fill=0.0))
+    mask = np.asarray(ex.mask)
+    rng = np.random.default_rng(0)
+    first = sj.factorize(tracks, "paraperspective", mask=mask, throw=False)
+    other = mask & (rng.random(mask.shape) > 0.1)
+    with count_compilations() as compiled:
+        second = sj.factorize(tracks, "paraperspective", mask=other, throw=False)
+        jnp.asarray(second.points).block_until_ready()
+    assert compiled.count == 0, compiled.names
+    assert first.points.shape == second.points.shape
 
 
 def test_reconstruct_robust_rejects_the_faulty_tracks():

@@ -118,19 +118,33 @@ def factorize(
 
     arr = check_tracks("factorize", tracks, check_values=False)  # NaN marks missing entries here
     F, P = arr.shape[:2]
-    given = None if mask is None else check_mask("factorize", mask, (F, P))
-    if weights is not None:
-        weights = check_weights("factorize", weights, (F, P), arr.dtype)
-    if given is not None and is_concrete(arr) and is_concrete(given):
-        vals, m = np.asarray(arr), np.asarray(given)
-        bad = int(np.sum(~np.isfinite(vals[m])))
-        if bad:
-            raise ValueError(
-                f"`factorize(tracks=...)` must be finite where observed; got {bad} non-finite values"
-            )
-    mask = observed_mask("factorize", arr, given)  # under jit a non-finite entry counts as missing
-    warn_if_pixels("factorize", arr, mask)
+    if is_concrete(arr) and is_concrete(mask) and is_concrete(weights):
+        # Checked and prepared on the host (NumPy): the solve is then one compiled program.
+        vals = np.asarray(arr)
+        finite = np.all(np.isfinite(vals), axis=-1)
+        if mask is None:
+            mask = finite
+        else:
+            given = np.asarray(mask)
+            if given.shape != (F, P):
+                raise ValueError(f"`factorize(mask=...)` must have shape {(F, P)}; got {tuple(given.shape)}")
+            given = given.astype(bool)
+            bad = int(np.sum(~np.isfinite(vals[given])))
+            if bad:
+                raise ValueError(
+                    f"`factorize(tracks=...)` must be finite where observed; got {bad} non-finite values"
+                )
+            mask = given & finite
+        if weights is not None:
+            weights = np.asarray(check_weights("factorize", weights, (F, P), arr.dtype))
+        warn_if_pixels("factorize", vals, mask)
+    else:
+        given = None if mask is None else check_mask("factorize", mask, (F, P))
+        if weights is not None:
+            weights = check_weights("factorize", weights, (F, P), arr.dtype)
+        mask = observed_mask("factorize", arr, given)  # under jit a non-finite entry counts as missing
+        warn_if_pixels("factorize", arr, mask)
     rec = _factorize_missing(
-        arr, mask, weights, model, float(rank_rtol), float(unique_rtol), float(psd_rtol), lowrank_kwargs
+        arr, mask, weights, model, float(rank_rtol), float(unique_rtol), float(psd_rtol), dict(lowrank_kwargs)
     )
     return raise_if_failed(rec, rec.result, throw, where="factorize")

@@ -14,33 +14,70 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._checks import Model
 from .._numeric import spd_inverse, spd_solve
-from ..camera import _project_one, measurement_matrix
+from ..camera import _project_one
+from ..lowrank import NUM_STARTS
 from ..reconstruction import Reconstruction
 from ..rotations import rotation_from_axis_angle
+from ..runtime import jit_quick_when_small
 from ._metric_step import _all_finite, _from_affine_factors
 
 __all__ = ["POLISH_ROUNDS"]
 
 
 def _factorize_missing(tracks, mask, weights, model, rank_rtol, unique_rtol, psd_rtol, lowrank_kwargs):
-    from ..lowrank import affine_low_rank
+    """``factorize(..., mask=)`` after its checks: host-side preparation, then one compiled program.
+
+    ``mask`` is the checked ``(F, P)`` observation mask (observed and finite), ``weights`` None or the
+    checked ``(F, P)`` weights. With concrete input the measurement matrix and the observed pattern are
+    formed in NumPy and everything else (the low-rank fit's starts, the metric step, the polish) is one
+    program, compiled once per shape and option set; under a user's transformation it is traced inline.
+    """
+    from ..lowrank._api import _affine_setup
+
+    vmap_starts = bool(lowrank_kwargs.pop("vmap_starts", False))
+    num_starts = lowrank_kwargs.get("num_starts", NUM_STARTS)
+    xp = np if isinstance(mask, np.ndarray) else jnp
+    vals = np.asarray(tracks) if xp is np else tracks
+    obs_tracks = xp.where(mask[..., None], vals, 0)
+    W = xp.concatenate([obs_tracks[..., 0], obs_tracks[..., 1]], axis=0)  # eq. (5) layout, (2F, P)
+    mask2 = xp.concatenate([mask, mask], axis=0)
+    weights2 = None if weights is None else xp.concatenate([weights, weights], axis=0)
+    prob, obs, W, key, opts = _affine_setup("affine_low_rank", W, mask2, weights2, **lowrank_kwargs)
+    args = (tracks, mask, weights, prob, obs, W, key, opts)
+    static = dict(
+        num_starts=num_starts,
+        vmap_starts=vmap_starts,
+        model=model,
+        rank_rtol=rank_rtol,
+        unique_rtol=unique_rtol,
+        psd_rtol=psd_rtol,
+    )
+    if xp is np:
+        return _missing_jit(*args, **static)
+    return _missing_program(*args, **static)
+
+
+def _missing_program(
+    tracks, mask, weights, prob, obs, W, key, opts, num_starts, vmap_starts, model, rank_rtol, unique_rtol,
+    psd_rtol,
+):  # fmt: skip
+    """The low-rank fit (:func:`sfm_jax.lowrank.affine_low_rank`), the metric step and the polish."""
+    from ..lowrank._api import _affine_fit
 
     F, P = tracks.shape[:2]
-    mask2 = jnp.concatenate([mask, mask], axis=0)
-    weights2 = None if weights is None else jnp.concatenate([weights, weights], axis=0)
-    W = measurement_matrix(jnp.where(mask[..., None], tracks, 0.0))
-    fit = affine_low_rank(W, mask2, weights=weights2, **lowrank_kwargs)
     dtype = tracks.dtype
+    fit = _affine_fit(prob, obs, W, key, opts, num_starts, vmap_starts)
     r = min(2 * F, P)
     s = jnp.concatenate([fit.singular_values.astype(dtype), jnp.zeros((r - 3,), dtype)])
     res0 = jax.tree_util.tree_map(lambda v: v[fit.best] if jnp.ndim(v) else v, fit.result)
-    rec = _from_affine_factors_jit(
+    rec = _from_affine_factors(
         fit.Mhat, fit.Shat, fit.T, s, W, mask, model, res0, rank_rtol, unique_rtol, psd_rtol
     )
-    return _polish_jit(rec, tracks, mask, weights, POLISH_ROUNDS)
+    return _polish(rec, tracks, mask, weights, POLISH_ROUNDS)
 
 
 POLISH_ROUNDS = 5
@@ -99,6 +136,18 @@ def _refit_cameras(rec: Reconstruction, tracks, w, steps: int = 3) -> Reconstruc
 
 
 def _polish(rec: Reconstruction, tracks, mask, weights, rounds: int) -> Reconstruction:
+    """:func:`_polish_one` of ``rec`` and of its mirror, vmapped over the pair (one copy of the code)."""
+    if rec.mirror is None:
+        return _polish_one(rec, tracks, mask, weights, rounds)
+    main = dataclasses.replace(rec, mirror=None)
+    pair = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), main, rec.mirror)
+    out = jax.vmap(lambda r: _polish_one(r, tracks, mask, weights, rounds))(pair)
+    first = jax.tree_util.tree_map(lambda x: x[0], out)
+    second = jax.tree_util.tree_map(lambda x: x[1], out)
+    return dataclasses.replace(first, mirror=second)
+
+
+def _polish_one(rec: Reconstruction, tracks, mask, weights, rounds: int) -> Reconstruction:
     """Fit the metric reconstruction to the observed entries: points, then ``rounds`` x (cameras, points).
 
     The metric step turns the affine motion M̂A into cameras of the model (orthonormal rows, eqs. 33-34 /
@@ -111,8 +160,6 @@ def _polish(rec: Reconstruction, tracks, mask, weights, rounds: int) -> Reconstr
     it) brings the dinosaur to 1.36 px after one round and 1.31 px after five. M, T and the depths are then
     recomputed from the cameras (the paraperspective linearisation, as for refined reconstructions).
     """
-    if rec.mirror is not None:
-        rec = dataclasses.replace(rec, mirror=_polish(rec.mirror, tracks, mask, weights, rounds))
     dtype = rec.points.dtype
     w = mask.astype(dtype) if weights is None else jnp.where(mask, weights, 0).astype(dtype)
     out = _refit_points(rec, tracks, mask, weights)
@@ -169,12 +216,8 @@ def _ridge3(S):
     return S + (1e-12 * jnp.trace(S) / 3 + jnp.finfo(S.dtype).tiny) * jnp.eye(3, dtype=S.dtype)
 
 
-_polish_jit = jax.jit(_polish, static_argnames=("rounds",))
-
-
-# The metric step after the low-rank fit, compiled once per shape: run eagerly, its inner loops (closures
-# made afresh on each call) were lowered again on every call, so each round of a reject-and-re-solve loop
-# paid for a new compilation.
-_from_affine_factors_jit = jax.jit(
-    _from_affine_factors, static_argnames=("model", "rank_rtol", "unique_rtol", "psd_rtol")
+# One program per shape and option set (small ones compiled quickly: sfm_jax.runtime.jit_quick_when_small).
+_missing_jit = jit_quick_when_small(
+    _missing_program,
+    static_argnames=("num_starts", "vmap_starts", "model", "rank_rtol", "unique_rtol", "psd_rtol"),
 )

@@ -11,7 +11,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Bool, Float, PRNGKeyArray
 
 from .._results import RESULTS
-from ..runtime import use_default_compilation_cache
+from ..runtime import jit_quick_when_small, use_default_compilation_cache
 from . import _rowvp
 from ._prepare import _check_int, _check_options, _groups, _prepare
 from ._rowvp import _Problem
@@ -28,12 +28,29 @@ AGREE_RTOL = 1e-6
 global optimum."""
 
 
-def _keys(key, num_starts):
+def _key_arg(key):
+    """``key`` as a program argument: a PRNG key as it is, ``None`` (seed 0) or an int seed as an array.
+
+    The seed becomes a key inside the program, so that no seeding program is compiled eagerly.
+    """
     if key is None:
-        key = jax.random.key(0)
-    elif isinstance(key, int | np.integer):
-        key = jax.random.key(int(key))
+        key = 0
+    if isinstance(key, int | np.integer):
+        return np.asarray(int(key), np.int64 if jax.config.read("jax_enable_x64") else np.int32)
+    return key
+
+
+def _keys(key, num_starts):
+    """``num_starts`` keys split from ``key`` (a PRNG key or an integer seed; inside the program)."""
+    if not jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
+        key = jax.random.key(key)
     return jax.random.split(key, num_starts)
+
+
+def _options(W, max_steps, rtol, damping, max_trials):
+    """The numeric options as arrays (traced in the program: a new value is no new program)."""
+    dtype = np.dtype(W.dtype)
+    return (np.int32(max_steps), np.asarray(rtol, dtype), np.asarray(damping, dtype), np.int32(max_trials))
 
 
 def _summary(prob, obs, W, r, U, V, cost, stop):
@@ -68,8 +85,8 @@ def _summary(prob, obs, W, r, U, V, cost, stop):
     return rms, status, best, agree
 
 
-def _starts(prob, obs, W, keys, r, max_steps, rtol, damping, max_trials, vmap_starts):
-    """Every random start of the engine (``_rowvp``) and the summary, as one program.
+def _starts(prob, obs, W, key, r, num_starts, max_steps, rtol, damping, max_trials, vmap_starts):
+    """Every random start of the engine (``_rowvp``) and the summary, inside one program.
 
     The starts run one after another inside the program (``lax.map``; ``vmap_starts`` batches them instead),
     so that one call is one execution: independent solves dispatched as separate programs ran concurrently
@@ -79,6 +96,7 @@ def _starts(prob, obs, W, keys, r, max_steps, rtol, damping, max_trials, vmap_st
     m = W.shape[0]
     q = prob.C.shape[1]
     dtype = W.dtype
+    keys = _keys(key, num_starts)
     U0 = jax.vmap(lambda k: jax.random.normal(k, (m, r + q), dtype))(keys)  # (S, m, r + q) ~ N(0, 1)
     consts = (_rowvp.DOWN, _rowvp.MU0, _rowvp.MU_DECAY)
 
@@ -93,21 +111,57 @@ def _starts(prob, obs, W, keys, r, max_steps, rtol, damping, max_trials, vmap_st
     return U[best], V[best], cost, rms, iters, trials, status, best, agree
 
 
-_starts_jit = jax.jit(_starts, static_argnames=("r", "vmap_starts"))
-
-
-def _run_starts(prob, obs, W, r, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts):
-    """``num_starts`` random starts (keys from ``key``) of rank ``r`` plus ``prob.C``'s fixed columns."""
-    dtype = W.dtype
-    keys = _keys(key, num_starts)
-    # the options are traced: a new max_steps / rtol / damping / max_trials is no new program
-    opts = (
-        jnp.asarray(max_steps, jnp.int32),
-        jnp.asarray(rtol, dtype),
-        jnp.asarray(damping, dtype),
-        jnp.asarray(max_trials, jnp.int32),
+def _low_rank_fit(prob, obs, W, key, opts, r, num_starts, vmap_starts) -> LowRankResult:
+    """:func:`low_rank`'s computation after the host-side preparation (one program)."""
+    max_steps, rtol, damping, max_trials = opts
+    U, V, cost, rms, iters, trials, status, best, agree = _starts(
+        prob, obs, W, key, r, num_starts, max_steps, rtol, damping, max_trials, vmap_starts
     )
-    return _starts_jit(prob, obs, W, keys, r, *opts, vmap_starts=bool(vmap_starts))
+    Ub, Vb, s = _balanced(U, V)
+    return LowRankResult(
+        U=Ub,
+        V=Vb,
+        singular_values=s,
+        rms=rms,
+        cost=cost,
+        iterations=iters,
+        evaluations=trials,
+        best=best,
+        agree=agree,
+        result=status,
+    )
+
+
+def _affine_fit(prob, obs, W, key, opts, num_starts, vmap_starts) -> AffineLowRankResult:
+    """:func:`affine_low_rank`'s computation after the host-side preparation (traced: one program)."""
+    max_steps, rtol, damping, max_trials = opts
+    U, V, cost, rms, iters, trials, status, best, agree = _starts(
+        prob, obs, W, key, 3, num_starts, max_steps, rtol, damping, max_trials, vmap_starts
+    )
+    # Gauge: centroid of the observed points at the origin (U = [U3, T], U3 orthonormal; V the points'
+    # factor); points never observed (e.g. masked-out tracks) are put at the centroid, where they do not
+    # move it.
+    seen = jnp.any(prob.D != 0, axis=0)
+    sbar = jnp.sum(jnp.where(seen[:, None], V, 0), axis=0) / jnp.maximum(jnp.sum(seen), 1)
+    T = U[:, 3] + U[:, :3] @ sbar
+    Mhat, Shat_t, s = _balanced(U[:, :3], jnp.where(seen[:, None], V - sbar[None, :], 0))
+    return AffineLowRankResult(
+        Mhat=Mhat,
+        Shat=Shat_t.T,
+        T=T,
+        singular_values=s,
+        rms=rms,
+        cost=cost,
+        iterations=iters,
+        evaluations=trials,
+        best=best,
+        agree=agree,
+        result=status,
+    )
+
+
+_low_rank_jit = jit_quick_when_small(_low_rank_fit, static_argnames=("r", "num_starts", "vmap_starts"))
+_affine_jit = jit_quick_when_small(_affine_fit, static_argnames=("num_starts", "vmap_starts"))
 
 
 def _balanced(Q, V):
@@ -203,22 +257,10 @@ def low_rank(
     W, D, Wc, obs = _prepare(fn, W0, mask, weights, 1, 1)
     n = W.shape[1]
     Dg, group = _groups(D)
-    prob = _Problem(Wc=Wc, D=D, C=jnp.zeros((n, 0), W.dtype), Dg=Dg, group=group)
-    U, V, cost, rms, iters, trials, status, best, agree = _run_starts(
-        prob, obs, W, rank, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts
-    )
-    Ub, Vb, s = _balanced(U, V)
-    return LowRankResult(
-        U=Ub,
-        V=Vb,
-        singular_values=s,
-        rms=rms,
-        cost=cost,
-        iterations=iters,
-        evaluations=trials,
-        best=best,
-        agree=agree,
-        result=status,
+    prob = _Problem(Wc=Wc, D=D, C=np.zeros((n, 0), W.dtype), Dg=Dg, group=group)
+    opts = _options(W, max_steps, rtol, damping, max_trials)
+    return _low_rank_jit(
+        prob, obs, W, _key_arg(key), opts, r=rank, num_starts=num_starts, vmap_starts=bool(vmap_starts)
     )
 
 
@@ -275,34 +317,30 @@ def affine_low_rank(
         ValueError: for a W that is not an ``(m, n)`` matrix with m, n >= 4, a mask or weights of another
             shape, bad weights, or a bad ``num_starts`` / ``max_steps`` / ``max_trials`` / ``damping``.
     """
-    fn = "affine_low_rank"
-    _check_options(fn, num_starts, max_steps, max_trials, damping)
     use_default_compilation_cache()
+    prob, obs, W, seed, opts = _affine_setup(
+        "affine_low_rank", W, mask, weights, key, num_starts, max_steps, rtol, damping, max_trials
+    )
+    return _affine_jit(prob, obs, W, seed, opts, num_starts=num_starts, vmap_starts=bool(vmap_starts))
+
+
+def _affine_setup(
+    fn,
+    W,
+    mask,
+    weights,
+    key=None,
+    num_starts=NUM_STARTS,
+    max_steps=500,
+    rtol=1e-10,
+    damping=1e-4,
+    max_trials=50,
+):
+    """Checks and host-side preparation of :func:`affine_low_rank`: ``(prob, obs, W, key, opts)``."""
+    _check_options(fn, num_starts, max_steps, max_trials, damping)
     W, D, Wc, obs = _prepare(fn, W, mask, weights, 4, 4)
-    m, n = W.shape
-    dtype = W.dtype
+    n = W.shape[1]
     Dg, group = _groups(D)
-    prob = _Problem(Wc=Wc, D=D, C=jnp.ones((n, 1), dtype), Dg=Dg, group=group)
-    U, V, cost, rms, iters, trials, status, best, agree = _run_starts(
-        prob, obs, W, 3, key, num_starts, max_steps, rtol, damping, max_trials, vmap_starts
-    )
-    # Gauge: centroid of the observed points at the origin (U = [U3, T], U3 orthonormal; V the points'
-    # factor); points never observed (e.g. masked-out tracks) are put at the centroid, where they do not
-    # move it.
-    seen = jnp.any(D != 0, axis=0)
-    sbar = jnp.sum(jnp.where(seen[:, None], V, 0), axis=0) / jnp.maximum(jnp.sum(seen), 1)
-    T = U[:, 3] + U[:, :3] @ sbar
-    Mhat, Shat_t, s = _balanced(U[:, :3], jnp.where(seen[:, None], V - sbar[None, :], 0))
-    return AffineLowRankResult(
-        Mhat=Mhat,
-        Shat=Shat_t.T,
-        T=T,
-        singular_values=s,
-        rms=rms,
-        cost=cost,
-        iterations=iters,
-        evaluations=trials,
-        best=best,
-        agree=agree,
-        result=status,
-    )
+    xp = np if isinstance(D, np.ndarray) else jnp
+    prob = _Problem(Wc=Wc, D=D, C=xp.ones((n, 1), W.dtype), Dg=Dg, group=group)
+    return prob, obs, W, _key_arg(key), _options(W, max_steps, rtol, damping, max_trials)

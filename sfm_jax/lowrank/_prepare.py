@@ -10,7 +10,11 @@ from .._checks import check_mask, check_weights, is_concrete
 
 
 def _prepare(fn: str, W, mask, weights, min_rows: int, min_cols: int):
-    """Validate W, mask, weights; return (W, D, Wc, obs) as arrays of W's floating dtype."""
+    """Validate W, mask, weights; return (W, D, Wc, obs) as arrays of W's floating dtype.
+
+    With concrete input the pattern (``D``, ``Wc``, ``obs``) is computed on the host in NumPy (W stays a
+    JAX array): no small programs are compiled before the solve; traced input stays traced.
+    """
     W = W if isinstance(W, jax.Array) else jnp.asarray(W)
     if W.ndim != 2:
         raise ValueError(f"`{fn}(W=...)` must be a matrix of shape (m, n); got shape {tuple(W.shape)}")
@@ -20,22 +24,35 @@ def _prepare(fn: str, W, mask, weights, min_rows: int, min_cols: int):
             f"got {tuple(W.shape)}"
         )
     if not jnp.issubdtype(W.dtype, jnp.floating):
-        W = W.astype(jnp.result_type(float))
+        W = jnp.asarray(W, jnp.result_type(float))
     dtype = W.dtype
-    if mask is None:
-        obs = jnp.isfinite(W)
-    else:
-        obs = check_mask(fn, mask, W.shape) & jnp.isfinite(W)
+    host = is_concrete(W) and is_concrete(mask) and is_concrete(weights)
+    xp = np if host else jnp
+    Wv = np.asarray(W) if host else W
+    obs = xp.isfinite(Wv)
+    if mask is not None:
+        if host:
+            m = np.asarray(mask)
+            if m.shape != W.shape:
+                raise ValueError(f"`{fn}(mask=...)` must have shape {tuple(W.shape)}; got {tuple(m.shape)}")
+            obs = obs & m.astype(bool)
+        else:
+            obs = obs & check_mask(fn, mask, W.shape)
     if weights is None:
         D = obs.astype(dtype)
     else:
         weights = check_weights(fn, weights, W.shape, dtype, where=obs)
-        good = jnp.isfinite(weights) & (weights > 0)
+        wv = np.asarray(weights) if host else weights
+        with np.errstate(invalid="ignore"):
+            good = xp.isfinite(wv) & (wv > 0)
         obs = obs & good
-        D = jnp.where(obs, weights, 0).astype(dtype)
-    Wc = jnp.where(obs, W, 0).astype(dtype)
+        D = xp.where(obs, wv, 0).astype(dtype)
+    Wc = xp.where(obs, Wv, 0).astype(dtype)
     return W, D, Wc, obs
 
+
+PAD_ALL_BELOW = 256
+"""Problems with at most this many columns get one pattern slot per column (:func:`_groups`)."""
 
 _PATTERN_BUCKETS: dict = {}
 """Per problem shape ``(m, n, dtype)``, the largest padded number of column patterns used so far."""
@@ -45,10 +62,12 @@ def _groups(D):
     """Distinct column patterns of D: (Dg (G, m), group (n,)); identity grouping when D is traced.
 
     The number of patterns G is padded (with unused all-ones patterns, which no column refers to and
-    which therefore contribute nothing) to a multiple of 8 above G (room for the all-zero pattern), at
-    most n, and never below the padding used before for a problem of the same shape. A
-    reject-and-re-solve loop, which masks entries out and so only merges patterns or adds the all-zero
-    one, therefore reuses one compiled solver.
+    which therefore contribute nothing) to n when n is at most :data:`PAD_ALL_BELOW` (so that every
+    pattern of a problem of that shape uses one compiled solver: at that size the shared solves save
+    nothing), else to a multiple of 8 above G (room for the all-zero pattern), at most n, and never below
+    the padding used before for a problem of the same shape. A reject-and-re-solve loop, which masks
+    entries out and so only merges patterns or adds the all-zero one, therefore reuses one compiled
+    solver.
     """
     n = D.shape[1]
     if is_concrete(D):
@@ -56,11 +75,12 @@ def _groups(D):
         patterns, inverse = np.unique(Dn.T, axis=0, return_inverse=True)
         G = patterns.shape[0]
         key = (Dn.shape[0], n, str(Dn.dtype))
-        G_pad = max(G, min(n, -(-(G + 1) // 8) * 8), _PATTERN_BUCKETS.get(key, 0))
+        G_pad = n if n <= PAD_ALL_BELOW else min(n, -(-(G + 1) // 8) * 8)
+        G_pad = max(G, G_pad, _PATTERN_BUCKETS.get(key, 0))
         G_pad = min(G_pad, max(n, G))
         _PATTERN_BUCKETS[key] = G_pad
         patterns = np.concatenate([patterns, np.ones((G_pad - G, Dn.shape[0]), Dn.dtype)], axis=0)
-        return jnp.asarray(patterns, D.dtype), jnp.asarray(inverse.reshape(-1), jnp.int32)
+        return patterns.astype(Dn.dtype), inverse.reshape(-1).astype(np.int32)
     return D.T, jnp.arange(n, dtype=jnp.int32)
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._numeric import spd_inverse
 
@@ -28,11 +29,11 @@ from .._numeric import spd_inverse
 class _Problem(eqx.Module):
     """Data of one factorization problem, shared by every start."""
 
-    Wc: jax.Array  # (m, n) data, zero where unobserved
-    D: jax.Array  # (m, n) effective weights mask*weight (0 = missing)
-    C: jax.Array  # (n, q) fixed columns of V (q = 0 for low_rank, the ones column for the affine fit)
-    Dg: jax.Array  # (G, m) the distinct weight patterns of the columns
-    group: jax.Array  # (n,) int, pattern index of each column
+    Wc: jax.Array | np.ndarray  # (m, n) data, zero where unobserved
+    D: jax.Array | np.ndarray  # (m, n) effective weights mask*weight (0 = missing)
+    C: jax.Array | np.ndarray  # (n, q) fixed columns of V (q = 0 for low_rank; the ones column for affine)
+    Dg: jax.Array | np.ndarray  # (G, m) the distinct weight patterns of the columns
+    group: jax.Array | np.ndarray  # (n,) int, pattern index of each column
 
 
 # Why a start stopped (the `stop` of the solver state): 0 still running, then these.

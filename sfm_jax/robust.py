@@ -45,6 +45,7 @@ from .factorization import factorize
 from .reconstruction import Reconstruction
 from .refinement import refine as _refine
 from .refinement._refine import Method
+from .runtime import uses_compilation_cache
 from .solve import LMOptions, Loss
 
 __all__ = ["reject_outliers", "OutlierRejection", "RobustReconstruction", "reconstruct_robust"]
@@ -88,6 +89,7 @@ class OutlierRejection(eqx.Module):
             return "OutlierRejection(...)"
 
 
+@uses_compilation_cache
 def reject_outliers(
     tracks: Float[ArrayLike, "F P 2"],
     reconstruction: Reconstruction,
@@ -156,6 +158,7 @@ class RobustReconstruction(eqx.Module):
     """``(rounds,)`` int: number of features newly rejected in each round."""
 
 
+@uses_compilation_cache
 def reconstruct_robust(
     tracks: Float[ArrayLike, "F P 2"],
     model: AffineModel = "paraperspective",

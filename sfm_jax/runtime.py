@@ -225,8 +225,11 @@ def disable_compilation_cache() -> None:
 def use_default_compilation_cache() -> str | None:
     """Use a persistent compilation cache for the package's programs unless the user opted out (once).
 
-    Called by the entry points (:func:`sfm_jax.factorize`, :func:`sfm_jax.lowrank.low_rank`, ...): the first
-    call in a process decides, the others return at once. Opt-out, and what it changes:
+    Called by every public entry point that compiles (:func:`sfm_jax.factorize`, :func:`sfm_jax.refine`,
+    :func:`sfm_jax.bundle_adjust`, :func:`sfm_jax.reconstruct_robust`, :func:`sfm_jax.reject_outliers`,
+    :func:`sfm_jax.lowrank.low_rank`, :func:`sfm_jax.flow.fit`, :func:`sfm_jax.uniqueness.analyze`, the
+    :mod:`sfm_jax.sensitivity` and :mod:`sfm_jax.studies` runners, ...; :func:`uses_compilation_cache`):
+    the first call in a process decides, the others return at once. Opt-out, and what it changes:
 
     * ``SFM_JAX_CACHE=0`` (also ``off``, ``false``, ``no``) or :func:`disable_compilation_cache`: nothing
       is changed, nothing is written.

@@ -46,6 +46,7 @@ from ._checks import as_key, check_mask, check_weights
 from .gauge import gauge_fixed as gauge_fixed
 from .reconstruction import Reconstruction
 from .rotations import axis_angle_from_rotation
+from .runtime import uses_compilation_cache
 
 __all__ = [
     "Covariance",
@@ -270,6 +271,7 @@ def _jacobian(fn: Callable[[jax.Array], Any], tracks: jax.Array, n_out: int, mod
     return _jacobian_program(fn, "fwd")(tracks)
 
 
+@uses_compilation_cache
 def covariance(
     fn: Callable[[Array], Any],
     tracks: Float[ArrayLike, "F P 2"],
@@ -328,6 +330,7 @@ def covariance(
     return Covariance(matrix=Js @ Js.T, mean=unravel(flat_out), noise=noise, unravel_fn=unravel)
 
 
+@uses_compilation_cache
 def noise_gain(
     fn: Callable[[Array], Any],
     tracks: Float[ArrayLike, "F P 2"],
@@ -352,6 +355,7 @@ def noise_gain(
     return covariance(fn, tracks, 1.0, mask=mask, mode=mode).std()
 
 
+@uses_compilation_cache
 def monte_carlo(
     fn: Callable[[Array], Any],
     tracks: Float[ArrayLike, "F P 2"],

@@ -14,7 +14,7 @@ from jaxtyping import ArrayLike, Float
 
 from .._results import RESULTS, raise_if_failed
 from ..intrinsics import get_model
-from ..runtime import CPU_COMPILER_OPTIONS, jit_with_cpu_options, scoped_blas_threads
+from ..runtime import CPU_COMPILER_OPTIONS, jit_with_cpu_options, scoped_blas_threads, uses_compilation_cache
 from ..solve import (
     Layout,
     ListSystem,
@@ -154,6 +154,7 @@ def _spec(problem: BundleProblem, model, shared, fixed, loss, behind) -> tuple:
     return spec, base
 
 
+@uses_compilation_cache
 @scoped_blas_threads()
 def bundle_adjust(
     problem: BundleProblem,

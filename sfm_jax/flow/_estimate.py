@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Real
 
+from ..runtime import uses_compilation_cache
+
 __all__ = ["FlowEstimate", "estimate"]
 
 
@@ -75,6 +77,7 @@ def _grid(h, w, region, step, border):
     return pts
 
 
+@uses_compilation_cache
 def estimate(
     image0: Real[ArrayLike, "H W"],
     image1: Real[ArrayLike, "H W"],

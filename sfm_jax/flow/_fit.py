@@ -9,6 +9,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .._checks import check_weights
 from .._results import RESULTS, jit_throw, raise_if_failed
+from ..runtime import uses_compilation_cache
 from ._safe import real_dtype, safe_div, safe_sqrt
 from ._types import FlowParameters
 
@@ -73,6 +74,7 @@ def solve_normal(
     return theta, bad
 
 
+@uses_compilation_cache
 @jit_throw()
 def fit(
     xy: Float[ArrayLike, "*batch 2"],

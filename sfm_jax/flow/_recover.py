@@ -8,6 +8,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, ScalarLike
 
 from .._results import RESULTS, jit_throw, raise_if_failed
+from ..runtime import uses_compilation_cache
 from ._forward import eq23_from_ratios
 from ._invariants import invariants
 from ._safe import abs2, real_dtype, safe_csqrt, safe_div, safe_sqrt
@@ -191,6 +192,7 @@ def pseudo_orthographic(
     return raise_if_failed(out, result, throw)
 
 
+@uses_compilation_cache
 @jit_throw(result_of=lambda out: _worst(out.result))
 def recover(
     params: FlowParameters,

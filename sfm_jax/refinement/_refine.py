@@ -65,7 +65,7 @@ from jaxtyping import ArrayLike, Bool, Float
 from .. import gauge as _gauge
 from .._results import raise_if_failed
 from ..reconstruction import Reconstruction
-from ..runtime import scoped_blas_threads
+from ..runtime import scoped_blas_threads, uses_compilation_cache
 from ..solve import (
     GridSystem,
     Layout,
@@ -124,6 +124,7 @@ def _check_init(init, F: int, P: int):
             )
 
 
+@uses_compilation_cache
 @scoped_blas_threads()
 def refine(
     tracks: Float[ArrayLike, "F P 2"],

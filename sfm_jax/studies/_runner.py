@@ -16,6 +16,8 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import ArrayLike, PRNGKeyArray, UInt32
 
+from ..runtime import uses_compilation_cache
+
 __all__ = ["run"]
 
 
@@ -65,6 +67,7 @@ def trial_keys(num_trials: int, seed: int = 0) -> PRNGKeyArray:
     return jax.random.split(jax.random.key(int(seed)), int(num_trials))
 
 
+@uses_compilation_cache
 def run(
     pipeline: Callable[..., Any],
     keys: PRNGKeyArray | UInt32[ArrayLike, "N 2"] | int,

@@ -11,6 +11,7 @@ from jaxtyping import ArrayLike, Float
 
 from .._checks import is_concrete
 from ..camera import measurement_matrix
+from ..runtime import uses_compilation_cache
 from ._collinear import _collinear_case
 from ._general import _general_case
 from ._matrices import registered_matrix
@@ -22,6 +23,7 @@ from ._solutions import _Ctx
 __all__ = ["analyze"]
 
 
+@uses_compilation_cache
 def analyze(
     tracks: Float[ArrayLike, "F P 2"], *, noise: float | None = None, rtol: float | None = None
 ) -> UniquenessReport:

@@ -35,6 +35,7 @@ __all__ = [
     "QUICK_COMPILE_OPTIONS",
     "QUICK_COMPILE_MAX_ELEMENTS",
     "jit_quick_when_small",
+    "filter_jit_quick_when_small",
     "uses_compilation_cache",
 ]
 
@@ -141,6 +142,55 @@ def jit_quick_when_small(fun, *, max_elements: int | None = None, **jit_kwargs):
     return call
 
 
+def filter_jit_quick_when_small(fun, *, max_elements: int | None = None):
+    """``equinox.filter_jit(fun)`` that compiles small problems with :data:`QUICK_COMPILE_OPTIONS`.
+
+    As :func:`jit_quick_when_small`, for functions whose arguments mix arrays and static objects (the
+    arrays are traced, everything else is static, as in ``filter_jit``); ``fun`` must return a pytree of
+    arrays. Larger problems and calls under a transformation run ``equinox.filter_jit(fun)``.
+    """
+    import equinox as eqx
+    import jax
+
+    limit = QUICK_COMPILE_MAX_ELEMENTS if max_elements is None else int(max_elements)
+    plain = eqx.filter_jit(fun)
+
+    def split(args, kwargs):
+        dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
+        leaves, treedef = jax.tree.flatten(static, is_leaf=lambda x: x is None)
+        return dynamic, (treedef, tuple(leaves))
+
+    def joined(dynamic, static):
+        treedef, leaves = static
+        return eqx.combine(dynamic, jax.tree.unflatten(treedef, leaves))
+
+    def inner(dynamic, static):
+        args, kwargs = joined(dynamic, static)
+        return fun(*args, **kwargs)
+
+    inner.__name__ = inner.__qualname__ = getattr(fun, "__name__", "inner")  # the program's name in logs
+
+    def fallback(dynamic, static):
+        args, kwargs = joined(dynamic, static)
+        return plain(*args, **kwargs)
+
+    quick = jit_with_cpu_options(inner, fallback, options=QUICK_COMPILE_OPTIONS, static_argnums=(1,))
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        dynamic, static = split(args, kwargs)
+        size = sum(math.prod(x.shape) for x in jax.tree.leaves(dynamic))
+        if size > limit:
+            return plain(*args, **kwargs)
+        try:
+            hash(static)
+        except TypeError:  # an unhashable static argument: equinox's own handling
+            return plain(*args, **kwargs)
+        return quick(dynamic, static)
+
+    return call
+
+
 def uses_compilation_cache(fun):
     """Decorate a public entry point: it calls :func:`use_default_compilation_cache` before it runs."""
 
@@ -237,7 +287,9 @@ def use_default_compilation_cache() -> str | None:
       used as it is: nothing is changed.
     * otherwise JAX's ``jax_compilation_cache_dir`` is set, for the rest of the process, to
       :func:`default_cache_dir` (``$SFM_JAX_CACHE``, ``$XDG_CACHE_HOME/sfm_jax/jax`` or
-      ``~/.cache/sfm_jax/jax``), announced once on the ``sfm_jax`` logger (INFO). This is the one process
+      ``~/.cache/sfm_jax/jax``), announced once on the ``sfm_jax`` logger: INFO where the user named the
+      place (``SFM_JAX_CACHE`` or ``XDG_CACHE_HOME``), WARNING (shown on stderr by default) where the
+      cache falls back to the home directory. This is the one process
       setting an entry point changes: a cache only stores compiled programs, keyed by their HLO, compile
       options and the jax/jaxlib versions, so it never changes a result; JAX's thresholds for what is
       stored are left at their defaults. An unwritable directory means no cache (logged), not an error.
@@ -267,7 +319,14 @@ def use_default_compilation_cache() -> str | None:
         return None
     jax.config.update("jax_compilation_cache_dir", path)
     _default_cache["path"] = path
-    log.info("sfm_jax: JAX's persistent compilation cache is at %s (SFM_JAX_CACHE=0 turns it off)", path)
+    # In the home directory without the user having named a place: said on stderr (WARNING reaches
+    # Python's last-resort handler when logging is not configured), once per process.
+    in_home = path == os.path.join(os.path.expanduser("~"), ".cache", "sfm_jax", "jax")
+    log.log(
+        logging.WARNING if in_home else logging.INFO,
+        "sfm_jax: compiled programs are cached in %s (SFM_JAX_CACHE=DIR moves it, =0 turns it off)",
+        path,
+    )
     return path
 
 

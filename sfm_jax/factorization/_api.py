@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,7 +21,7 @@ from .._checks import (
 from .._results import RESULTS, raise_if_failed
 from ..camera import measurement_matrix
 from ..reconstruction import Reconstruction
-from ..runtime import use_default_compilation_cache
+from ..runtime import jit_quick_when_small, use_default_compilation_cache
 from . import metric
 from ._metric_step import RANK_RTOL, UNIQUE_RTOL, _from_affine_factors
 from ._missing import _factorize_missing
@@ -32,8 +30,7 @@ from ._svd import _rank3, register
 __all__ = ["factorize"]
 
 
-@functools.partial(jax.jit, static_argnames=("model", "rank_rtol", "unique_rtol", "psd_rtol"))
-def _factorize_full(tracks, model, rank_rtol, unique_rtol, psd_rtol):
+def _factorize_full_impl(tracks, model, rank_rtol, unique_rtol, psd_rtol):
     # W is materialized once (the optimization barrier keeps XLA from fusing the (F, P, 2) -> (2F, P)
     # transpose into every consumer, which made the Gram matrix and the reprojection 2x slower).
     W = jax.lax.optimization_barrier(measurement_matrix(tracks))
@@ -43,6 +40,12 @@ def _factorize_full(tracks, model, rank_rtol, unique_rtol, psd_rtol):
     result0 = RESULTS.where(finite, RESULTS.successful, RESULTS.nonfinite)
     obs = jnp.ones(tracks.shape[:2], bool)
     return _from_affine_factors(Mhat, Shat, T, s, W, obs, model, result0, rank_rtol, unique_rtol, psd_rtol)
+
+
+# Small problems compile quickly (sfm_jax.runtime.jit_quick_when_small); vmapped callers trace it inline.
+_factorize_full = jit_quick_when_small(
+    _factorize_full_impl, static_argnames=("model", "rank_rtol", "unique_rtol", "psd_rtol")
+)
 
 
 def factorize(

@@ -19,6 +19,7 @@ from .. import gauge as _gauge
 from .._results import RESULTS, is_hard_failure
 from ..reconstruction import Reconstruction
 from ..rotations import nearest_orthonormal_pair
+from ..runtime import filter_jit_quick_when_small
 from ..solve import GridProblem, GridSystem, Layout, ListSystem, Solution, SolverStats, Spec, least_squares
 from ..solve import _grid_problem as pb
 from ..solve._alternating import AlternatingLevenbergMarquardt
@@ -219,7 +220,7 @@ class Systems(eqx.Module):
     jacobian_dtype: str | None = eqx.field(static=True, default=None)
 
 
-@eqx.filter_jit
+@filter_jit_quick_when_small
 def refine_start(
     data,
     R_init,
@@ -313,7 +314,7 @@ def refine_start(
     return reconstruction_from(R, T, S, sv, Q, result, stats)
 
 
-@eqx.filter_jit
+@filter_jit_quick_when_small
 def pick(main: Reconstruction, other: Reconstruction) -> Reconstruction:
     """The better-explaining of the refined pair, the other on ``.mirror``."""
 

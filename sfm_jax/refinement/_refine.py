@@ -65,7 +65,7 @@ from jaxtyping import ArrayLike, Bool, Float
 from .. import gauge as _gauge
 from .._results import raise_if_failed
 from ..reconstruction import Reconstruction
-from ..runtime import scoped_blas_threads, uses_compilation_cache
+from ..runtime import jit_quick_when_small, scoped_blas_threads, uses_compilation_cache
 from ..solve import (
     GridSystem,
     Layout,
@@ -332,8 +332,7 @@ def refine(
     return raise_if_failed(main, main.result, throw, where="refine")
 
 
-@jax.jit
-def _grid_observations(tracks, mask, weights) -> GridObservations:
+def _grid_observations_impl(tracks, mask, weights) -> GridObservations:
     """``(F, P)`` observations ``u``, ``v`` and weights ``w`` (``sqrt`` of inverse variances, 0 missing)."""
     observed = jnp.all(jnp.isfinite(tracks), axis=-1)
     if mask is not None:
@@ -345,3 +344,6 @@ def _grid_observations(tracks, mask, weights) -> GridObservations:
     u = jnp.where(observed, tracks[..., 0], 0.0)
     v = jnp.where(observed, tracks[..., 1], 0.0)
     return GridObservations(u=u, v=v, w=w)
+
+
+_grid_observations = jit_quick_when_small(_grid_observations_impl)

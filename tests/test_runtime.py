@@ -111,3 +111,31 @@ def test_entry_points_use_a_cache_under_xdg_unless_opted_out(tmp_path):
     assert _cache_child("disabled", tmp_path) is None
     user = str(tmp_path / "mine")
     assert _cache_child("user", tmp_path, USER_DIR=user) == user
+
+
+def test_a_cache_in_the_home_directory_is_announced_on_stderr(tmp_path):
+    """Without SFM_JAX_CACHE or XDG_CACHE_HOME the cache goes to ~/.cache/sfm_jax/jax, said on stderr."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k not in ("SFM_JAX_CACHE", "XDG_CACHE_HOME")}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    root = str(Path(__file__).resolve().parents[1])
+    env.update(HOME=str(tmp_path), PYTHONPATH=root)
+    code = "import sfm_jax as sj; print(sj.runtime.use_default_compilation_cache())"
+
+    def run():
+        return subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=root, timeout=300
+        )
+
+    out = run()
+    assert out.returncode == 0, out.stderr[-2000:]
+    where = str(tmp_path / ".cache" / "sfm_jax" / "jax")
+    assert out.stdout.strip() == where
+    assert f"compiled programs are cached in {where}" in out.stderr
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")  # a place the user named: INFO, not on stderr
+    out = run()
+    assert out.returncode == 0 and "cached in" not in out.stderr

@@ -36,16 +36,17 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import ArrayLike, Bool, Float
 
-from ._checks import AffineModel, check_tracks, observed_mask
+from ._checks import AffineModel, check_mask, check_tracks, is_concrete, observed_mask
 from ._results import raise_if_failed
 from .camera import project
 from .factorization import factorize
 from .reconstruction import Reconstruction
 from .refinement import refine as _refine
 from .refinement._refine import Method
-from .runtime import uses_compilation_cache
+from .runtime import jit_quick_when_small, uses_compilation_cache
 from .solve import LMOptions, Loss
 
 __all__ = ["reject_outliers", "OutlierRejection", "RobustReconstruction", "reconstruct_robust"]
@@ -118,10 +119,19 @@ def reject_outliers(
         An :class:`OutlierRejection`.
     """
     tracks = check_tracks("reject_outliers", tracks, min_frames=1, min_points=1, check_values=False)
-    observed = observed_mask("reject_outliers", tracks, mask)
-    recon = project(
-        reconstruction.points, reconstruction.rotations, reconstruction.positions, reconstruction.model
-    )
+    if mask is not None:
+        mask = check_mask("reject_outliers", mask, tracks.shape[:2])
+    r = reconstruction
+    k = jnp.asarray(factor, tracks.dtype)
+    return _rejection_jit(tracks, mask, r.points, r.rotations, r.positions, k, model=r.model)
+
+
+def _rejection(tracks, mask, points, rotations, positions, factor, model) -> OutlierRejection:
+    """:func:`reject_outliers` after its checks (one program)."""
+    observed = jnp.all(jnp.isfinite(tracks), axis=-1)
+    if mask is not None:
+        observed = observed & mask
+    recon = project(points, rotations, positions, model)
     err = jnp.where(observed[..., None], jnp.abs(jnp.where(observed[..., None], tracks, 0.0) - recon), 0.0)
     counts = 2.0 * jnp.sum(observed, axis=0)
     per_feature = jnp.sum(err, axis=(0, 2)) / jnp.maximum(counts, 1.0)
@@ -138,6 +148,9 @@ def reject_outliers(
     return OutlierRejection(
         keep=keep, mask=observed & keep[None, :], errors=per_feature, threshold=threshold, applied=applied
     )
+
+
+_rejection_jit = jit_quick_when_small(_rejection, static_argnames=("model",))
 
 
 class RobustReconstruction(eqx.Module):
@@ -209,8 +222,17 @@ def reconstruct_robust(
         raise ValueError(f"`reconstruct_robust(rounds=...)` must be an integer >= 0; got {rounds!r}")
     arr = check_tracks("reconstruct_robust", tracks, check_values=False)
     P = arr.shape[1]
-    observed = observed_mask("reconstruct_robust", arr, mask)
-    filled = jnp.where(observed[..., None], arr, 0.0)
+    if is_concrete(arr) and is_concrete(mask):  # the loop's glue on the host: no small programs
+        xp = np
+        vals = np.asarray(arr)
+        observed = np.all(np.isfinite(vals), axis=-1)
+        if mask is not None:
+            observed = observed & np.asarray(check_mask("reconstruct_robust", mask, observed.shape))
+        filled = np.where(observed[..., None], vals, 0.0).astype(vals.dtype)
+    else:
+        xp = jnp
+        observed = observed_mask("reconstruct_robust", arr, mask)
+        filled = jnp.where(observed[..., None], arr, 0.0)
     refine_kw: dict[str, Any] = dict(
         method=method, loss=loss, loss_scale=loss_scale, options=options, throw=False
     )
@@ -222,23 +244,23 @@ def reconstruct_robust(
         return rec, _refine(filled, rec, mask=m, **refine_kw)
 
     m = observed
-    initial = factorize(filled, model, mask=m, weights=weights, throw=False, **lowrank_kwargs)
+    initial = factorize(filled, model, mask=jnp.asarray(m), weights=weights, throw=False, **lowrank_kwargs)
     fact, latest = initial, initial
-    keep = jnp.ones((P,), bool)
+    keep = xp.ones((P,), bool)
     rejected = []
     for _ in range(rounds):
         out = reject_outliers(filled, latest, factor, mask=m)
-        new_keep = keep & out.keep
-        rejected.append(jnp.sum(keep & ~new_keep))
+        new_keep = keep & (np.asarray(out.keep) if xp is np else out.keep)
+        rejected.append(xp.sum(keep & ~new_keep))
         keep = new_keep
         m = observed & keep[None, :]
-        fact, latest = solve(m)
+        fact, latest = solve(jnp.asarray(m))
     out = RobustReconstruction(
         reconstruction=latest,
         factorization=fact,
         initial=initial,
-        keep=keep,
-        mask=m,
-        rejected=jnp.asarray(rejected, jnp.int32).reshape(rounds),
+        keep=jnp.asarray(keep),
+        mask=jnp.asarray(m),
+        rejected=jnp.asarray(xp.asarray(rejected, xp.int32)).reshape(rounds),
     )
     return raise_if_failed(out, latest.result, throw, where="reconstruct_robust")

@@ -115,15 +115,19 @@ def _refit_cameras(rec: Reconstruction, tracks, w, steps: int = 3) -> Reconstruc
             pr = _project_one(pts, rotation_from_axis_angle(th[:3]) @ R, t + th[3:], origin, rec.model)
             return (sw * (pr - x)).reshape(-1)
 
+        def res_twice(th):
+            r = res(th)
+            return r, r
+
         def step(_, th):
-            r, Jt = res(th), jax.jacfwd(res)(th)
+            Jt, r = jax.jacfwd(res_twice, has_aux=True)(th)  # the residual traced once, with its Jacobian
             H = Jt.T @ Jt
             H = H + (1e-6 * jnp.trace(H) / 6 + jnp.finfo(dtype).tiny) * eye6
             return th - spd_solve(H, (Jt.T @ r)[:, None])[:, 0]
 
         zero = jnp.zeros(6, dtype)
         th = jax.lax.fori_loop(0, steps, step, zero)
-        cost0, cost1 = jnp.sum(res(zero) ** 2), jnp.sum(res(th) ** 2)
+        cost0, cost1 = jnp.sum(jax.vmap(res)(jnp.stack([zero, th])) ** 2, axis=1)
         th = jnp.where(jnp.isfinite(cost1) & (cost1 < cost0), th, zero)
         return rotation_from_axis_angle(th[:3]) @ R, t + th[3:]
 
@@ -162,12 +166,12 @@ def _polish_one(rec: Reconstruction, tracks, mask, weights, rounds: int) -> Reco
     """
     dtype = rec.points.dtype
     w = mask.astype(dtype) if weights is None else jnp.where(mask, weights, 0).astype(dtype)
-    out = _refit_points(rec, tracks, mask, weights)
 
-    def round_(_, r):
-        return _refit_points(_refit_cameras(r, tracks, w), tracks, mask, weights)
+    def round_(i, r):  # round 0 re-fits the points only (each block is in the program once)
+        r = jax.lax.cond(i > 0, lambda q: _refit_cameras(q, tracks, w), lambda q: q, r)
+        return _refit_points(r, tracks, mask, weights)
 
-    out = jax.lax.fori_loop(0, rounds, round_, out)
+    out = jax.lax.fori_loop(0, rounds + 1, round_, rec)
     J, c = _affine_maps(out.rotations, out.positions, rec.model)
     F = J.shape[0]
     M = jnp.concatenate([J[:, 0], J[:, 1]], axis=0)

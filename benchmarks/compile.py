@@ -1,10 +1,14 @@
 """Benchmark: first-call (compile) and steady time of the public entry points at the shipped examples' size.
 
-Each entry point runs in a fresh subprocess with no persistent compilation cache (``SFM_JAX_CACHE=0``, no
-``JAX_COMPILATION_CACHE_DIR``): the first call's wall time is what a user waits for in a new process, the
-second call (same shapes, same process) is the steady time. The child also counts the XLA compilations of the
-first call (``jax_log_compiles``) and sums their reported compile times. The baseline a user would compare
-with is the steady time: the compile overhead is ``first - steady``.
+Each entry point runs in two fresh subprocesses that share a new, empty persistent compilation cache
+(``SFM_JAX_CACHE`` pointed at a temporary folder, no ``JAX_COMPILATION_CACHE_DIR``): in the first (empty
+cache) the first call's wall time is what a user waits for in a new process, the best of three further calls
+(same shapes, same process) is the steady time; the second process repeats the first call with the cache
+that the first one filled (JAX's default thresholds: only programs that took 1 s or more to compile are
+stored). The child also counts the XLA compilations of the first call (``jax_log_compiles``) and sums their
+reported compile times. The baseline a user would compare with is the steady time: the compile overhead is
+``first - steady``. The command line ``sfm-jax reconstruct example_tracks.csv --refine`` is timed as a whole
+command (process start to exit), with an empty and then with a warm cache.
 
 Inputs: the example tracks (``sfm_jax/data/example_tracks.csv``, 24 frames x 40 points with missing entries),
 the first 10 hotel frames for ``track``, a small synthetic BAL-style problem for ``bundle_adjust``.
@@ -15,11 +19,13 @@ Run: ``python benchmarks/compile.py [NAME ...]``. Writes ``benchmarks/results/co
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -91,7 +97,7 @@ CASES = {
         "sj.flow.fit(xy, uv)",
     ),
     "bundle_adjust": (
-        "prob = sj.bundle.synthetic_sequence(24, 400, camera_model='bal', perturb=0.01)",
+        "_, prob = sj.bundle.synthetic_sequence(24, 400, camera_model='bal', perturb=0.01)",
         "sj.bundle.bundle_adjust(prob, camera_model='bal')",
     ),
     "track": (
@@ -104,6 +110,7 @@ CASES = {
 CHILD = r"""
 {setup}
 {prep}
+compiles.clear()  # count the call's own programs, not the set-up's
 t = time.perf_counter()
 out = {call}
 jax.block_until_ready(out)
@@ -120,18 +127,49 @@ print(json.dumps({{"first_s": first, "steady_s": min(steady), "compiles": n_firs
 """
 
 
-def run_case(name: str) -> dict:
-    prep, call = CASES[name]
-    code = CHILD.format(setup=SETUP, prep=prep, call=call)
+def _child(code: str, cache: str) -> tuple[dict, float]:
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    env.update(SFM_JAX_CACHE="0", PYTHONPATH=str(ROOT))
+    env.update(SFM_JAX_CACHE=cache, PYTHONPATH=str(ROOT))
     t = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT)
     wall = time.perf_counter() - t
     if proc.returncode:
-        return {"error": proc.stderr.strip().splitlines()[-1][:300], "process_s": wall}
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    out["process_s"] = wall
+        return {"error": proc.stderr.strip().splitlines()[-1][:300]}, wall
+    return json.loads(proc.stdout.strip().splitlines()[-1]), wall
+
+
+def run_case(name: str) -> dict:
+    prep, call = CASES[name]
+    code = CHILD.format(setup=SETUP, prep=prep, call=call)
+    with tempfile.TemporaryDirectory() as cache:
+        out, wall = _child(code, cache)
+        if "error" in out:
+            return out
+        out["process_s"] = wall
+        warm, wall = _child(code, cache)
+        if "error" not in warm:
+            out |= {"warm_first_s": warm["first_s"], "warm_compiles": warm["compiles"]}
+            out["warm_process_s"] = wall
+    return out
+
+
+def run_cli() -> dict:
+    """``sfm-jax reconstruct example_tracks.csv --refine`` as a whole command: empty, then warm cache."""
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        cache, dest = os.path.join(tmp, "cache"), os.path.join(tmp, "out")
+        env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+        env.update(SFM_JAX_CACHE=cache, PYTHONPATH=str(ROOT))
+        cmd = [sys.executable, "-m", "sfm_jax", "reconstruct", "sfm_jax/data/example_tracks.csv", "--refine"]
+        for label in ("empty_cache_s", "warm_cache_s"):
+            t = time.perf_counter()
+            proc = subprocess.run([*cmd, "--out", dest], capture_output=True, text=True, env=env, cwd=ROOT)
+            out[label] = time.perf_counter() - t
+            if proc.returncode:
+                return {"error": proc.stderr.strip().splitlines()[-1][:300]}
+            out[label.replace("_s", "_stages")] = next(
+                line.split(None, 2)[2] for line in proc.stdout.splitlines() if line.startswith("time (s)")
+            )
     return out
 
 
@@ -142,33 +180,48 @@ def main(names: list[str]) -> None:
     for name in names:
         rows[name] = run_case(name)
         print(name, rows[name], flush=True)
+    cli = run_cli()
+    print("cli", cli, flush=True)
     meta = {
         "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "load_before": load0,
         "load_after": os.getloadavg(),
+        "jax": importlib.metadata.version("jax"),
     }
     RESULTS_DIR.mkdir(exist_ok=True)
-    (RESULTS_DIR / "compile.json").write_text(json.dumps({"meta": meta, "results": rows}, indent=1) + "\n")
+    data = {"meta": meta, "results": rows, "cli": cli}
+    (RESULTS_DIR / "compile.json").write_text(json.dumps(data, indent=1) + "\n")
     lines = [
         "# First call (compile) and steady time of the entry points",
         "",
-        f"Fresh process per entry point, no persistent cache; {meta['cpus']} CPUs, load average "
-        f"{load0[0]:.1f} before, {meta['load_after'][0]:.1f} after. Example size: 24 frames x 40 points.",
+        f"Fresh processes per entry point, sharing a new persistent cache; {meta['cpus']} CPUs, load "
+        f"average {load0[0]:.1f} before, {meta['load_after'][0]:.1f} after (times scale with the load: "
+        "compare the columns of a row). Example size: 24 frames x 40 points.",
         "",
-        "| entry point | first call (s) | steady (s) | XLA compilations | their compile time (s) "
-        "| steady recompiles |",
-        "|---|---|---|---|---|---|",
+        "| entry point | first call, empty cache (s) | first call, warm cache (s) | steady (s) "
+        "| XLA compilations | their compile time (s) | steady recompiles |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         if "error" in r:
             lines.append(f"| {name} | error: {r['error']} | | | | |")
             continue
+        warm = f"{r['warm_first_s']:.2f}" if "warm_first_s" in r else ""
         lines.append(
-            f"| {name} | {r['first_s']:.2f} | {r['steady_s']:.4f} | {r['compiles']} | {r['compile_s']:.2f} | "
-            f"{r['recompiles_steady']} |"
+            f"| {name} | {r['first_s']:.2f} | {warm} | {r['steady_s']:.4f} | {r['compiles']} | "
+            f"{r['compile_s']:.2f} | {r['recompiles_steady']} |"
         )
+    if "error" in cli:
+        lines += ["", f"`sfm-jax reconstruct example_tracks.csv --refine`: error: {cli['error']}"]
+    else:
+        lines += [
+            "",
+            "`sfm-jax reconstruct sfm_jax/data/example_tracks.csv --refine`, the whole command in a fresh "
+            f"process: {cli['empty_cache_s']:.1f} s with an empty cache, {cli['warm_cache_s']:.1f} s with "
+            "a warm one.",
+        ]
     (RESULTS_DIR / "compile.md").write_text("\n".join(lines) + "\n")
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 #: the benchmarks of benchmarks/README.md (the one-off measurements in experiments/ are run by hand)
 SCRIPTS = ["factorization", "lowrank", "refine", "studies", "flow", "tracking", "tracking_temple"]
-SCRIPTS += ["bundle", "bundle_scale", "colmap", "images_to_cameras"]
+SCRIPTS += ["bundle", "bundle_scale", "colmap", "images_to_cameras", "compile"]
 
 
 def main(argv: list[str]) -> int:

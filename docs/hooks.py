@@ -494,6 +494,28 @@ def _tracking_two_threads(d: dict) -> dict[str, str]:
     return out
 
 
+def _compile(d: dict) -> dict[str, str]:
+    """``ENTRY.first_s`` / ``.warm_first_s`` / ``.steady_s`` / ``.compiles`` per entry point, ``cli.*``."""
+    out = {}
+    for name, r in d["results"].items():
+        if "error" in r:
+            continue
+        k = re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
+        out |= {
+            f"{k}.first_s": num(r["first_s"], 2),
+            f"{k}.steady_s": num(r["steady_s"], 2),
+            f"{k}.compiles": str(r["compiles"]),
+        }
+        if "warm_first_s" in r:
+            out[f"{k}.warm_first_s"] = num(r["warm_first_s"], 2)
+    cli = d.get("cli", {})
+    if "error" not in cli and cli:
+        out["cli.empty_cache_s"] = num(cli["empty_cache_s"], 2)
+        out["cli.warm_cache_s"] = num(cli["warm_cache_s"], 2)
+    out["load_before"] = f"{d['meta']['load_before'][0]:.1f}"
+    return out
+
+
 #: ``{results stem: function of its JSON -> {key: formatted figure}}``. A page quotes a figure as
 #: ``<!-- figure STEM:KEY -->``; ``python docs/hooks.py STEM`` lists the keys of a file.
 FIGURES: dict[str, Callable[[dict], dict[str, str]]] = {
@@ -507,6 +529,7 @@ FIGURES: dict[str, Callable[[dict], dict[str, str]]] = {
     "tracking": _tracking,
     "tracking_temple": _tracking_temple,
     "tracking_two_threads": _tracking_two_threads,
+    "compile": _compile,
 }
 
 

@@ -49,9 +49,10 @@ CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 #: XLA:CPU compile options of programs compiled for a small problem (:func:`jit_quick_when_small`): LLVM
 #: at ``-O0`` and XLA's classic loop emitters instead of its MLIR fusion emitters. On the example tracks
-#: (24 x 40) the three programs of ``factorize(..., mask=)`` compiled 3-6x faster with them and ran a few
-#: milliseconds longer (benchmarks/compile.py); on large problems the optimized code pays back its
-#: compile time, so these apply only below :data:`QUICK_COMPILE_MAX_ELEMENTS`.
+#: (24 x 40), in one interleaved A/B, the metric step of ``factorize(..., mask=)`` compiled in 3 s instead
+#: of 19 s and ran in 3.5 ms instead of 1.2 ms; the low-rank starts compiled in 3 s instead of 20 s and ran
+#: in 1.4 s instead of 0.6 s. On large problems the optimized code pays back its compile time, so these
+#: apply only up to :data:`QUICK_COMPILE_MAX_ELEMENTS`.
 QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
 
 #: The size (array elements over a program's arguments) up to which :func:`jit_quick_when_small` compiles

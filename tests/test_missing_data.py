@@ -159,6 +159,20 @@ def test_reconstruct_robust_rejects_the_faulty_tracks():
     assert float(e.rotation) < 0.05
 
 
+def test_reconstruct_robust_with_another_mask_of_the_same_shape_compiles_nothing():
+    """The whole loop (factorize, reject, re-factorize, refine) is a fixed set of programs per shape."""
+    ex = sj.data.load_example()
+    tracks = ex.normalized()
+    sj.reconstruct_robust(tracks, "paraperspective", mask=ex.mask, num_starts=3, throw=False)
+    other = np.array(ex.mask)
+    other[0, :3] = False
+    with count_compilations() as compiled:
+        out = sj.reconstruct_robust(tracks, "paraperspective", mask=other, num_starts=3, throw=False)
+        jnp.asarray(out.reconstruction.points).block_until_ready()
+    assert compiled.count == 0, compiled.names
+    np.testing.assert_array_equal(np.asarray(out.mask), other & np.asarray(out.keep)[None])
+
+
 def truth_scene(truth):
     """The example's true scene as an object with rotations, positions and points (for sj.evaluation)."""
 

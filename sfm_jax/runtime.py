@@ -16,6 +16,7 @@ import contextlib
 import ctypes
 import functools
 import glob
+import math
 import os
 import threading
 from collections.abc import Iterator
@@ -31,6 +32,11 @@ __all__ = [
     "CPU_COMPILER_OPTIONS",
     "cpu_compiler_options",
     "jit_with_cpu_options",
+    "QUICK_COMPILE_OPTIONS",
+    "QUICK_COMPILE_MAX_ELEMENTS",
+    "jit_quick_when_small",
+    "filter_jit_quick_when_small",
+    "uses_compilation_cache",
 ]
 
 #: XLA:CPU compile options of the package's hot programs (``bundle_adjust``'s solve, ``track``'s frame scan).
@@ -41,7 +47,33 @@ __all__ = [
 CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
+#: XLA:CPU compile options of programs compiled for a small problem (:func:`jit_quick_when_small`): LLVM
+#: at ``-O0`` and XLA's classic loop emitters instead of its MLIR fusion emitters. On the example tracks
+#: (24 x 40), in one interleaved A/B, the metric step of ``factorize(..., mask=)`` compiled in 3 s instead
+#: of 19 s and ran in 3.5 ms instead of 1.2 ms; the low-rank starts compiled in 3 s instead of 20 s and ran
+#: in 1.4 s instead of 0.6 s. On large problems the optimized code pays back its compile time, so these
+#: apply only up to :data:`QUICK_COMPILE_MAX_ELEMENTS`.
+QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+
+#: The size (array elements over a program's arguments) up to which :func:`jit_quick_when_small` compiles
+#: with :data:`QUICK_COMPILE_OPTIONS`: about ten times the shipped example tracks' ``factorize`` call.
+QUICK_COMPILE_MAX_ELEMENTS = 100_000
+
+
 @functools.cache
+def _accepted_options(options: tuple) -> tuple:
+    """``options`` where this jaxlib and backend accept them (probed once per option set), else ``()``."""
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return ()
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(1.0).compile()
+    except Exception:  # an XLA without the option: compile with the defaults
+        return ()
+    return options
+
+
 def cpu_compiler_options() -> tuple:
     """:data:`CPU_COMPILER_OPTIONS` as ``(name, value)`` pairs where this jaxlib and backend accept them.
 
@@ -49,24 +81,16 @@ def cpu_compiler_options() -> tuple:
     programs then compile with XLA's defaults). Options only apply to top-level ``jax.jit`` programs; a
     caller falls back to a plain jit when it is being traced.
     """
-    import jax
-
-    if jax.default_backend() != "cpu":
-        return ()
-    try:
-        jax.jit(lambda x: x + 1, compiler_options=CPU_COMPILER_OPTIONS).lower(1.0).compile()
-    except Exception:  # an XLA without the option: compile with the defaults
-        return ()
-    return tuple(CPU_COMPILER_OPTIONS.items())
+    return _accepted_options(tuple(CPU_COMPILER_OPTIONS.items()))
 
 
-def jit_with_cpu_options(fun, fallback, **jit_kwargs):
+def jit_with_cpu_options(fun, fallback, *, options: dict | None = None, **jit_kwargs):
     """``fun`` compiled by ``jax.jit(**jit_kwargs)`` with :func:`cpu_compiler_options`, else ``fallback``.
 
     The returned callable runs the tuned program when it is called at top level; under an enclosing
     transformation (traced arguments, or a jit over closed-over data: compile options are refused on a
     nested jit), or where no option applies, it calls ``fallback`` (the same function, jitted plainly) with
-    the same arguments.
+    the same arguments. ``options`` replaces :data:`CPU_COMPILER_OPTIONS` (probed the same way).
     """
     import jax
     from jax.core import Tracer
@@ -75,9 +99,11 @@ def jit_with_cpu_options(fun, fallback, **jit_kwargs):
     def tuned(options: tuple):
         return jax.jit(fun, compiler_options=dict(options), **jit_kwargs)
 
+    wanted = None if options is None else tuple(sorted(options.items()))
+
     @functools.wraps(fun)
     def call(*args, **kwargs):
-        options = cpu_compiler_options()
+        options = cpu_compiler_options() if wanted is None else _accepted_options(wanted)
         if options and not any(isinstance(x, Tracer) for x in jax.tree.leaves((args, kwargs))):
             try:
                 return tuned(options)(*args, **kwargs)
@@ -85,6 +111,94 @@ def jit_with_cpu_options(fun, fallback, **jit_kwargs):
                 if "compiler_options" not in str(err):
                     raise
         return fallback(*args, **kwargs)
+
+    return call
+
+
+def jit_quick_when_small(fun, *, max_elements: int | None = None, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` that compiles small problems with :data:`QUICK_COMPILE_OPTIONS`.
+
+    A call whose array arguments hold at most ``max_elements`` elements in all (default
+    :data:`QUICK_COMPILE_MAX_ELEMENTS`) runs the quickly compiled program; a larger one, or one under an
+    enclosing transformation, runs the plain jit. The size is static (shapes), so one problem size always
+    gets the same program and a pipeline that repeats a shape compiles once. The two option sets differ
+    only in rounding (LLVM's instruction selection), never in the algorithm.
+    """
+    import jax
+
+    limit = QUICK_COMPILE_MAX_ELEMENTS if max_elements is None else int(max_elements)
+    plain = jax.jit(fun, **jit_kwargs)
+    quick = jit_with_cpu_options(fun, plain, options=QUICK_COMPILE_OPTIONS, **jit_kwargs)
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        size = 0
+        for x in jax.tree.leaves((args, kwargs)):
+            shape = getattr(x, "shape", None)
+            if shape is not None:
+                size += math.prod(shape)
+        return (quick if size <= limit else plain)(*args, **kwargs)
+
+    call.plain = plain  # type: ignore[attr-defined]
+    return call
+
+
+def filter_jit_quick_when_small(fun, *, max_elements: int | None = None):
+    """``equinox.filter_jit(fun)`` that compiles small problems with :data:`QUICK_COMPILE_OPTIONS`.
+
+    As :func:`jit_quick_when_small`, for functions whose arguments mix arrays and static objects (the
+    arrays are traced, everything else is static, as in ``filter_jit``); ``fun`` must return a pytree of
+    arrays. Larger problems and calls under a transformation run ``equinox.filter_jit(fun)``.
+    """
+    import equinox as eqx
+    import jax
+
+    limit = QUICK_COMPILE_MAX_ELEMENTS if max_elements is None else int(max_elements)
+    plain = eqx.filter_jit(fun)
+
+    def split(args, kwargs):
+        dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
+        leaves, treedef = jax.tree.flatten(static, is_leaf=lambda x: x is None)
+        return dynamic, (treedef, tuple(leaves))
+
+    def joined(dynamic, static):
+        treedef, leaves = static
+        return eqx.combine(dynamic, jax.tree.unflatten(treedef, leaves))
+
+    def inner(dynamic, static):
+        args, kwargs = joined(dynamic, static)
+        return fun(*args, **kwargs)
+
+    inner.__name__ = inner.__qualname__ = getattr(fun, "__name__", "inner")  # the program's name in logs
+
+    def fallback(dynamic, static):
+        args, kwargs = joined(dynamic, static)
+        return plain(*args, **kwargs)
+
+    quick = jit_with_cpu_options(inner, fallback, options=QUICK_COMPILE_OPTIONS, static_argnums=(1,))
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        dynamic, static = split(args, kwargs)
+        size = sum(math.prod(x.shape) for x in jax.tree.leaves(dynamic))
+        if size > limit:
+            return plain(*args, **kwargs)
+        try:
+            hash(static)
+        except TypeError:  # an unhashable static argument: equinox's own handling
+            return plain(*args, **kwargs)
+        return quick(dynamic, static)
+
+    return call
+
+
+def uses_compilation_cache(fun):
+    """Decorate a public entry point: it calls :func:`use_default_compilation_cache` before it runs."""
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        use_default_compilation_cache()
+        return fun(*args, **kwargs)
 
     return call
 
@@ -162,8 +276,11 @@ def disable_compilation_cache() -> None:
 def use_default_compilation_cache() -> str | None:
     """Use a persistent compilation cache for the package's programs unless the user opted out (once).
 
-    Called by the entry points (:func:`sfm_jax.factorize`, :func:`sfm_jax.lowrank.low_rank`, ...): the first
-    call in a process decides, the others return at once. Opt-out, and what it changes:
+    Called by every public entry point that compiles (:func:`sfm_jax.factorize`, :func:`sfm_jax.refine`,
+    :func:`sfm_jax.bundle_adjust`, :func:`sfm_jax.reconstruct_robust`, :func:`sfm_jax.reject_outliers`,
+    :func:`sfm_jax.lowrank.low_rank`, :func:`sfm_jax.flow.fit`, :func:`sfm_jax.uniqueness.analyze`, the
+    :mod:`sfm_jax.sensitivity` and :mod:`sfm_jax.studies` runners, ...; :func:`uses_compilation_cache`):
+    the first call in a process decides, the others return at once. Opt-out, and what it changes:
 
     * ``SFM_JAX_CACHE=0`` (also ``off``, ``false``, ``no``) or :func:`disable_compilation_cache`: nothing
       is changed, nothing is written.
@@ -171,7 +288,9 @@ def use_default_compilation_cache() -> str | None:
       used as it is: nothing is changed.
     * otherwise JAX's ``jax_compilation_cache_dir`` is set, for the rest of the process, to
       :func:`default_cache_dir` (``$SFM_JAX_CACHE``, ``$XDG_CACHE_HOME/sfm_jax/jax`` or
-      ``~/.cache/sfm_jax/jax``), announced once on the ``sfm_jax`` logger (INFO). This is the one process
+      ``~/.cache/sfm_jax/jax``), announced once on the ``sfm_jax`` logger: INFO where the user named the
+      place (``SFM_JAX_CACHE`` or ``XDG_CACHE_HOME``), WARNING (shown on stderr by default) where the
+      cache falls back to the home directory. This is the one process
       setting an entry point changes: a cache only stores compiled programs, keyed by their HLO, compile
       options and the jax/jaxlib versions, so it never changes a result; JAX's thresholds for what is
       stored are left at their defaults. An unwritable directory means no cache (logged), not an error.
@@ -201,7 +320,14 @@ def use_default_compilation_cache() -> str | None:
         return None
     jax.config.update("jax_compilation_cache_dir", path)
     _default_cache["path"] = path
-    log.info("sfm_jax: JAX's persistent compilation cache is at %s (SFM_JAX_CACHE=0 turns it off)", path)
+    # In the home directory without the user having named a place: said on stderr (WARNING reaches
+    # Python's last-resort handler when logging is not configured), once per process.
+    in_home = path == os.path.join(os.path.expanduser("~"), ".cache", "sfm_jax", "jax")
+    log.log(
+        logging.WARNING if in_home else logging.INFO,
+        "sfm_jax: compiled programs are cached in %s (SFM_JAX_CACHE=DIR moves it, =0 turns it off)",
+        path,
+    )
     return path
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,7 +21,7 @@ from .._checks import (
 from .._results import RESULTS, raise_if_failed
 from ..camera import measurement_matrix
 from ..reconstruction import Reconstruction
-from ..runtime import use_default_compilation_cache
+from ..runtime import jit_quick_when_small, use_default_compilation_cache
 from . import metric
 from ._metric_step import RANK_RTOL, UNIQUE_RTOL, _from_affine_factors
 from ._missing import _factorize_missing
@@ -32,8 +30,7 @@ from ._svd import _rank3, register
 __all__ = ["factorize"]
 
 
-@functools.partial(jax.jit, static_argnames=("model", "rank_rtol", "unique_rtol", "psd_rtol"))
-def _factorize_full(tracks, model, rank_rtol, unique_rtol, psd_rtol):
+def _factorize_full_impl(tracks, model, rank_rtol, unique_rtol, psd_rtol):
     # W is materialized once (the optimization barrier keeps XLA from fusing the (F, P, 2) -> (2F, P)
     # transpose into every consumer, which made the Gram matrix and the reprojection 2x slower).
     W = jax.lax.optimization_barrier(measurement_matrix(tracks))
@@ -43,6 +40,12 @@ def _factorize_full(tracks, model, rank_rtol, unique_rtol, psd_rtol):
     result0 = RESULTS.where(finite, RESULTS.successful, RESULTS.nonfinite)
     obs = jnp.ones(tracks.shape[:2], bool)
     return _from_affine_factors(Mhat, Shat, T, s, W, obs, model, result0, rank_rtol, unique_rtol, psd_rtol)
+
+
+# Small problems compile quickly (sfm_jax.runtime.jit_quick_when_small); vmapped callers trace it inline.
+_factorize_full = jit_quick_when_small(
+    _factorize_full_impl, static_argnames=("model", "rank_rtol", "unique_rtol", "psd_rtol")
+)
 
 
 def factorize(
@@ -118,19 +121,33 @@ def factorize(
 
     arr = check_tracks("factorize", tracks, check_values=False)  # NaN marks missing entries here
     F, P = arr.shape[:2]
-    given = None if mask is None else check_mask("factorize", mask, (F, P))
-    if weights is not None:
-        weights = check_weights("factorize", weights, (F, P), arr.dtype)
-    if given is not None and is_concrete(arr) and is_concrete(given):
-        vals, m = np.asarray(arr), np.asarray(given)
-        bad = int(np.sum(~np.isfinite(vals[m])))
-        if bad:
-            raise ValueError(
-                f"`factorize(tracks=...)` must be finite where observed; got {bad} non-finite values"
-            )
-    mask = observed_mask("factorize", arr, given)  # under jit a non-finite entry counts as missing
-    warn_if_pixels("factorize", arr, mask)
+    if is_concrete(arr) and is_concrete(mask) and is_concrete(weights):
+        # Checked and prepared on the host (NumPy): the solve is then one compiled program.
+        vals = np.asarray(arr)
+        finite = np.all(np.isfinite(vals), axis=-1)
+        if mask is None:
+            mask = finite
+        else:
+            given = np.asarray(mask)
+            if given.shape != (F, P):
+                raise ValueError(f"`factorize(mask=...)` must have shape {(F, P)}; got {tuple(given.shape)}")
+            given = given.astype(bool)
+            bad = int(np.sum(~np.isfinite(vals[given])))
+            if bad:
+                raise ValueError(
+                    f"`factorize(tracks=...)` must be finite where observed; got {bad} non-finite values"
+                )
+            mask = given & finite
+        if weights is not None:
+            weights = np.asarray(check_weights("factorize", weights, (F, P), arr.dtype))
+        warn_if_pixels("factorize", vals, mask)
+    else:
+        given = None if mask is None else check_mask("factorize", mask, (F, P))
+        if weights is not None:
+            weights = check_weights("factorize", weights, (F, P), arr.dtype)
+        mask = observed_mask("factorize", arr, given)  # under jit a non-finite entry counts as missing
+        warn_if_pixels("factorize", arr, mask)
     rec = _factorize_missing(
-        arr, mask, weights, model, float(rank_rtol), float(unique_rtol), float(psd_rtol), lowrank_kwargs
+        arr, mask, weights, model, float(rank_rtol), float(unique_rtol), float(psd_rtol), dict(lowrank_kwargs)
     )
     return raise_if_failed(rec, rec.result, throw, where="factorize")

@@ -42,17 +42,16 @@ __all__ = [
 #: XLA:CPU compile options of the package's hot programs (``bundle_adjust``'s solve, ``track``'s frame scan).
 #: jaxlib 0.10's XLA:CPU hands reductions and some dots to YNNPACK library fusions, which on these programs'
 #: many small reductions (per-feature window sums, the LM model decrease) cost more than they save: without
-#: them one LM step on BAL problem-49 took 3-12% less CPU and a 15 x 15 / 3-level hotel track 12-16% less
-#: wall time, in interleaved A/Bs (benchmarks/README.md).
+#: them one LM step on BAL problem-49 and a 15 x 15 / 3-level hotel track take less time, in interleaved
+#: A/Bs (benchmarks/README.md).
 CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
 #: XLA:CPU compile options of programs compiled for a small problem (:func:`jit_quick_when_small`): LLVM
-#: at ``-O0`` and XLA's classic loop emitters instead of its MLIR fusion emitters. On the example tracks
-#: (24 x 40), in one interleaved A/B, the metric step of ``factorize(..., mask=)`` compiled in 3 s instead
-#: of 19 s and ran in 3.5 ms instead of 1.2 ms; the low-rank starts compiled in 3 s instead of 20 s and ran
-#: in 1.4 s instead of 0.6 s. On large problems the optimized code pays back its compile time, so these
-#: apply only up to :data:`QUICK_COMPILE_MAX_ELEMENTS`.
+#: at ``-O0`` and XLA's classic loop emitters instead of its MLIR fusion emitters. On a small problem the
+#: compilation, several times shorter this way, dominates the wait, and the slower code costs less than it
+#: saves (``benchmarks/compile.py``); on large problems the optimized code pays back its compile time, so
+#: these apply only up to :data:`QUICK_COMPILE_MAX_ELEMENTS`.
 QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
 
 #: The size (array elements over a program's arguments) up to which :func:`jit_quick_when_small` compiles
@@ -370,8 +369,8 @@ _SCOPE_LOCK = threading.RLock()
 def scoped_blas_threads(n: int | None = None) -> Iterator[None]:
     """Limit the OpenBLAS threads of JAX's CPU LAPACK calls for a block, and restore them after.
 
-    XLA:CPU runs Cholesky and LU through scipy's OpenBLAS, whose threads compete with XLA's own: on 2 cores
-    a BAL problem-49 Cholesky solve took 0.69 s with one OpenBLAS thread and 1.25 s with its default two
+    XLA:CPU runs Cholesky and LU through scipy's OpenBLAS, whose threads compete with XLA's own: a BAL
+    problem-49 Cholesky solve is faster with one OpenBLAS thread than with one per core
     (benchmarks/bundle.py). ``refine`` and ``bundle_adjust`` run inside this context and wait for their
     result before leaving it, so that the whole solve runs with the limit and no process setting is left
     changed (threadpoolctl's ``threadpool_limits`` scopes the same way). Under a user's ``jit`` the call

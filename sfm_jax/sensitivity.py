@@ -202,8 +202,8 @@ JacobianMode = Literal["auto", "fwd", "rev"]
 
 _REV_RATIO = 16
 """``mode="auto"`` uses reverse mode only when the output is at least this many times smaller than the
-input: forward mode compiles about twice as fast through ``factorize`` (12 s against 23 s of CPU measured
-on a 30 x 30 scene) and its extra passes are cheap at these sizes."""
+input: forward mode compiles faster through ``factorize`` than reverse mode, and its extra passes are
+cheap at these sizes."""
 
 
 _PROGRAMS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

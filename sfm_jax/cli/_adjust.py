@@ -22,7 +22,7 @@ from pathlib import Path
 __all__ = ["add_parser"]
 
 #: The most reduced-system unknowns (cameras x parameters) for which the covariance is computed by
-#: default (a dense eigendecomposition: about 10 s at this size on one core).
+#: default (a dense eigendecomposition, cubic in this size).
 MAX_COVARIANCE_UNKNOWNS = 4000
 
 ADJUST_OUTPUTS = ("report.json", "report.txt", "cameras.png", "transforms.json", "sparse_pc.ply")

@@ -36,48 +36,24 @@ intra-op thread pool.
 :func:`affine_low_rank` runs the same engine with the ones column of V held fixed (``prob.C``): the
 iterate is ``[M̂, T]`` (``m x 4``), M̂ orthonormal, the points eliminated as for :func:`low_rank`, T
 iterated with M̂ (``T → T + M̂ B`` is a second gauge direction, given curvature by the same projection
-constraint). It replaced an engine that iterated the points' factor (damping 1, x10 / /3, no
-continuation): on templeRing's COLMAP SIFT tracks (47 frames x 7,484 points, 13% observed) that engine
-was ``not_converged`` after 500 steps at cost 0.1207, this one converges in 45 steps to cost 0.0273 from
-the same data (``benchmarks/lowrank.py``).
+constraint).
 
-**What mattered** (the Oxford dinosaur, 72 x 319, 23% observed, best rank-4 RMS 1.084673; the same
-random starts for each variant; ``benchmarks/lowrank_reference.py``, an independent NumPy
-implementation written from the issue's description, and ``benchmarks/lowrank.py``):
+**Design rules**, each checked with the same random starts on the Oxford dinosaur (72 x 319, 23%
+observed) against an independent NumPy implementation (``benchmarks/experiments/lowrank_reference.py``);
+the figures are in ``docs/missing_data.md`` and ``benchmarks/results/lowrank.md``:
 
-* previous default (iterate V, the points' factor; damping 1, x10 / /3): 87 of 100;
-* NumPy reference of the issue's prototype (iterate U, lam 1e-4 absolute, x10 / /10, projection
-  constraint, QR retraction, stop on |dRMS| < 1e-10 RMS, 300 steps): 92 of 100;
-* the same with /3 after an accepted step: 87 of 100; with lam0 1e-2 relative and 500 steps: 96 of 100;
-* the prototype plus the ridge continuation (mu = 0.1 * 0.8^k): 100 of 100; the same with the
-  projection constraint weighted by the mean diagonal of K: 100 of 100;
-* this module with a 100 eps ridge on every column solve (the fix below undone): 35 of 40;
-* this module without the continuation: 34 of 40; with /3 after an accepted step: 34 of 40;
-* this module with decay 0.8 (``mu = 0`` from k = 52): 100 of 100 (0.343 s per start);
-* this module (default, decay 0.7, from k = 33): **99 of 100** (0.262 s per start; the other start is
-  ``stagnated`` at RMS 2.28).
-
-1. **Which factor is iterated**: the image rows' factor U (the issue's orientation, as in Hong &
-   Fitzgibbon's code), not the points' factor: 92 against 87 of 100 with otherwise the same prototype.
-2. **The ridge continuation** took the reference from 92 to 100 of 100 (the starts that had failed, at
-   RMS 1.13 to 2.07, all reached the optimum) and this module from 34 of 40 to 100 of 100: a start first
-   follows a ridged problem whose landscape is smoother, and is released to the true cost after 33
-   steps (52 at decay 0.8: 100 of 100 but 30% slower). Its price: at least that many accepted steps,
-   also on easy problems (the 80%-missing band at decay 0.8: 0.072 s of CPU per start against 0.019 s
-   for the previous engine).
-3. **No ridge on the per-column solves.** The previous code added 100 eps of the trace to every ``r x r``
-   Gram matrix "to keep it definite". On a point seen in two frames that Gram matrix is square and nearly
-   singular, the ridge makes V inexact, the envelope-theorem gradient is then wrong, trials are rejected
-   and the damping climbs until a tiny step "converges" at RMS 1.22 to 1.46 with a gradient of norm 3,400
-   (the reference, started there, reaches the optimum in 11 steps). With the ridge only where a pattern
-   has fewer than r observed rows: 100 of 100 at decay 0.8 (the same code, 35 of 40 with the ridge).
-4. /10 after an accepted step, as in the prototype: /3 gave 87 (reference) and 34 of 40.
-5. A stop on the relative decrease is no false convergence here: every failed start of every variant above
-   ended at a stationary point or at the damping cap, and ``agree`` exposes them.
-
-Older ablations of the previous engine (a script since removed with that engine: x3 / /3 89, x2 / /2 76,
-Nielsen's rule 71, Marquardt scaling 14 of 40, sketch starts 70-86 of 100) are in
-``docs/missing_data.md``.
+1. **Iterate the image rows' factor U** (Hong & Fitzgibbon's orientation), not the points' factor: more
+   starts reach the optimum.
+2. **The ridge continuation**: a start first follows a ridged problem with a smoother landscape and is
+   released to the true cost after 33 steps. Its price is at least that many accepted steps, also on easy
+   problems.
+3. **No ridge on the per-point solves** unless a pattern has fewer than r observed rows. For a point seen
+   in two frames the ``r x r`` Gram matrix is square and nearly singular; a ridge there makes V inexact,
+   the envelope-theorem gradient wrong, trials are rejected and the damping climbs until a tiny step
+   "converges" away from the optimum.
+4. **Damping divided by 10 after an accepted step** (by 3, fewer starts reach the optimum).
+5. **A stop on the relative decrease is not a false convergence here**: a start that fails ends at a
+   stationary point or at the damping cap, and ``agree`` exposes it.
 
 Two entry points:
 

@@ -306,8 +306,8 @@ def affine_low_rank(
             accepted one, floor 1e-14), as in :func:`low_rank`.
         max_trials: rejected trials in a row after which a start stops as ``stagnated``.
         vmap_starts: run the starts as one vmapped solve rather than one after another. Default False:
-            one after another measured 6x faster per start on a band matrix, since a vmapped loop runs
-            every start to the slowest. Either way all starts are one compiled program, run once.
+            one after another is faster per start (``benchmarks/lowrank.py``), since a vmapped loop
+            runs every start to the slowest. Either way all starts are one compiled program, run once.
 
     Returns:
         An :class:`AffineLowRankResult`; ``result`` is ``insufficient_data`` for every start when a point

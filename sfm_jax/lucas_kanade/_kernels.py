@@ -245,7 +245,7 @@ def lk_batch_levels(prev, nxt, points, active=None, *, window, iterations, epsil
 def lk_iterations_per_level(prev, nxt, points, active=None, *, window, iterations, epsilon, margin):
     """:func:`lk_batch`'s ``(q, min eigenvalue, iterations)`` with the iterations per level ``(L + 1, N)``.
 
-    Coarsest level first; for profiling the convergence (benchmarks/tracking_profile.py).
+    Coarsest level first; for profiling the convergence.
     """
     return _lk_batch(
         prev, nxt, points, None, active, window, iterations, epsilon, margin, None, None, per_level=True

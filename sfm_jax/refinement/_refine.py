@@ -95,9 +95,8 @@ LayoutName = Literal["auto", "dense", "sparse"]
 METHODS = ("joint", "alternating")
 LAYOUTS = ("auto", "dense", "sparse")
 #: ``layout="auto"`` refines over the list of observed entries when at most this fraction of the
-#: ``F x P`` entries is observed, on the dense ``(F, P)`` grids above it (at 100 frames x 1,000 points the
-#: dense layout is 1.35-1.45x faster at 20 % density, the sparse one 2.3-10x faster at 10 % and 17-19x at
-#: 5 %; dense is 9-11x faster fully visible).
+#: ``F x P`` entries is observed, on the dense ``(F, P)`` grids above it: the density at which one LM step
+#: costs the same on both layouts (``benchmarks/layout_crossover.py``, ``docs/missing_data.md``).
 AUTO_SPARSE_MAX_DENSITY = 0.15
 
 

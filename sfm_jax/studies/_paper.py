@@ -207,8 +207,7 @@ def _study(
     keys = jax.random.split(jax.random.key(seed), len(grid))
     if chunk_size is None and any(m.endswith("+refine") for m in methods) and jax.default_backend() == "cpu":
         # The refiner's iteration loop runs in lockstep under vmap (a chunk takes as many steps as its
-        # slowest trial): on CPU small chunks are several times faster (measured: 4 trials per chunk
-        # 3.5x faster than 23 or 60).
+        # slowest trial): on CPU small chunks waste fewer of those steps (benchmarks/studies.py).
         chunk_size = _CPU_REFINE_CHUNK * jax.device_count()
     timings: dict[str, Any] = {}
     out = run(

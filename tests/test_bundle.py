@@ -200,26 +200,52 @@ def test_float32_jacobian_blocks_reach_the_float64_optimum(solver, shared, loss)
     np.testing.assert_allclose(r32.problem.intrinsics, r64.problem.intrinsics, rtol=1e-3)
 
 
-def test_default_precisions_are_float32_under_pcg_only():
-    # "auto": float32 products and Jacobian blocks where PCG solves (they reach the float64 optimum: the
-    # tests above and below, and Ceres' on shrink-1800), the problem's dtype under Cholesky
+def test_default_precisions_are_float32_then_float64_under_pcg():
+    # "auto": float64 under Cholesky; float32 products and Jacobian blocks under PCG, on observation lists
+    # until the termination test passes, then float64 blocks until it passes again; a float32 problem
+    # stays in float32 throughout
     o = LMOptions()
-    assert o.precisions("pcg", jnp.float64) == ("float32", "float32")
-    assert o.precisions("cholesky", jnp.float64) == (None, None)
-    assert o.precisions("pcg", jnp.float32) == (None, None)
+    for layout in ("grid", "list"):
+        assert o.precisions("pcg", jnp.float64, layout) == ("float32", "float32")
+        assert o.precisions("cholesky", jnp.float64, layout) == (None, None)
+        assert o.precisions("pcg", jnp.float32, layout) == (None, None)
+        assert not o.phased("cholesky", jnp.float64, layout)
+    assert o.phased("pcg", jnp.float64, "list")
+    assert not o.phased("pcg", jnp.float64, "grid")
+    assert not o.phased("pcg", jnp.float32, "list")
     assert LMOptions(schur_precision="float64").precisions("pcg", jnp.float64) == (None, "float32")
+    explicit = LMOptions(jacobian_precision="float32")
+    assert explicit.precisions("cholesky", jnp.float64, "list") == (None, "float32")
+    assert not explicit.phased("pcg", jnp.float64, "list")
 
 
-def test_default_precisions_reach_the_float64_optimum():
+@pytest.mark.parametrize("solver", ["pcg", "cholesky"])
+def test_default_precisions_reach_the_float64_optimum(solver):
+    # the float64 phase ends where float64 blocks end: the costs agree to the stopping rule's resolution
+    # (rtol=1e-12 here: the last accepted steps' decrease, far below the 1e-8 asserted)
     _, init = synthetic_sequence(
         10, 150, track_length=(3, 7), camera_model="radial", shared=False, perturb=0.02, seed=4
     )
     kw: dict[str, Any] = dict(fixed=("cx", "cy", "k2"), max_steps=150)
     f64: dict[str, Any] = dict(schur_precision="float64", jacobian_precision="float64")
-    r64 = bundle_adjust(init, options=LMOptions(linear_solver="pcg", rtol=1e-12, **f64), **kw)
-    rdef = bundle_adjust(init, options=LMOptions(linear_solver="pcg", rtol=1e-12), **kw)
-    assert rdef.result == RESULTS.successful and int(rdef.stats.cg_iterations) > 0
+    r64 = bundle_adjust(init, options=LMOptions(linear_solver=solver, rtol=1e-12, **f64), **kw)
+    rdef = bundle_adjust(init, options=LMOptions(linear_solver=solver, rtol=1e-12), **kw)
+    assert rdef.result == RESULTS.successful
+    assert (int(rdef.stats.cg_iterations) > 0) == (solver == "pcg")
+    assert rdef.problem.points.dtype == jnp.float64
     np.testing.assert_allclose(rdef.stats.final_cost, r64.stats.final_cost, rtol=1e-8)
+    np.testing.assert_allclose(rdef.stats.final_cost, cost(rdef.problem), rtol=1e-10)
+
+
+def test_default_precisions_honour_float32_problems():
+    _, init = synthetic_sequence(6, 60, track_length=(3, 5), camera_model="bal", perturb=0.01, seed=2)
+    init32 = jax.tree.map(
+        lambda v: v.astype(jnp.float32) if jnp.issubdtype(v.dtype, jnp.floating) else v, init
+    )
+    res = bundle_adjust(init32, throw=False)
+    assert res.problem.points.dtype == jnp.float32
+    assert res.stats.final_cost.dtype == jnp.float32
+    assert float(res.stats.final_cost) < float(res.stats.initial_cost)
 
 
 def test_jacobian_precision_is_checked():

@@ -93,8 +93,8 @@ def _solve_impl(obs, R0, T0, base, kc0, ks0, S0, lay, scale, *, spec, system, ma
 
 _STATIC = ("spec", "system", "max_steps", "options", "adjoint")
 
-#: Compile options of the solve program (:data:`sfm_jax.runtime.CPU_COMPILER_OPTIONS`: no YNNPACK fusions;
-#: one LM step on problem-49 took 10 % less CPU without them).
+#: Compile options of the solve program (:data:`sfm_jax.runtime.CPU_COMPILER_OPTIONS`: no YNNPACK fusions,
+#: which cost an LM step more CPU than they save on problem-49).
 SOLVE_COMPILER_OPTIONS = CPU_COMPILER_OPTIONS
 
 
@@ -234,7 +234,7 @@ def bundle_adjust(
     if linear_solver == "auto":
         n_pairs = _num_pairs(problem.point_index, problem.num_points)
         linear_solver = auto_linear_solver(C * spec.dc + spec.ns, n_pairs, spec.dc)
-    schur_dtype, jacobian_dtype = options.precisions(linear_solver, problem.points.dtype)
+    schur_dtype, jacobian_dtype = options.precisions(linear_solver, problem.points.dtype, "list")
     spec = dataclasses.replace(spec, jacobian_dtype=jacobian_dtype)
     shared, free = spec.shared, spec.free
     t0 = time.perf_counter()
@@ -263,6 +263,7 @@ def bundle_adjust(
         cg_rtol=float(options.cg_rtol),
         cg_max_iter=int(options.cg_max_iter),
         schur_precision=schur_dtype,
+        phased=options.phased(linear_solver, problem.points.dtype, "list"),
     )
     t1 = time.perf_counter()
     (R, T, kc, ks, S), stats = _solve(

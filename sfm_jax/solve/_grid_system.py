@@ -342,7 +342,8 @@ class GridSystem(AbstractSystem):
         R, T, S = x
         return pb.half_cost(R, T, S, args)
 
-    def linearize(self, x, args):  # noqa: D102
+    def linearize(self, x, args, low_precision: bool = True):  # noqa: D102
+        del low_precision  # one precision
         R, T, S = x
         lin = linearize(R, T, S, args)
         return lin, damping_diagonals(lin)

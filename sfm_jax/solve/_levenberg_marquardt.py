@@ -19,7 +19,9 @@ which ``mu <- mu * max(1/3, 1 - (2 rho - 1)^3)`` and ``nu <- 2``; otherwise ``mu
 family tests only on accepted steps): the relative cost decrease of an accepted step is at most ``rtol``
 (Ceres' ``function_tolerance``), or the largest gradient component is at most ``atol``
 (``gradient_tolerance``), or the step is below ``xtol (|x| + xtol)`` (``parameter_tolerance``, ``|x|``
-without the rotations), or the damping has exceeded 1e32.
+without the rotations), or the damping has exceeded 1e32. A :attr:`~AbstractSystem.phased` system
+linearises in a lower precision until the first three tests pass, and in the problem's dtype from there
+until they pass again: the cheap steps do the descent, the precise ones end at the optimum.
 """
 
 from __future__ import annotations
@@ -67,9 +69,17 @@ class AbstractSystem(eqx.Module):
     def half_cost(self, x, args) -> jax.Array:
         """``0.5 sum rho`` at ``x = (R, *rest)``; ``inf`` where the cost is not defined or not finite."""
 
+    #: Whether the solve runs in two phases: Jacobian blocks in a lower precision until the termination test
+    #: passes, then in the problem's dtype until it passes again (:meth:`linearize`'s ``low_precision``).
+    phased = False
+
     @abc.abstractmethod
-    def linearize(self, x, args) -> Any:
-        """The Gauss-Newton blocks at ``x`` (any pytree the other methods read)."""
+    def linearize(self, x, args, low_precision: bool = True) -> Any:
+        """The Gauss-Newton blocks at ``x`` (any pytree the other methods read).
+
+        ``low_precision``: evaluate the blocks in the system's lower Jacobian precision, if it has one
+        (False in the second phase of a :attr:`phased` system; the pytree's types are the same either way).
+        """
 
     @abc.abstractmethod
     def gradient_max(self, lin) -> jax.Array:
@@ -109,6 +119,9 @@ class LMState(eqx.Module):
     """Conjugate-gradient iterations, summed over all steps (0 for Cholesky)."""
     terminate: jax.Array
     """Whether a termination test has passed."""
+    precise: jax.Array
+    """Whether the Jacobian blocks are evaluated in the problem's dtype (always, unless the system is
+    :attr:`~AbstractSystem.phased` and in its first phase)."""
     result: optx.RESULTS
     """The optimistix result so far."""
 
@@ -156,6 +169,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             num_rejected=jnp.array(0),
             cg_iterations=jnp.array(0),
             terminate=~jnp.isfinite(cost),
+            precise=jnp.array(not self.system.phased),
             result=optx.RESULTS.successful,
         )
 
@@ -165,7 +179,12 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         sys, x = self.system, state.x
         # Linearise at the current iterate every step: rejected steps are rare with Ceres' damping
         # update, and not carrying the Jacobians in the loop state halves the memory and avoids copies.
-        lin = sys.linearize(x, args)
+        if sys.phased:
+            lin = jax.lax.cond(
+                state.precise, lambda: sys.linearize(x, args, False), lambda: sys.linearize(x, args, True)
+            )
+        else:
+            lin = sys.linearize(x, args)
         g_test = sys.gradient_max(lin) <= self.atol
         step, iters, aux = sys.solve(lin, state.mu, args)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(step)]))
@@ -183,7 +202,9 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         nu = jnp.where(accept, jnp.asarray(2.0, state.nu.dtype), 2.0 * state.nu)
         f_test = accept & (actual <= self.rtol * state.cost)
         x_test = _norm(step) <= self.xtol * (_norm(x[1:]) + self.xtol)
-        terminate = f_test | g_test | x_test | (mu > 1e32) | (cost_out == 0)
+        # a phased system's first phase ends where the tests pass; the second phase ends the solve
+        tests = f_test | g_test | x_test
+        terminate = (tests & state.precise) | (mu > 1e32) | (cost_out == 0)
         new_state = LMState(
             x=x_out,
             cost=cost_out,
@@ -194,6 +215,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             num_rejected=state.num_rejected + jnp.where(accept | g_test, 0, 1),
             cg_iterations=state.cg_iterations + iters,
             terminate=terminate,
+            precise=state.precise | tests,
             result=optx.RESULTS.successful,
         )
         # the rotations live in the state (see postprocess)

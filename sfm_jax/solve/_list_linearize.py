@@ -168,8 +168,11 @@ def linearize(R, T, kc, ks, S, base, obs, spec: Spec, lay: Layout, scale) -> Blo
 class Normal(eqx.Module):
     """The undamped normal equations' blocks and gradient."""
 
-    U: jax.Array
-    """``(C, dc, dc)``."""
+    U: jax.Array | None
+    """``(C, dc, dc)``, or None where only the reduced system's diagonal blocks are needed (they are
+    then summed directly, :func:`~sfm_jax.solve._list_reduced.schur_diagonal`)."""
+    dU: jax.Array
+    """``(C, dc)`` the diagonal of ``U``."""
     V: jax.Array
     """``(P, 3, 3)``."""
     Ucs: jax.Array
@@ -184,26 +187,35 @@ class Normal(eqx.Module):
     """``(ns,)``."""
 
 
-def normal_equations(b: Blocks, lay: Layout) -> Normal:
-    """Sum the per-observation blocks into cameras, points and the shared block."""
+def normal_equations(b: Blocks, lay: Layout, camera_blocks: bool = True) -> Normal:
+    """Sum the per-observation blocks into cameras, points and the shared block.
+
+    ``camera_blocks``: whether to form the camera blocks ``U`` (False: only their diagonal, for a solve
+    that forms the reduced system's diagonal blocks directly).
+    """
     C, P = lay.num_cameras, lay.num_points
     dc = b.Jc.shape[-1]
-    nu = dc * (dc + 1) // 2
-    del nu
-    Jr = jnp.concatenate([b.Jc, b.r[:, :, None]], axis=-1)
-    G = camera_gram(b.Jc, Jr, lay)
-    U, gc = G[:, :, :dc], G[:, :, dc]
+    if camera_blocks:
+        Jr = jnp.concatenate([b.Jc, b.r[:, :, None]], axis=-1)
+        G = camera_gram(b.Jc, Jr, lay)
+        U, gc = G[:, :, :dc], G[:, :, dc]
+        dU = jnp.diagonal(U, axis1=1, axis2=2)
+    else:
+        U = None
+        Jc = b.Jc.astype(b.r.dtype)
+        cg = seg(jnp.concatenate([apply_t(Jc, b.r), jnp.sum(Jc * Jc, axis=1)], axis=-1), lay.cam, C)
+        gc, dU = cg[:, :dc], cg[:, dc:]
     pt = seg(jnp.concatenate([outer_sym(b.Jp), apply_t(b.Jp, b.r)], axis=-1), lay.pt, P, True)
     V, gp = unpack_sym(pt[:, :6], 3), pt[:, 6:]
     Ucs = seg(outer(b.Jc, b.Js), lay.cam, C)
     Uss = jnp.sum(outer(b.Js, b.Js), axis=0)
     gs = jnp.sum(apply_t(b.Js, b.r), axis=0)
-    return Normal(U=U, V=V, Ucs=Ucs, Uss=Uss, gc=gc, gp=gp, gs=gs)
+    return Normal(U=U, dU=dU, V=V, Ucs=Ucs, Uss=Uss, gc=gc, gp=gp, gs=gs)
 
 
 def damping(ne: Normal, lo=1e-6, hi=1e32):
     """Ceres' scaling: the diagonals of the camera, point and shared blocks clamped to ``[lo, hi]``."""
-    dc = jnp.clip(jnp.diagonal(ne.U, axis1=1, axis2=2), lo, hi)
+    dc = jnp.clip(ne.dU, lo, hi)
     dp = jnp.clip(jnp.diagonal(ne.V, axis1=1, axis2=2), lo, hi)
     ds = jnp.clip(jnp.diagonal(ne.Uss), lo, hi)
     return dc, dp, ds

@@ -25,9 +25,8 @@ from ._observation_layout import Layout
 
 #: ``reduced_matrix`` forms the camera-pair blocks of a bucket in one batched product when the bucket has at
 #: most this many observation-pair slots, and in a loop over chunks of about this many beyond (the gathered
-#: pair tables then stay below ~14 MB in float32). Quiet machine, problem-49, Cholesky with float32 products:
-#: one product per bucket 0.58-0.64 s per solve against 0.77-0.81 s for chunks of 1,024 pairs (the chunked
-#: loop paid a transposed copy and a small product per camera pair; benchmarks/README.md).
+#: pair tables then stay below ~14 MB in float32). One product per bucket is faster than small chunks (these
+#: paid a transposed copy and a small product per camera pair; benchmarks/bundle.py).
 PAIR_CHUNK = 1 << 16
 
 
@@ -61,7 +60,7 @@ def reduced_matrix(b: Blocks, ne: Normal, lay: Layout, mu, diag, Binv, precision
     """
     C, P = lay.num_cameras, lay.num_points
     dcd, _, dsd = diag
-    dc_, ns = ne.U.shape[-1], ne.Uss.shape[0]
+    dc_, ns = ne.dU.shape[-1], ne.Uss.shape[0]
     N = b.Jc.shape[0]
     D = schur_diagonal(b, ne, lay, mu, dcd, Binv)
     # the off-diagonal products' factors W_i = Jc_i^T Jp_i and Y_i = W_i V_p^-1, formed in the blocks' dtype
@@ -201,9 +200,13 @@ def schur_diagonal(b: Blocks, ne: Normal, lay: Layout, mu, dcd, Binv):
 
     ``U_c + mu diag(dcd_c) - sum_{i in c} Jc_i^T M_i Jc_i`` with ``M_i = Jp_i V_p^-1 Jp_i^T`` (2 x 2): the
     same as ``sum W_i V^-1 W_i^T``, as one camera Gram product over two rows per observation instead of
-    three. Ceres' SCHUR_JACOBI preconditioner and the explicit system's diagonal.
+    three. Ceres' SCHUR_JACOBI preconditioner and the explicit system's diagonal. Without ``ne.U``, one
+    Gram product ``sum Jc_i^T (I - M_i) Jc_i`` gives ``U_c`` and the subtraction together.
     """
     M = mat_mul(mat_mul(b.Jp, Binv[lay.pt]), jnp.swapaxes(b.Jp, 1, 2))
+    if ne.U is None:
+        IM = jnp.eye(2, dtype=M.dtype)[None] - M
+        return add_diag(camera_gram(b.Jc, mat_mul(IM, b.Jc), lay), mu * dcd)
     return add_diag(ne.U, mu * dcd) - camera_gram(b.Jc, mat_mul(M, b.Jc), lay)
 
 

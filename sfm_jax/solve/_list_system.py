@@ -75,6 +75,10 @@ class ListSystem(AbstractSystem):
     """CG's iteration limit per LM step."""
     schur_precision: str | None = eqx.field(static=True, default=None)
     """A dtype for the per-observation products of the Schur complement, or None (the input dtype)."""
+    phased: bool = eqx.field(static=True, default=False)
+    """Whether the Jacobian blocks are evaluated in ``spec.jacobian_dtype`` only until the termination test
+    passes, and then in the input dtype until it passes again (:class:`~sfm_jax.solve.LMState`'s
+    ``precise``); False: in ``spec.jacobian_dtype`` throughout."""
 
     def residuals(self, y, args: ListArgs):  # noqa: D102 (AbstractSystem)
         omega, T, kc, ks, S = y
@@ -85,13 +89,17 @@ class ListSystem(AbstractSystem):
         R, T, kc, ks, S = x
         return half_cost(R, T, kc, ks, S, args.base, args.obs, args.spec, args.lay, args.scale)
 
-    def linearize(self, x, args: ListArgs):  # noqa: D102
+    def linearize(self, x, args: ListArgs, low_precision: bool = True):  # noqa: D102
         R, T, kc, ks, S = x
-        b = linearize(R, T, kc, ks, S, args.base, args.obs, args.spec, args.lay, args.scale)
+        spec = args.spec if low_precision else dataclasses.replace(args.spec, jacobian_dtype=None)
+        b = linearize(R, T, kc, ks, S, args.base, args.obs, spec, args.lay, args.scale)
+        if self.phased:  # both phases' blocks in the input dtype (casting costs nothing measurable)
+            b = jax.tree.map(lambda v: v.astype(S.dtype), b)
         # materialise the blocks once: without the barrier XLA:CPU fuses the linearisation into its many
-        # consumers and recomputes it there (one PCG step on problem-49: 46 -> 30 ms CPU; whole solve -10%)
+        # consumers and recomputes it there (a third more CPU per PCG step on problem-49)
         b = optimization_barrier(b)
-        ne = normal_equations(b, args.lay)
+        # the Cholesky path forms the reduced system's diagonal blocks without U (one Gram product less)
+        ne = normal_equations(b, args.lay, camera_blocks=self.linear_solver == "pcg")
         return b, ne, damping(ne)
 
     def gradient_max(self, lin):  # noqa: D102

@@ -142,9 +142,9 @@ def observation_layout(camera_index, point_index, num_cameras: int, num_points: 
 def _argsort_stable(keys, bound: int):
     """``np.argsort(keys, kind="stable")`` for integer keys in ``[0, bound)``, by 16-bit digits.
 
-    numpy sorts 16-bit integers stably by radix (O(n)) and wider ones by merge sort: on problem-49's 91k
-    camera-pair keys 0.8 against 6.5 ms. Keys below 2**16 take one pass, wider keys one pass per 16-bit
-    digit from the lowest (least significant digit first, each pass stable).
+    numpy sorts 16-bit integers stably by radix (O(n)) and wider ones by merge sort (several times slower on
+    problem-49's camera-pair keys). Keys below 2**16 take one pass, wider keys one pass per 16-bit digit from
+    the lowest (least significant digit first, each pass stable).
     """
     keys = np.asarray(keys, np.int64)
     order = np.arange(len(keys))

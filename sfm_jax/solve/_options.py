@@ -61,8 +61,8 @@ class LMOptions(eqx.Module):
     system, Ceres' SCHUR_JACOBI: one more pass over the observations per step, fewer iterations),
     ``"jacobi"`` (the damped camera blocks, Ceres' JACOBI for ITERATIVE_SCHUR, free to build) or
     ``"auto"``: ``"jacobi"`` on ``(F, P)`` grids, where the extra pass costs more than the iterations it
-    saves (``refine`` 500 x 2000: 0.76 against 0.86 s CPU, benchmarks/experiments/results/engine_ab.md), and
-    ``"schur_jacobi"`` on observation lists (:meth:`preconditioner_for`)."""
+    saves (``refine`` 500 x 2000, benchmarks/experiments/engine_ab.py), and ``"schur_jacobi"`` on
+    observation lists (:meth:`preconditioner_for`)."""
     cg_rtol: float = 0.1
     """PCG's forcing term (Ceres' ``eta``): CG stops when the relative decrease of the quadratic model in
     one iteration, times the iteration count, is below it (Nash and Sofer's test)."""
@@ -72,13 +72,15 @@ class LMOptions(eqx.Module):
     """Observation lists only: the dtype of the per-observation products of the Schur complement (PCG's
     ``W V^-1 W^T x``, or the Cholesky path's off-diagonal camera-pair blocks). The camera blocks, the
     diagonal blocks, the CG recurrences, the factorisation, the step, the costs and the gain ratio stay in
-    the problem's dtype: the LM step only needs to be a good descent direction. ``"auto"``: float32 with
-    PCG, float64 with Cholesky (:meth:`precisions`)."""
+    the problem's dtype: the LM step only needs to be a good descent direction. ``"auto"``: float32 under
+    PCG, float64 under Cholesky (:meth:`precisions`)."""
     jacobian_precision: Precision = "auto"
-    """Observation lists only: the dtype in which the per-observation Jacobian blocks are evaluated and
-    stored (about half the linearisation's time in float32). The residuals, the costs, the gain ratio and
-    every sum of the blocks' products stay in the problem's dtype; only ever lowers the precision.
-    ``"auto"``: as :attr:`schur_precision`."""
+    """The dtype in which the per-observation Jacobian blocks are evaluated (the linearisation is bound by
+    memory traffic). The residuals, the costs, the gain ratio and every sum of the blocks' products stay in
+    the problem's dtype; only ever lowers the precision. ``"auto"``: float64 under Cholesky; float32 under
+    PCG, on observation lists only until the termination test first passes: the solve then goes on with
+    blocks in the problem's dtype until the test passes again, and so ends at that dtype's optimum
+    (:meth:`phased`). An explicit ``"float32"`` holds throughout."""
 
     def preconditioner_for(self, layout: Literal["grid", "list"]) -> Literal["schur_jacobi", "jacobi"]:
         """The preconditioner on a grid or a list system (``"auto"`` resolved)."""
@@ -86,14 +88,15 @@ class LMOptions(eqx.Module):
             return self.preconditioner
         return "jacobi" if layout == "grid" else "schur_jacobi"
 
-    def precisions(self, linear_solver: str, dtype) -> tuple[str | None, str | None]:
+    def precisions(
+        self, linear_solver: str, dtype, layout: Literal["grid", "list"] = "grid"
+    ) -> tuple[str | None, str | None]:
         """``(schur, jacobian)`` dtypes for a problem in ``dtype`` solved by ``linear_solver``.
 
-        None where it is the problem's own dtype (a precision only ever lowers it). ``"auto"`` is float32
-        under PCG: on BAL problem-49 float32 products and Jacobian blocks end at 13,308.447 against
-        float64's 13,308.454 (Ceres: 13,308.48) in 12 % less CPU time; under Cholesky the float32
-        camera-pair blocks stop 1.4e-5 relative above the float64 optimum, so ``"auto"`` keeps float64
-        there (benchmarks/experiments/results/engine_ab.md).
+        None where it is the problem's own dtype (a precision only ever lowers it). ``"auto"``: float32
+        under PCG (on observation lists the float32 Jacobian blocks then end in a float64 phase,
+        :meth:`phased`), float64 under Cholesky, whose float32 camera-pair products or Jacobian blocks stop
+        the solve above the float64 optimum (benchmarks/bundle.py, benchmarks/refine.py).
         """
         import numpy as np
 
@@ -103,6 +106,20 @@ class LMOptions(eqx.Module):
                 p = "float32" if linear_solver == "pcg" else "float64"
             out.append(str(p) if np.dtype(p).itemsize < np.dtype(dtype).itemsize else None)
         return out[0], out[1]
+
+    def phased(self, linear_solver: str, dtype, layout: Literal["grid", "list"] = "grid") -> bool:
+        """Whether the Jacobian blocks are in :meth:`precisions`' dtype only until the tests first pass.
+
+        A phased solve evaluates them in that lower precision until the termination test passes, and then
+        in ``dtype`` until it passes again.
+
+        True for ``jacobian_precision="auto"`` on observation lists when that precision is lower than
+        ``dtype``: the float32 steps do most of the descent at float32's cost, and the float64 steps end
+        at the float64 optimum, which float32 Jacobian blocks alone stop short of (the rounding of the
+        gradient ``J^T r`` is then larger than the gradient; benchmarks/bundle.py).
+        """
+        jacobian = self.precisions(linear_solver, dtype, layout)[1]
+        return self.jacobian_precision == "auto" and layout == "list" and jacobian is not None
 
     def check(self, fn: str) -> None:
         """Raise ``ValueError`` naming ``fn(options=...)`` for an option outside its ``Literal``."""

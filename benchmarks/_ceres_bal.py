@@ -2,7 +2,7 @@
 
 Run as a script (one process per solver, so that peak memory is per run):
 
-    python benchmarks/_ceres_bal.py FILE SOLVER THREADS   ->  prints one JSON line
+    python benchmarks/_ceres_bal.py FILE SOLVER THREADS [REPEATS]   ->  prints one JSON line
 """
 
 from __future__ import annotations
@@ -52,6 +52,35 @@ def build(problem):
     return rec
 
 
+def bundle_adjustment_options(
+    solver: str, threads: int, function=1e-6, gradient=1e-10, parameter=1e-8, max_steps=100
+):
+    """``pycolmap.BundleAdjustmentOptions`` for the benchmarks' Ceres runs.
+
+    Focal length and extra parameters refined, principal point fixed (COLMAP's default); ``solver`` a
+    Ceres linear solver type (ITERATIVE_SCHUR with the SCHUR_JACOBI preconditioner) or ``"auto"``
+    (COLMAP's own choice); the tolerances are Ceres' function, gradient and parameter tolerances.
+    """
+    import pycolmap
+
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = True
+    opts.refine_principal_point = False
+    opts.refine_extra_params = True
+    so = opts.ceres.solver_options
+    if solver != "auto":
+        opts.ceres.auto_select_solver_type = False
+        so.linear_solver_type = getattr(type(so.linear_solver_type), solver)
+        if solver == "ITERATIVE_SCHUR":
+            so.preconditioner_type = type(so.preconditioner_type).SCHUR_JACOBI
+    so.num_threads = threads
+    so.function_tolerance = function
+    so.gradient_tolerance = gradient
+    so.parameter_tolerance = parameter
+    so.max_num_iterations = max_steps
+    return opts
+
+
 def solve(path, solver, threads, repeats=3):
     """Load, build, solve ``repeats`` times from the file's start; return the figures of the fastest solve.
 
@@ -70,20 +99,7 @@ def solve(path, solver, threads, repeats=3):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         problem = sj.io.load_bal(path)
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length = True
-    opts.refine_principal_point = False
-    opts.refine_extra_params = True
-    so = opts.ceres.solver_options
-    opts.ceres.auto_select_solver_type = False
-    so.linear_solver_type = getattr(type(so.linear_solver_type), solver)
-    if solver == "ITERATIVE_SCHUR":
-        so.preconditioner_type = type(so.preconditioner_type).SCHUR_JACOBI
-    so.num_threads = threads
-    so.function_tolerance = 1e-6
-    so.gradient_tolerance = 1e-10
-    so.parameter_tolerance = 1e-8
-    so.max_num_iterations = 100
+    opts = bundle_adjustment_options(solver, threads)
     opts.ceres.min_num_residuals_for_cpu_multi_threading = 1
     runs = []
     for _ in range(repeats):
@@ -118,4 +134,5 @@ def solve(path, solver, threads, repeats=3):
 
 
 if __name__ == "__main__":
-    print(json.dumps(solve(sys.argv[1], sys.argv[2], int(sys.argv[3]))))
+    repeats = int(sys.argv[4]) if len(sys.argv) > 4 else 3
+    print(json.dumps(solve(sys.argv[1], sys.argv[2], int(sys.argv[3]), repeats)))

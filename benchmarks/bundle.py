@@ -1,18 +1,22 @@
 """Benchmark ``sj.bundle_adjust`` against Ceres (through pycolmap) on BAL, and its scaling.
 
 BAL part: Ladybug ``problem-49-7776-pre`` and its 1,800-point ``shrink-1800`` subsample, from the files'
-own start. ``sj.bundle_adjust(camera_model="bal")`` (per-camera f, k1, k2; points behind a camera dropped,
-as COLMAP does) with its direct solver (dense Cholesky of the reduced camera system) and with PCG; Ceres
-2.2 through pycolmap 4.2.1 with each BAL camera its own RADIAL camera (principal point fixed at 0; the
-conversion is the exact y/z flip of ``sj.io.load_bal``), DENSE_SCHUR, SPARSE_SCHUR and ITERATIVE_SCHUR +
-SCHUR_JACOBI, 2 threads; the same tolerances everywhere (function 1e-6, gradient 1e-10, parameter 1e-8).
+own start, and ``synthetic-1M``: the start of ``sj.bundle.synthetic_sequence(2000, 40000,
+track_length=(10, 40), camera_model="bal", perturb=0.01)`` (998,325 observations) written with
+``sj.io.save_bal``. ``sj.bundle_adjust(camera_model="bal")`` (per-camera f, k1, k2; points behind a camera
+dropped, as COLMAP does) with its defaults and with each linear solver and precision; Ceres 2.2 through
+pycolmap 4.2.1 with each BAL camera its own RADIAL camera (principal point fixed at 0; the conversion is the
+exact y/z flip of ``sj.io.load_bal``), DENSE_SCHUR, SPARSE_SCHUR and ITERATIVE_SCHUR + SCHUR_JACOBI, 2
+threads; the same tolerances everywhere (function 1e-6, gradient 1e-10, parameter 1e-8). On
+``synthetic-1M`` only the defaults (PCG) and Ceres' SPARSE_SCHUR run, one solve each.
 
 Each run is a fresh subprocess (peak RSS = its ``ru_maxrss``). For sfm_jax: ``one_shot`` = the first call
 (compile + solve), ``steady`` = the best of 3 calls after it, ``compile`` = one_shot - steady,
 ``second_process`` = the one-shot time of another process reading JAX's persistent compilation cache that
-the first one wrote. Ceres has no compilation: its time is the best of 3 solves from the file's start
-(``ceres_total_s``, Ceres' own total time, preprocessing included). The whole set runs in ``--rounds``
-interleaved rounds (default 2), and each row is the solver's best round, with all rounds' times kept.
+the first one wrote (not on ``synthetic-1M``). Ceres has no compilation: its time is the best of 3 solves
+from the file's start (``ceres_total_s``, Ceres' own total time, preprocessing included). The whole set
+runs in ``--rounds`` interleaved rounds (default 2), and each row is the solver's best round, with all
+rounds' times kept.
 
 Scale part (``--scale``): synthetic sequences of 2,000 frames, tracks of 10-40 frames, 100k / 300k / 1M /
 2.5M observations, PCG, a few LM steps: seconds per LM iteration and peak RSS; the log-log slope of time
@@ -47,9 +51,16 @@ BAL_DIR = Path(os.environ.get("SFM_JAX_BAL", "/work/shared/data/bal"))
 PROBLEMS = {
     "problem-49": BAL_DIR / "problem-49-7776-pre.txt",
     "shrink-1800": HERE.parent / "tests" / "data" / "bal-ladybug-problem-49-7776-pre-shrink-1800.txt",
+    # written by _synthetic_1m() on first use (998,325 observations)
+    "synthetic-1M": HERE.parent / "out" / "bundle" / "synthetic-2000-40000.txt",
 }
-CERES_REFERENCE = {"problem-49": 13308.48, "shrink-1800": 2945.24}
+CERES_REFERENCE = {"problem-49": 13308.48, "shrink-1800": 2945.24, "synthetic-1M": 232164.68}
 CERES_SOLVERS = ["DENSE_SCHUR", "SPARSE_SCHUR", "ITERATIVE_SCHUR"]
+#: The million-observation problem: 2,000 cameras (18,000 reduced unknowns, too many for DENSE_SCHUR and
+#: for our Cholesky); the defaults (PCG) against Ceres' fastest solver there (SPARSE_SCHUR; its
+#: ITERATIVE_SCHUR took about three times as long), one solve each.
+LARGE = {"synthetic-1M": (["defaults"], ["SPARSE_SCHUR"])}
+LARGE_REPEATS = 1
 OURS = ["defaults", "cholesky", "cholesky-f32", "cholesky-f32j", "pcg", "pcg-f32", "pcg-f32j"]
 _F64 = {"schur_precision": "float64", "jacobian_precision": "float64"}
 #: ``sj.LMOptions`` of each of our rows (``defaults``: ``LMOptions()``; ``-f32``:
@@ -68,6 +79,23 @@ OUR_OPTIONS: dict[str, dict[str, Any]] = {
     "pcg-f32": {**_F64, "linear_solver": "pcg", "schur_precision": "float32"},
     "pcg-f32j": {"linear_solver": "pcg", "schur_precision": "float32", "jacobian_precision": "float32"},
 }
+
+
+def _synthetic_1m(path: Path) -> Path:
+    """``synthetic_sequence(2000, 40000, track_length=(10, 40), camera_model="bal", perturb=0.01)``'s start
+    as a BAL file (written once)."""
+    if not path.exists():
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        import sfm_jax as sj
+
+        _, init = sj.bundle.synthetic_sequence(
+            2000, 40000, track_length=(10, 40), camera_model="bal", perturb=0.01
+        )
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sj.io.save_bal(path, init)
+    return path
 
 
 def _ours_worker(path, solver, cache, repeats=3):
@@ -217,7 +245,7 @@ def _machine():
     return info
 
 
-def bal_part(problems, rounds=1):
+def bal_part(problems, rounds=1, ours_solvers=None):
     """Every solver on every problem, ``rounds`` times interleaved; per solver the round with the best time.
 
     On a machine whose speed drifts by 10-20% over minutes, interleaved rounds give every solver the same
@@ -225,18 +253,23 @@ def bal_part(problems, rounds=1):
     """
     best: dict[tuple[str, str], dict] = {}
     times: dict[tuple[str, str], list] = {}
+    for name in problems:
+        if name == "synthetic-1M":
+            _synthetic_1m(PROBLEMS[name])
     for _ in range(rounds):
         for name in problems:
             path = str(PROBLEMS[name])
-            for solver in OURS:
+            ours, ceres = LARGE.get(name, (ours_solvers or OURS, CERES_SOLVERS))
+            repeats = str(LARGE_REPEATS if name in LARGE else 3)
+            for solver in ours:
                 cache = tempfile.mkdtemp(prefix="sfm_jax_bundle_cache_")
-                row = _run(["--worker", "ours", path, solver, cache])
-                if "error" not in row:
+                row = _run(["--worker", "ours", path, solver, cache, repeats], timeout=3600)
+                if "error" not in row and name not in LARGE:
                     row.update(_run(["--worker", "second", path, solver, cache]))
                 row["problem"] = name
                 _keep(best, times, row, "steady_s")
-            for solver in CERES_SOLVERS:
-                row = _run(["--worker", "ceres", path, solver])
+            for solver in ceres:
+                row = _run(["--worker", "ceres", path, solver, repeats], timeout=3600)
                 row["problem"] = name
                 row["solver"] = f"Ceres {solver}" + (" + SCHUR_JACOBI" if solver == "ITERATIVE_SCHUR" else "")
                 _keep(best, times, row, "ceres_total_s")
@@ -267,20 +300,20 @@ def write_bal(rows, machine):
         "# bundle_adjust vs Ceres on BAL (benchmarks/bundle.py)",
         "",
         f"{machine['platform']}, {machine['cpus']} CPUs, jax {machine['jax']}, pycolmap "
-        f"{machine.get('pycolmap', '-')}. **The machine is shared with other jobs**: load averages "
-        "(1, 5, 15 min) are given per run; times under load are inflated for every solver.",
+        f"{machine.get('pycolmap', '-')}. Compare solvers within this table: they ran interleaved in "
+        "one run.",
         "",
         f"Steady time: the best of 3 solves per process, for sfm_jax and for Ceres alike; the whole set "
         f"ran in {machine.get('rounds', 1)} interleaved round(s), each row is the solver's best round and "
         "`rounds` lists every round's time.",
         "",
         "| problem | solver | steady s | rounds s | steady CPU s | compile s | one-shot s | 2nd-process s | "
-        "iterations | final cost | peak RSS MB | load (1 min) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "iterations | final cost | peak RSS MB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['problem']} | {r.get('solver', '?')} | error | | | | | | | | | |")
+            lines.append(f"| {r['problem']} | {r.get('solver', '?')} | error | | | | | | | | |")
             continue
         steady = r.get("steady_s", r.get("ceres_total_s"))
         lines.append(
@@ -289,7 +322,7 @@ def write_bal(rows, machine):
             f"{_fmt(r.get('steady_cpu_s'), '.3f')} | {_fmt(r.get('compile_s'), '.1f')} | "
             f"{_fmt(r.get('one_shot_s'), '.1f')} | {_fmt(r.get('second_process_s'), '.2f')} | "
             f"{r['iterations']} | "
-            f"{r['final_cost']:,.2f} | {r['peak_rss_mb']:.0f} | {r['loadavg'][0]:.1f} |"
+            f"{r['final_cost']:,.2f} | {r['peak_rss_mb']:.0f} |"
         )
     for name in dict.fromkeys(r["problem"] for r in rows):
         ours = [
@@ -370,21 +403,22 @@ def main():
     if len(sys.argv) > 2 and sys.argv[1] == "--worker":
         kind = sys.argv[2]
         if kind == "ours":
-            print(json.dumps(_ours_worker(sys.argv[3], sys.argv[4], sys.argv[5])))
+            print(json.dumps(_ours_worker(sys.argv[3], sys.argv[4], sys.argv[5], int(sys.argv[6]))))
         elif kind == "second":
             print(json.dumps(_second_process_worker(sys.argv[3], sys.argv[4], sys.argv[5])))
         elif kind == "ceres":
             sys.path.insert(0, str(HERE))
             from _ceres_bal import solve
 
-            print(json.dumps(solve(sys.argv[3], sys.argv[4], 2)))
+            print(json.dumps(solve(sys.argv[3], sys.argv[4], 2, int(sys.argv[5]))))
         elif kind == "scale":
             print(json.dumps(_scale_worker(int(sys.argv[3]))))
         return
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
     ap.add_argument("--scale", action="store_true", help="run the scaling part instead of BAL")
-    ap.add_argument("--problems", nargs="*", default=list(PROBLEMS))
+    ap.add_argument("--problems", nargs="*", default=list(PROBLEMS), choices=list(PROBLEMS))
     ap.add_argument("--rounds", type=int, default=2, help="interleaved rounds (best per solver)")
+    ap.add_argument("--solvers", nargs="*", default=OURS, choices=OURS, help="sfm_jax rows on the BAL files")
     ap.add_argument("--sizes", nargs="*", type=int, default=[100_000, 300_000, 1_000_000, 2_500_000])
     args = ap.parse_args()
     machine = _machine()
@@ -393,7 +427,7 @@ def main():
         machine["loadavg_end"] = os.getloadavg()
         write_scale(rows, slope, machine)
     else:
-        rows = bal_part(args.problems, args.rounds)
+        rows = bal_part(args.problems, args.rounds, args.solvers)
         machine["rounds"] = args.rounds
         machine["loadavg_end"] = os.getloadavg()
         write_bal(rows, machine)

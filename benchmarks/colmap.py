@@ -43,6 +43,7 @@ RESULTS = HERE / "results"
 IMAGES = ROOT / "tests" / "data" / "temple_ring"
 WORK = Path(os.environ.get("SFM_JAX_COLMAP_WORK", ROOT / "out" / "colmap_benchmark"))
 TOL = {"function": 1e-6, "gradient": 1e-10, "parameter": 1e-8, "max_steps": 100}
+sys.path.insert(0, str(HERE))  # benchmarks/_ceres_bal.py: the Ceres options of every benchmark
 CERES = ("auto", "DENSE_SCHUR", "SPARSE_SCHUR")
 
 
@@ -136,21 +137,10 @@ def perturbed_start(model_dir: Path, out: Path, seed: int = 0):
 def ceres_solve(start_dir: Path, solver: str):
     """One Ceres solve from the start; ``(setup_s, solve_s, summary dict, refined directory)``."""
     import pycolmap
+    from _ceres_bal import bundle_adjustment_options
 
     rec = pycolmap.Reconstruction(str(start_dir))
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length = True
-    opts.refine_principal_point = False
-    opts.refine_extra_params = True
-    so = opts.ceres.solver_options
-    if solver != "auto":
-        opts.ceres.auto_select_solver_type = False
-        so.linear_solver_type = getattr(type(so.linear_solver_type), solver)
-    so.num_threads = os.cpu_count() or 1
-    so.function_tolerance = TOL["function"]
-    so.gradient_tolerance = TOL["gradient"]
-    so.parameter_tolerance = TOL["parameter"]
-    so.max_num_iterations = TOL["max_steps"]
+    opts = bundle_adjustment_options(solver, os.cpu_count() or 1, **TOL)
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in rec.reg_image_ids():
         config.add_image(image_id)
@@ -342,9 +332,8 @@ def markdown(doc) -> str:
         "1e-6 / 1e-10 / "
         "1e-8. Final costs are 0.5 sum of squared pixel errors, computed by the same function for both.",
         "",
-        f"{m['platform']}, {m['cpus']} CPUs, jax {m['jax']}, pycolmap {m['pycolmap']}; load average "
-        f"{m['loadavg_start'][0]:.1f} at the start, {m['loadavg_end'][0]:.1f} at the end (the machine is "
-        "shared: times under load are inflated for both sides).",
+        f"{m['platform']}, {m['cpus']} CPUs, jax {m['jax']}, pycolmap {m['pycolmap']}. Compare the rows "
+        "with each other: both sides ran interleaved in one process.",
         "",
         "| solver | steady s (Ceres: setup + solve (solve)) | compile s | iterations | final cost |",
         "|---|---|---|---|---|",

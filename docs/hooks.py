@@ -356,7 +356,8 @@ def _bundle(d: dict) -> dict[str, str]:
             if r in ours:
                 out[f"{p}.{name}.ratio"] = times(best_ceres["steady_s"] / r["steady_s"], 3)
                 out[f"{p}.{name}.compile_s"] = num(r["compile_s"], 2)
-                out[f"{p}.{name}.second_process_s"] = num(r["second_process_s"], 2)
+                if "second_process_s" in r:
+                    out[f"{p}.{name}.second_process_s"] = num(r["second_process_s"], 2)
         compiles = [r["compile_s"] for r in ours]
         out[f"{p}.compile_range_s"] = f"{num(min(compiles), 2)}-{num(max(compiles), 2)}"
     return out

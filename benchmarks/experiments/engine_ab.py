@@ -181,9 +181,9 @@ def main(argv=None):
     lines = [
         "# engine_ab: the one LM engine against the code before it",
         "",
-        f"{meta['cpus']} CPUs ({meta['processor'] or meta['machine']}), load "
-        f"{meta['loadavg_before'][0]:.1f} -> {meta['loadavg_after'][0]:.1f}; {args.rounds} interleaved "
-        "rounds per side, steady wall time after one compiling call.",
+        f"{meta['cpus']} CPUs ({meta['processor'] or meta['machine']}); {args.rounds} interleaved rounds per "
+        "side, steady wall time after one compiling call. Compare the rows of one workload with each "
+        "other: they ran interleaved in one run.",
         "",
         "| workload | side | best s | median s | best CPU s | vs old (best) | first call s | steps | solver "
         "| final cost |",

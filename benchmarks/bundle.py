@@ -27,6 +27,7 @@ The machine is shared: load averages are recorded with every figure.
 Usage::
 
     python benchmarks/bundle.py            # BAL part
+    python benchmarks/bundle.py --problems problem-49   # rerun one problem, keep the other rows
     python benchmarks/bundle.py --scale    # scaling part
 """
 
@@ -293,6 +294,16 @@ def _fmt(x, spec):
     return "-" if x is None else format(x, spec)
 
 
+def _with_kept_rows(rows, problems):
+    """The new rows, plus the committed rows of the problems not rerun (each row keeps its own load)."""
+    path = RESULTS / "bundle.json"
+    if not path.exists():
+        return rows
+    kept = [r for r in json.loads(path.read_text())["rows"] if r["problem"] not in problems]
+    order = {name: i for i, name in enumerate(PROBLEMS)}
+    return sorted(kept + rows, key=lambda r: order.get(r["problem"], len(order)))
+
+
 def write_bal(rows, machine):
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "bundle.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
@@ -428,6 +439,7 @@ def main():
         write_scale(rows, slope, machine)
     else:
         rows = bal_part(args.problems, args.rounds, args.solvers)
+        rows = _with_kept_rows(rows, args.problems)
         machine["rounds"] = args.rounds
         machine["loadavg_end"] = os.getloadavg()
         write_bal(rows, machine)

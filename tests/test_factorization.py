@@ -350,8 +350,12 @@ def test_perspective_tie_break_score_matches_project():
         np.sqrt(r2[obs].mean()),
         rtol=1e-12,
     )
-    # a point on the focal plane of frame 0 (z = 0): inf where observed, ignored where masked
-    pts = rec.points.at[0].set(rec.positions[0] + rec.rotations[0, 0])
+    # a point that projects to a non-finite value (NaN coordinates: a point on a focal plane is one only
+    # when its depth rounds to exactly 0, which depends on the CPU's summation order): inf where observed,
+    # ignored where masked
+    pts = rec.points.at[0].set(jnp.nan)
     assert _perspective_rms(pts, rec.rotations, rec.positions, W, obs) == np.inf
+    obs[1:, 0] = False
+    assert _perspective_rms(pts, rec.rotations, rec.positions, W, obs) == np.inf  # one entry suffices
     obs[0, 0] = False
     assert np.isfinite(_perspective_rms(pts, rec.rotations, rec.positions, W, obs))

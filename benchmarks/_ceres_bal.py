@@ -81,6 +81,22 @@ def bundle_adjustment_options(
     return opts
 
 
+def timed_solve(opts, rec):
+    """One COLMAP bundle adjustment of ``rec`` (every registered image); ``(setup_s, solve_s, summary)``."""
+    import pycolmap
+
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    t0 = time.perf_counter()
+    adjuster = pycolmap.create_default_bundle_adjuster(opts, config, rec)
+    t1 = time.perf_counter()
+    summary = adjuster.solve()
+    t2 = time.perf_counter()
+    cs = summary.ceres_summary if hasattr(summary, "ceres_summary") else summary
+    return t1 - t0, t2 - t1, cs.todict() if hasattr(cs, "todict") else {}
+
+
 def solve(path, solver, threads, repeats=3):
     """Load, build, solve ``repeats`` times from the file's start; return the figures of the fastest solve.
 
@@ -88,7 +104,6 @@ def solve(path, solver, threads, repeats=3):
     file's values; ``ceres_total_s`` is Ceres' own ``total_time_in_seconds`` (preprocessing included),
     the best of the repeats as for sfm_jax's steady state, and ``ceres_total_all_s`` lists them all.
     """
-    import pycolmap
 
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
     import jax
@@ -103,18 +118,8 @@ def solve(path, solver, threads, repeats=3):
     opts.ceres.min_num_residuals_for_cpu_multi_threading = 1
     runs = []
     for _ in range(repeats):
-        rec = build(problem)
-        config = pycolmap.BundleAdjustmentConfig()
-        for image_id in rec.reg_image_ids():
-            config.add_image(image_id)
-        t0 = time.perf_counter()
-        adjuster = pycolmap.create_default_bundle_adjuster(opts, config, rec)
-        t1 = time.perf_counter()
-        summary = adjuster.solve()
-        t2 = time.perf_counter()
-        cs = summary.ceres_summary if hasattr(summary, "ceres_summary") else summary
-        d = cs.todict() if hasattr(cs, "todict") else {}
-        runs.append((d.get("total_time_in_seconds", t2 - t1), t1 - t0, t2 - t1, d))
+        setup_s, solve_s, d = timed_solve(opts, build(problem))
+        runs.append((d.get("total_time_in_seconds", solve_s), setup_s, solve_s, d))
     total, setup, solve_s, d = min(runs, key=lambda r: r[0])
     return {
         "solver": solver,

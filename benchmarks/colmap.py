@@ -111,23 +111,14 @@ def perturbed_start(model_dir: Path, out: Path, seed: int = 0):
 def ceres_solve(start_dir: Path, solver: str):
     """One Ceres solve from the start; ``(setup_s, solve_s, summary dict, refined directory)``."""
     import pycolmap
-    from _ceres_bal import bundle_adjustment_options
+    from _ceres_bal import bundle_adjustment_options, timed_solve
 
     rec = pycolmap.Reconstruction(str(start_dir))
     opts = bundle_adjustment_options(solver, os.cpu_count() or 1, **TOL)
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in rec.reg_image_ids():
-        config.add_image(image_id)
-    t0 = time.perf_counter()
-    adjuster = pycolmap.create_default_bundle_adjuster(opts, config, rec)
-    t1 = time.perf_counter()
-    summary = adjuster.solve()
-    t2 = time.perf_counter()
-    cs = summary.ceres_summary if hasattr(summary, "ceres_summary") else summary
-    d = cs.todict() if hasattr(cs, "todict") else {}
+    setup_s, solve_s, d = timed_solve(opts, rec)
     out = Path(tempfile.mkdtemp(prefix="sfm_jax_colmap_ceres_"))
     rec.write_binary(str(out))
-    return t1 - t0, t2 - t1, d, out
+    return setup_s, solve_s, d, out
 
 
 #: sfm_jax's rows: the defaults, and the float32 Schur products / Jacobian blocks of ``bundle_adjust``

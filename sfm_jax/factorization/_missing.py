@@ -167,11 +167,11 @@ def _polish_one(rec: Reconstruction, tracks, mask, weights, rounds: int) -> Reco
     dtype = rec.points.dtype
     w = mask.astype(dtype) if weights is None else jnp.where(mask, weights, 0).astype(dtype)
 
-    def round_(i, r):  # round 0 re-fits the points only (each block is in the program once)
+    def sweep(i, r):  # sweep 0 re-fits the points only (each block is in the program once)
         r = jax.lax.cond(i > 0, lambda q: _refit_cameras(q, tracks, w), lambda q: q, r)
         return _refit_points(r, tracks, mask, weights)
 
-    out = jax.lax.fori_loop(0, rounds + 1, round_, rec)
+    out = jax.lax.fori_loop(0, rounds + 1, sweep, rec)
     J, c = _affine_maps(out.rotations, out.positions, rec.model)
     F = J.shape[0]
     M = jnp.concatenate([J[:, 0], J[:, 1]], axis=0)

@@ -73,12 +73,12 @@ def test_reaches_ceres_optimum_on_shrink_1800():
     assert float(res.stats.final_cost) <= 2945.24 * (1 + 1e-4)  # Ceres 2.2 through pycolmap: 2,945.24
     assert int(res.stats.num_steps) <= 20
     np.testing.assert_allclose(res.stats.final_cost, cost(res.problem), rtol=1e-10)
-    # the PCG solver reaches the same optimum
-    pcg = bundle_adjust(
-        prob, options=LMOptions(linear_solver="pcg", schur_precision="float64", jacobian_precision="float64")
-    )
-    assert float(pcg.stats.final_cost) <= 2945.24 * (1 + 1e-4)
-    assert int(pcg.stats.cg_iterations) > 0
+    # long tracks (4.4 pairs per observation) and 10,863 observations: PCG, in float64
+    assert res.stats.linear_solver == "pcg" and int(res.stats.cg_iterations) > 0
+    # the direct solver reaches the same optimum
+    chol = bundle_adjust(prob, options=LMOptions(linear_solver="cholesky"))
+    assert float(chol.stats.final_cost) <= 2945.24 * (1 + 1e-4)
+    assert int(chol.stats.cg_iterations) == 0
     # and so does PCG with float32 point-elimination products (costs and steps still in float64)
     pcg32 = bundle_adjust(
         prob, options=LMOptions(linear_solver="pcg", schur_precision="float32", jacobian_precision="float64")
@@ -200,11 +200,32 @@ def test_float32_jacobian_blocks_reach_the_float64_optimum(solver, shared, loss)
     np.testing.assert_allclose(r32.problem.intrinsics, r64.problem.intrinsics, rtol=1e-3)
 
 
+def test_auto_linear_solver_takes_pcg_for_long_tracks_on_lists():
+    from sfm_jax.solve import AUTO_PCG_PAIRS_PER_OBSERVATION as K
+    from sfm_jax.solve import auto_linear_solver
+
+    n = 10_000
+    assert auto_linear_solver(441, int(K * n), 9, n) == "cholesky"
+    assert auto_linear_solver(441, int(K * n) + 1, 9, n) == "pcg"
+    assert auto_linear_solver(441, int(K * n) + 1, 9) == "cholesky"  # grids: the size rule only
+    assert auto_linear_solver(18_000, n, 9, n) == "pcg"
+
+
 def test_default_precisions_are_float32_then_float64_under_pcg():
     # "auto": float64 under Cholesky; float32 products and Jacobian blocks under PCG, on observation lists
     # until the termination test passes, then float64 blocks until it passes again; a float32 problem
-    # stays in float32 throughout
+    # stays in float32 throughout; a small list problem stays in its dtype
+    from sfm_jax.solve import AUTO_FLOAT32_MIN_OBSERVATIONS as M
+
     o = LMOptions()
+    for n in (M, 10 * M):
+        assert o.precisions("pcg", jnp.float64, "list", n) == ("float32", "float32")
+        assert o.phased("pcg", jnp.float64, "list", n)
+    assert o.precisions("pcg", jnp.float64, "list", M - 1) == (None, None)
+    assert not o.phased("pcg", jnp.float64, "list", M - 1)
+    assert o.precisions("pcg", jnp.float64, "grid", M - 1) == ("float32", "float32")  # grids: unchanged
+    explicit32 = LMOptions(jacobian_precision="float32", schur_precision="float32")
+    assert explicit32.precisions("pcg", jnp.float64, "list", M - 1) == ("float32", "float32")
     for layout in ("grid", "list"):
         assert o.precisions("pcg", jnp.float64, layout) == ("float32", "float32")
         assert o.precisions("cholesky", jnp.float64, layout) == (None, None)
@@ -220,9 +241,13 @@ def test_default_precisions_are_float32_then_float64_under_pcg():
 
 
 @pytest.mark.parametrize("solver", ["pcg", "cholesky"])
-def test_default_precisions_reach_the_float64_optimum(solver):
+def test_default_precisions_reach_the_float64_optimum(solver, monkeypatch):
     # the float64 phase ends where float64 blocks end: the costs agree to the stopping rule's resolution
-    # (rtol=1e-12 here: the last accepted steps' decrease, far below the 1e-8 asserted)
+    # (rtol=1e-12 here: the last accepted steps' decrease, far below the 1e-8 asserted); the float32
+    # phase applies at this size once its observation threshold is lowered
+    from sfm_jax.solve import _options
+
+    monkeypatch.setattr(_options, "AUTO_FLOAT32_MIN_OBSERVATIONS", 0)
     _, init = synthetic_sequence(
         10, 150, track_length=(3, 7), camera_model="radial", shared=False, perturb=0.02, seed=4
     )

@@ -232,10 +232,11 @@ def bundle_adjust(
     spec, base = _spec(problem, model, shared_intrinsics, fixed, loss, behind)
     C = problem.num_cameras
     linear_solver = options.linear_solver
+    N = problem.num_observations
     if linear_solver == "auto":
         n_pairs = _num_pairs(problem.point_index, problem.num_points)
-        linear_solver = auto_linear_solver(C * spec.dc + spec.ns, n_pairs, spec.dc)
-    schur_dtype, jacobian_dtype = options.precisions(linear_solver, problem.points.dtype, "list")
+        linear_solver = auto_linear_solver(C * spec.dc + spec.ns, n_pairs, spec.dc, N)
+    schur_dtype, jacobian_dtype = options.precisions(linear_solver, problem.points.dtype, "list", N)
     spec = dataclasses.replace(spec, jacobian_dtype=jacobian_dtype)
     shared, free = spec.shared, spec.free
     t0 = time.perf_counter()
@@ -264,7 +265,7 @@ def bundle_adjust(
         cg_rtol=float(options.cg_rtol),
         cg_max_iter=int(options.cg_max_iter),
         schur_precision=schur_dtype,
-        phased=options.phased(linear_solver, problem.points.dtype, "list"),
+        phased=options.phased(linear_solver, problem.points.dtype, "list", N),
     )
     t1 = time.perf_counter()
     (R, T, kc, ks, S), stats = _solve(

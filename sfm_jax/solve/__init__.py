@@ -38,7 +38,9 @@ from ._observation_layout import Layout as Layout
 from ._observation_layout import num_pairs as num_pairs
 from ._observation_layout import observation_layout as observation_layout
 from ._options import AUTO_CHOLESKY_MAX_UNKNOWNS as AUTO_CHOLESKY_MAX_UNKNOWNS
+from ._options import AUTO_FLOAT32_MIN_OBSERVATIONS as AUTO_FLOAT32_MIN_OBSERVATIONS
 from ._options import AUTO_MAX_PAIR_BYTES as AUTO_MAX_PAIR_BYTES
+from ._options import AUTO_PCG_PAIRS_PER_OBSERVATION as AUTO_PCG_PAIRS_PER_OBSERVATION
 from ._options import LinearSolver as LinearSolver
 from ._options import LMOptions as LMOptions
 from ._options import Precision as Precision
@@ -52,6 +54,8 @@ __all__ = [
     "AbstractSystem",
     "AUTO_CHOLESKY_MAX_UNKNOWNS",
     "AUTO_MAX_PAIR_BYTES",
+    "AUTO_PCG_PAIRS_PER_OBSERVATION",
+    "AUTO_FLOAT32_MIN_OBSERVATIONS",
     "DENSE_ADJOINT_MAX",
     "GridProblem",
     "GridSystem",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Sequence
+from typing import get_args
 
 import equinox as eqx
 import jax
@@ -28,12 +29,13 @@ from ..solve import (
 from ..solve import num_pairs as _num_pairs
 from ..solve._list_linearize import camera_coords, residuals
 from ..solve._list_system import solve_list
+from ..solve._options import Behind
 from ._layout import analyze as analyze
 from ._problem import BundleProblem, check_problem
 
 __all__ = ["bundle_adjust", "analyze", "BundleResult", "BEHIND"]
 
-BEHIND = ("drop", "keep")
+BEHIND: tuple[Behind, ...] = get_args(Behind)
 
 
 class BundleResult(eqx.Module):
@@ -164,7 +166,7 @@ def bundle_adjust(
     fixed: str | Sequence[str] | None = None,
     loss: Loss = "squared",
     loss_scale: float | Float[ArrayLike, ""] | None = None,
-    behind: str = "drop",
+    behind: Behind = "drop",
     max_steps: int = 100,
     options: LMOptions | None = None,
     layout: Layout | str = "auto",

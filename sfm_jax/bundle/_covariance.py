@@ -13,6 +13,7 @@ uncertainty description of geometric structure with indeterminacy", IEEE Trans. 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal, get_args
 
 import equinox as eqx
 import jax
@@ -22,17 +23,26 @@ from jaxtyping import ArrayLike, Float
 from ..intrinsics import get_model
 from ..solve._list_linearize import linearize, normal_equations
 from ..solve._list_reduced import reduced_system
+from ..solve._options import Behind
 from ._adjust import _spec
 from ._layout import analyze
 from ._problem import BundleProblem, check_problem
 
-__all__ = ["IntrinsicsCovariance", "intrinsics_covariance", "CameraCovariance", "camera_covariance", "GAUGES"]
+__all__ = [
+    "IntrinsicsCovariance",
+    "intrinsics_covariance",
+    "CameraCovariance",
+    "camera_covariance",
+    "GAUGES",
+    "Gauge",
+]
 
 #: ``camera_covariance(gauge=...)``: ``"cameras"`` holds the camera centres' centroid, their orientation
 #: about it and their scale (inner constraints on the centres: the gauge in which the centres' covariance
 #: has the smallest trace, as a least-squares similarity alignment of the centres gives); ``"first_camera"``
 #: holds the first camera's pose and its distance to the second (COLMAP's convention).
-GAUGES = ("cameras", "first_camera")
+Gauge = Literal["cameras", "first_camera"]
+GAUGES: tuple[Gauge, ...] = get_args(Gauge)
 
 
 class IntrinsicsCovariance(eqx.Module):
@@ -65,7 +75,7 @@ def intrinsics_covariance(
     shared_intrinsics: bool | None = None,
     fixed: str | Sequence[str] | None = None,
     sigma: float | Float[ArrayLike, ""] | None = None,
-    behind: str = "drop",
+    behind: Behind = "drop",
 ) -> IntrinsicsCovariance:
     """The first-order covariance of the free intrinsics of ``problem`` at an optimum.
 
@@ -156,7 +166,7 @@ class CameraCovariance(eqx.Module):
     R_hat``; centres are ``t = -R^T T``.
     """
 
-    gauge: str = eqx.field(static=True)
+    gauge: Gauge = eqx.field(static=True)
     """How the 7-parameter similarity gauge is fixed (:data:`GAUGES`)."""
     centers: jax.Array
     """``(C, 3)`` the camera centres."""
@@ -181,8 +191,8 @@ def camera_covariance(
     shared_intrinsics: bool | None = None,
     fixed: str | Sequence[str] | None = None,
     sigma: float | Float[ArrayLike, ""] | None = None,
-    behind: str = "drop",
-    gauge: str = "cameras",
+    behind: Behind = "drop",
+    gauge: Gauge = "cameras",
 ) -> CameraCovariance:
     """The first-order covariance of each camera's centre and orientation at an optimum, gauge fixed.
 

@@ -11,6 +11,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .._checks import is_concrete
 from ..intrinsics import get_model
 from ..reconstruction import Reconstruction
+from ..solve._options import Behind
 from ..tracks import Tracks
 
 __all__ = [
@@ -150,7 +151,7 @@ def reprojection_errors(problem: BundleProblem) -> tuple[Float[Array, "N 2"], Bo
     return e, Z <= 0
 
 
-def cost(problem: BundleProblem, behind: str = "drop") -> Float[Array, ""]:
+def cost(problem: BundleProblem, behind: Behind = "drop") -> Float[Array, ""]:
     """``0.5 * sum |e_i|^2`` in (pixel) units squared: BAL's and Ceres' cost.
 
     ``behind="drop"`` leaves out observations with ``Z <= 0`` (COLMAP / Ceres), ``"keep"`` includes them.

@@ -41,6 +41,7 @@ from ._options import AUTO_CHOLESKY_MAX_UNKNOWNS as AUTO_CHOLESKY_MAX_UNKNOWNS
 from ._options import AUTO_FLOAT32_MIN_OBSERVATIONS as AUTO_FLOAT32_MIN_OBSERVATIONS
 from ._options import AUTO_MAX_PAIR_BYTES as AUTO_MAX_PAIR_BYTES
 from ._options import AUTO_PCG_PAIRS_PER_OBSERVATION as AUTO_PCG_PAIRS_PER_OBSERVATION
+from ._options import Behind as Behind
 from ._options import LinearSolver as LinearSolver
 from ._options import LMOptions as LMOptions
 from ._options import Precision as Precision
@@ -70,6 +71,7 @@ __all__ = [
     "LOSSES",
     "Loss",
     "Precision",
+    "Behind",
     "Preconditioner",
     "Solution",
     "SolverStats",

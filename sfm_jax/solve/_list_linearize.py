@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from ._blockops import apply_t, camera_gram, outer, outer_sym, seg, unpack_sym
 from ._losses import scale_factor
 from ._observation_layout import Layout
+from ._options import Behind
 
 
 class Blocks(eqx.Module):
@@ -49,7 +50,7 @@ class Spec(eqx.Module):
     """Whether intrinsics are shared by all cameras."""
     loss: str = eqx.field(static=True)
     """Robust loss name."""
-    behind: str = eqx.field(static=True, default="drop")
+    behind: Behind = eqx.field(static=True, default="drop")
     """``"drop"``: observations with ``Z <= 0`` have residual 0 (COLMAP / Ceres); ``"keep"``: projected
     by the formula whatever the sign of ``Z`` (BAL's definition)."""
     jacobian_dtype: str | None = eqx.field(static=True, default=None)

@@ -11,6 +11,7 @@ __all__ = [
     "LinearSolver",
     "Preconditioner",
     "Precision",
+    "Behind",
     "AUTO_CHOLESKY_MAX_UNKNOWNS",
     "AUTO_MAX_PAIR_BYTES",
     "AUTO_PCG_PAIRS_PER_OBSERVATION",
@@ -21,6 +22,8 @@ __all__ = [
 LinearSolver = Literal["auto", "cholesky", "pcg"]
 Preconditioner = Literal["auto", "schur_jacobi", "jacobi"]
 Precision = Literal["auto", "float64", "float32"]
+#: What the cost does with an observation behind its camera: ``"drop"`` it or ``"keep"`` its residual.
+Behind = Literal["drop", "keep"]
 
 #: ``linear_solver="auto"`` forms the reduced camera system and factors it when it has at most this many
 #: unknowns and its camera-pair blocks fit in :data:`AUTO_MAX_PAIR_BYTES`; PCG with implicit products

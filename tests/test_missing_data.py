@@ -81,6 +81,45 @@ def test_factorize_mask_points_are_least_squares_for_the_cameras(model):
     assert np.abs(g).max() < 1e-8 * max(scale, 1.0)
 
 
+@pytest.mark.parametrize(
+    "w", [[0.0, 0.0, 0.0], [1e-5, -2e-5, 1e-5], [0.3, -0.2, 0.5], [2.0, 1.0, -0.5], [0.0, 3.0, 0.1]]
+)
+def test_polish_rodrigues_and_its_derivative_match_the_rotation_module(w):
+    from sfm_jax.factorization._missing import _rodrigues
+
+    w = jnp.asarray(w)
+    R, dR = _rodrigues(w[None])
+    np.testing.assert_allclose(R[0], sj.rotations.rotation_from_axis_angle(w), rtol=0, atol=1e-15)
+    dR_ad = jax.jacfwd(sj.rotations.rotation_from_axis_angle)(w)
+    np.testing.assert_allclose(dR[0], dR_ad, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("model", ["orthographic", "scaled_orthographic", "paraperspective"])
+def test_polish_camera_jacobian_matches_jacfwd_of_project(model):
+    # The camera re-fit's hand-written Jacobian against forward-mode AD of the public projection, at a
+    # nonzero increment (the Gauss-Newton iterates are not at zero after the first step).
+    from sfm_jax.factorization._missing import _camera_linearization
+
+    sc = scene(model, F=4, P=9, seed=3)
+    rng = np.random.default_rng(4)
+    pts = sc.points - jnp.mean(sc.points, axis=0, keepdims=True)  # paraperspective: reference point at 0
+    x = jnp.asarray(rng.normal(scale=0.1, size=(1, 4, 9, 2)))
+    sw = jnp.asarray(rng.uniform(0.5, 2.0, size=(1, 4, 9, 1)))
+    th = jnp.asarray(rng.normal(scale=0.05, size=(1, 4, 6)))
+
+    def residual(th_f, R, t, x_f, sw_f):
+        Rf = sj.rotations.rotation_from_axis_angle(th_f[:3]) @ R
+        uv = sj.project(pts, Rf[None], (t + th_f[3:])[None], model)[0]
+        return sw_f * (uv - x_f)
+
+    args = (sc.rotations, sc.positions, x[0], sw[0])
+    r_ad = jax.vmap(residual)(th[0], *args)
+    J_ad = jax.vmap(jax.jacfwd(residual))(th[0], *args)
+    r, J = _camera_linearization(th, sc.rotations[None], sc.positions[None], pts[None], x, sw, model)
+    np.testing.assert_allclose(r[0], r_ad, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(J[0], J_ad, rtol=1e-10, atol=1e-13)
+
+
 def test_factorize_band_missing_with_noise_fits_at_noise_level():
     F, P, sigma = 20, 40, 1e-3
     sc = scene("orthographic", F, P, noise=sigma, seed=4)

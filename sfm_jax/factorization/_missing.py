@@ -18,10 +18,8 @@ import numpy as np
 
 from .._checks import Model
 from .._numeric import spd_inverse, spd_solve
-from ..camera import _project_one
 from ..lowrank import NUM_STARTS
 from ..reconstruction import Reconstruction
-from ..rotations import rotation_from_axis_angle
 from ..runtime import jit_quick_when_small
 from ._metric_step import _all_finite, _from_affine_factors
 
@@ -85,73 +83,172 @@ POLISH_ROUNDS = 5
 
 
 def _affine_maps(rotations, positions, model: Model):
-    """Each camera's projection as an affine map about the origin: ``(J (F, 2, 3), c (F, 2))``.
+    """Each camera's projection as an affine map about the origin: ``(J (..., 2, 3), c (..., 2))``.
 
     With the reference point of paraperspective at the origin (the points' centroid), every affine model
-    projects ``s`` to ``J_f s + c_f``: J's rows are m_f, n_f of eq. (22) and c_f = (x_f, y_f).
+    projects ``s`` to ``J_f s + c_f``: J's rows are m_f, n_f of eq. (22) and c_f = (x_f, y_f), the image
+    of the origin. ``rotations`` ``(..., 3, 3)``, ``positions`` ``(..., 3)``.
     """
-    dtype = rotations.dtype
-    basis = jnp.concatenate([jnp.zeros((1, 3), dtype), jnp.eye(3, dtype=dtype)])
-    origin = jnp.zeros(3, dtype)
-    maps = jax.vmap(lambda R, t: _project_one(basis, R, t, origin, model))(rotations, positions)  # (F, 4, 2)
-    return jnp.swapaxes(maps[:, 1:] - maps[:, :1], 1, 2), maps[:, 0]
+    O = _origin(rotations, positions)
+    c, d_X, _ = _affine_projection(O, O, model)  # d_X does not depend on the point: the map is affine
+    return d_X @ rotations, c
 
 
-def _refit_cameras(rec: Reconstruction, tracks, w, steps: int = 3) -> Reconstruction:
+def _affine_projection(X, O, model: Model):
+    """Image coordinates of camera-frame points X ``(..., 3)`` by an affine model, and their derivatives.
+
+    ``O`` ``(..., 3)`` is the camera-frame position of the world origin (the points' centroid, the
+    reference point of paraperspective), broadcast against X. With ``z = O_2`` the depth of the centroid:
+    orthographic ``u = X_0`` (eq. 1), scaled orthographic ``u = X_0 / z`` (eq. 50), paraperspective
+    ``u = (X_0 - (O_0 / z)(X_2 - z)) / z`` (eq. 15 with unit focal length), v likewise with index 1; these
+    are :func:`sfm_jax.camera.project`'s models with the reference point at the origin. Returns
+    ``(uv (..., 2), d_X (..., 2, 3), d_O (..., 2, 3))``, the derivatives of uv with respect to X and O.
+    """
+    zero = jnp.zeros_like(X[..., 0] + O[..., 0])
+    one = zero + 1
+    rows, d_X, d_O = [], [], []
+    for c in (0, 1):
+        if model == "orthographic":
+            rows.append(X[..., c])
+            d_X.append([one if k == c else zero for k in range(3)])
+            d_O.append([zero, zero, zero])
+            continue
+        inv_z = 1.0 / O[..., 2]
+        if model == "scaled_orthographic":
+            rows.append(X[..., c] * inv_z)
+            d_X.append([inv_z if k == c else zero for k in range(3)])
+            d_O.append([zero, zero, -X[..., c] * inv_z**2])
+            continue
+        xi = O[..., c] * inv_z  # paraperspective: the centroid's image coordinate
+        rows.append((X[..., c] - xi * (X[..., 2] - O[..., 2])) * inv_z)
+        d_Xc = [zero, zero, -xi * inv_z]
+        d_Xc[c] = inv_z
+        d_X.append(d_Xc)
+        d_Oc = [zero, zero, (-X[..., c] + 2 * xi * X[..., 2] - O[..., c]) * inv_z**2]
+        d_Oc[c] = (O[..., 2] - X[..., 2]) * inv_z**2
+        d_O.append(d_Oc)
+
+    def stack(r):
+        return jnp.stack([v + zero for v in r], -1)
+
+    return stack(rows), jnp.stack([stack(r) for r in d_X], -2), jnp.stack([stack(r) for r in d_O], -2)
+
+
+def _rodrigues(w):
+    """Rodrigues' formula and its derivative for axis-angle vectors ``w`` ``(..., 3)``, in array operations.
+
+    ``exp([w]_x) = I + a K + b K^2`` with ``K = [w]_x``, ``a = sin(theta) / theta``, ``b = (1 - cos(theta)) /
+    theta^2`` (the Taylor series below theta^2 = 1e-8, as :func:`sfm_jax.rotations.rotation_from_axis_angle`),
+    and ``d exp / d w_k = a' 2 w_k K + a E_k + b' 2 w_k K^2 + b (E_k K + K E_k)`` with ``E_k = [e_k]_x`` and
+    ``'`` the derivative with respect to theta^2. Returns ``(R (..., 3, 3), dR (..., 3, 3, 3))``,
+    ``dR[..., k]`` the derivative along ``w_k``.
+    """
+    dtype = w.dtype
+    theta2 = jnp.sum(w * w, axis=-1)[..., None, None]
+    small = theta2 < 1e-8
+    safe = jnp.where(small, jnp.ones_like(theta2), theta2)
+    theta = jnp.sqrt(safe)
+    sin, cos = jnp.sin(theta), jnp.cos(theta)
+    a = jnp.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, sin / theta)
+    b = jnp.where(small, 0.5 - theta2 / 24.0 + theta2**2 / 720.0, (1.0 - cos) / safe)
+    da = jnp.where(small, -1.0 / 6.0 + theta2 / 60.0, (cos - a) / (2 * safe))
+    db = jnp.where(small, -1.0 / 24.0 + theta2 / 360.0, (a / 2 - b) / safe)
+    batch = w.shape[:-1]
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), batch + (3, 3))
+    E = np.stack([np.cross(np.eye(3)[k], -np.eye(3)) for k in range(3)]).astype(dtype)
+    E = jnp.broadcast_to(E, batch + (3, 3, 3))  # E[..., k, :, :] = [e_k]_x: row i is e_i x e_k
+    K = jnp.einsum("...kij,...k->...ij", E, w)
+    K2 = w[..., :, None] * w[..., None, :] - theta2 * eye
+    R = eye + a * K + b * K2
+    EK = jnp.einsum("...kij,...jl->...kil", E, K)
+    KE = jnp.einsum("...ij,...kjl->...kil", K, E)
+    wk = w[..., :, None, None]
+    dR = 2 * wk * (da[..., None] * K[..., None, :, :] + db[..., None] * K2[..., None, :, :])
+    dR = dR + a[..., None] * E + b[..., None] * (EK + KE)  # (..., k, 3, 3)
+    return R, jnp.moveaxis(dR, -3, -1)
+
+
+def _camera_coordinates(R, t, pts):
+    """Camera-frame points ``X = R (s - t)`` ``(B, F, P, 3)`` and origin ``O = -R t`` ``(B, F, 3)``.
+
+    ``R`` ``(B, F, 3, 3)``, ``t`` ``(B, F, 3)``, ``pts`` ``(B, P, 3)``; the K = 3 products written out.
+    """
+    d = pts[:, None] - t[:, :, None]  # (B, F, P, 3)
+    X = R[:, :, None, :, 0] * d[..., 0, None] + R[:, :, None, :, 1] * d[..., 1, None]
+    X = X + R[:, :, None, :, 2] * d[..., 2, None]
+    return X, _origin(R, t)
+
+
+def _origin(R, t):
+    """The world origin in the camera frame, ``-R t`` ``(..., 3)``, for ``R (..., 3, 3)``, ``t (..., 3)``."""
+    return -(R[..., 0] * t[..., 0, None] + R[..., 1] * t[..., 1, None] + R[..., 2] * t[..., 2, None])
+
+
+def _camera_linearization(th, R0, t0, pts, x, sw, model: Model):
+    """Weighted residuals ``(B, F, P, 2)`` of the cameras ``exp([a]_x) R0``, ``t0 + dt`` and their Jacobian.
+
+    ``th`` ``(B, F, 6)`` is ``(a, dt)``; ``R0`` ``(B, F, 3, 3)``, ``t0`` ``(B, F, 3)``, ``pts`` ``(B, P, 3)``,
+    ``x`` ``(1, F, P, 2)`` the observations and ``sw`` ``(1, F, P, 1)`` the square roots of their weights.
+    The Jacobian ``(B, F, P, 2, 6)`` is the chain rule written out: :func:`_affine_projection`'s
+    derivatives times those of the camera coordinates ``X = R (s - t)``, ``O = -R t``
+    (``dX / da_k = dR_k (s - t)`` with :func:`_rodrigues`' ``dR_k``, ``dX / dt = -R``).
+    """
+    a, t = th[..., :3], t0 + th[..., 3:]
+    E, dE = _rodrigues(a)
+    R = E @ R0
+    dR = jnp.einsum("bfijk,bfjl->bfkil", dE, R0)  # (B, F, k, 3, 3): d R / d a_k
+    X, O = _camera_coordinates(R, t, pts)
+    uv, g_X, g_O = _affine_projection(X, O[:, :, None], model)  # (B, F, P, 2), (B, F, P, 2, 3) x 2
+    d = pts[:, None] - t[:, :, None]  # (B, F, P, 3)
+    dX = jnp.sum(dR[:, :, None] * d[:, :, :, None, None, :], axis=-1)  # (B, F, P, k, 3)
+    dO = -jnp.sum(dR * t[:, :, None, None, :], axis=-1)  # (B, F, k, 3)
+    J_a = jnp.sum(g_X[..., None, :] * dX[..., None, :, :], axis=-1)
+    J_a = J_a + jnp.sum(g_O[..., None, :] * dO[:, :, None, None], axis=-1)  # (B, F, P, 2, 3)
+    J_t = -jnp.sum((g_X + g_O)[..., :, None] * R[:, :, None, None], axis=-2)  # (B, F, P, 2, 3)
+    return sw * (uv - x), sw[..., None] * jnp.concatenate([J_a, J_t], axis=-1)
+
+
+def _refit_cameras(pair: Reconstruction, tracks, w, steps: int = 3) -> Reconstruction:
     """Re-fit every camera (rotation and position, 6 parameters) to the points by damped Gauss-Newton.
 
-    Each frame is a separate 6-parameter least-squares problem over its observed points (weights ``w``
-    ``(F, P)``); a frame whose fit does not improve keeps its camera.
+    ``pair`` holds reconstructions of an affine model stacked on a leading axis B (the member and its
+    mirror, or the member alone); each of their frames is a separate 6-parameter least-squares problem
+    over its observed points (weights ``w`` ``(F, P)``): the camera ``exp([a]_x) R``, ``t + dt`` with
+    ``theta = (a, dt)`` from zero. A frame whose fit does not improve keeps its camera. The Jacobian is
+    written out (:func:`_camera_linearization`) on ``(B, F, P)`` arrays: no ``jacfwd`` or ``vmap`` to
+    trace, and the loop outside any vmap (a loop under ``vmap`` is traced again by its batching rule).
     """
-    dtype = rec.points.dtype
-    origin = jnp.zeros(3, dtype)
-    pts = rec.points
-    eye6 = jnp.eye(6, dtype=dtype)
+    dtype = pair.points.dtype
+    model = pair.model
+    R0, t0, pts = pair.rotations, pair.positions, pair.points
+    sw = jnp.sqrt(w)[None, ..., None]  # (1, F, P, 1)
+    x = jnp.where(w[..., None] > 0, tracks, 0)[None]
+    eye6 = jnp.broadcast_to(jnp.eye(6, dtype=dtype), t0.shape[:-1] + (6, 6))
 
-    def one(R, t, x, wf):
-        sw = jnp.sqrt(wf)[:, None]
+    def residual(th):  # (B, F, P, 2), weighted
+        X, O = _camera_coordinates(_rodrigues(th[..., :3])[0] @ R0, t0 + th[..., 3:], pts)
+        return sw * (_affine_projection(X, O[:, :, None], model)[0] - x)
 
-        def res(th):
-            pr = _project_one(pts, rotation_from_axis_angle(th[:3]) @ R, t + th[3:], origin, rec.model)
-            return (sw * (pr - x)).reshape(-1)
+    def step(_, th):
+        r, Jw = _camera_linearization(th, R0, t0, pts, x, sw, model)
+        H = jnp.einsum("bfpck,bfpcl->bfkl", Jw, Jw)
+        H = H + (1e-6 * jnp.trace(H, axis1=-2, axis2=-1) / 6 + jnp.finfo(dtype).tiny)[..., None, None] * eye6
+        return th - spd_solve(H, jnp.einsum("bfpck,bfpc->bfk", Jw, r)[..., None])[..., 0]
 
-        def res_twice(th):
-            r = res(th)
-            return r, r
-
-        def step(_, th):
-            Jt, r = jax.jacfwd(res_twice, has_aux=True)(th)  # the residual traced once, with its Jacobian
-            H = Jt.T @ Jt
-            H = H + (1e-6 * jnp.trace(H) / 6 + jnp.finfo(dtype).tiny) * eye6
-            return th - spd_solve(H, (Jt.T @ r)[:, None])[:, 0]
-
-        zero = jnp.zeros(6, dtype)
-        th = jax.lax.fori_loop(0, steps, step, zero)
-        cost0, cost1 = jnp.sum(jax.vmap(res)(jnp.stack([zero, th])) ** 2, axis=1)
-        th = jnp.where(jnp.isfinite(cost1) & (cost1 < cost0), th, zero)
-        return rotation_from_axis_angle(th[:3]) @ R, t + th[3:]
-
-    x = jnp.where(w[..., None] > 0, tracks, 0)
-    R, t = jax.vmap(one)(rec.rotations, rec.positions, x, w)
-    if rec.model == "orthographic":  # keep the undetermined depth at 1 (see Reconstruction.positions)
-        k = R[:, 2]
-        t = t - (jnp.sum(t * k, axis=1) + 1)[:, None] * k
-    return dataclasses.replace(rec, rotations=R, positions=t)
+    zero = jnp.zeros(t0.shape[:-1] + (6,), dtype)  # (B, F, 6)
+    th = jax.lax.fori_loop(0, steps, step, zero)
+    cost0 = jnp.sum(residual(zero) ** 2, axis=(-2, -1))
+    cost1 = jnp.sum(residual(th) ** 2, axis=(-2, -1))
+    th = jnp.where((jnp.isfinite(cost1) & (cost1 < cost0))[..., None], th, zero)
+    R = _rodrigues(th[..., :3])[0] @ R0
+    t = t0 + th[..., 3:]
+    if model == "orthographic":  # keep the undetermined depth at 1 (see Reconstruction.positions)
+        k = R[..., 2, :]
+        t = t - (jnp.sum(t * k, axis=-1) + 1)[..., None] * k
+    return dataclasses.replace(pair, rotations=R, positions=t)
 
 
 def _polish(rec: Reconstruction, tracks, mask, weights, rounds: int) -> Reconstruction:
-    """:func:`_polish_one` of ``rec`` and of its mirror, vmapped over the pair (one copy of the code)."""
-    if rec.mirror is None:
-        return _polish_one(rec, tracks, mask, weights, rounds)
-    main = dataclasses.replace(rec, mirror=None)
-    pair = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), main, rec.mirror)
-    out = jax.vmap(lambda r: _polish_one(r, tracks, mask, weights, rounds))(pair)
-    first = jax.tree_util.tree_map(lambda x: x[0], out)
-    second = jax.tree_util.tree_map(lambda x: x[1], out)
-    return dataclasses.replace(first, mirror=second)
-
-
-def _polish_one(rec: Reconstruction, tracks, mask, weights, rounds: int) -> Reconstruction:
     """Fit the metric reconstruction to the observed entries: points, then ``rounds`` x (cameras, points).
 
     The metric step turns the affine motion M̂A into cameras of the model (orthonormal rows, eqs. 33-34 /
@@ -163,15 +260,29 @@ def _polish_one(rec: Reconstruction, tracks, mask, weights, rounds: int) -> Reco
     the two (block-coordinate descent on the model's own reprojection error; each block never increases
     it) brings the dinosaur to 1.36 px after one round and 1.31 px after five. M, T and the depths are then
     recomputed from the cameras (the paraperspective linearisation, as for refined reconstructions).
+
+    ``rec`` and its mirror are polished side by side (stacked on a leading axis; the loops run outside
+    the vmaps over that axis, so each is traced once).
     """
     dtype = rec.points.dtype
     w = mask.astype(dtype) if weights is None else jnp.where(mask, weights, 0).astype(dtype)
+    members = [dataclasses.replace(rec, mirror=None)] + ([] if rec.mirror is None else [rec.mirror])
+    pair = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *members)
 
-    def sweep(i, r):  # sweep 0 re-fits the points only (each block is in the program once)
-        r = jax.lax.cond(i > 0, lambda q: _refit_cameras(q, tracks, w), lambda q: q, r)
-        return _refit_points(r, tracks, mask, weights)
+    def refit_points(p):
+        return _refit_points(p, tracks, mask, weights)
 
-    out = jax.lax.fori_loop(0, rounds + 1, sweep, rec)
+    def sweep(_, p):
+        return refit_points(_refit_cameras(p, tracks, w))
+
+    out = jax.lax.fori_loop(0, rounds, sweep, refit_points(pair))
+    out = jax.vmap(_finish)(out, pair)
+    first, *second = (jax.tree_util.tree_map(lambda x, i=i: x[i], out) for i in range(len(members)))
+    return dataclasses.replace(first, mirror=second[0] if second else None)
+
+
+def _finish(out: Reconstruction, rec: Reconstruction) -> Reconstruction:
+    """M, T and the depths of the polished ``out`` from its cameras; ``rec`` where ``out`` is not finite."""
     J, c = _affine_maps(out.rotations, out.positions, rec.model)
     F = J.shape[0]
     M = jnp.concatenate([J[:, 0], J[:, 1]], axis=0)
@@ -184,40 +295,43 @@ def _polish_one(rec: Reconstruction, tracks, mask, weights, rounds: int) -> Reco
     return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), out, rec)
 
 
-def _refit_points(rec: Reconstruction, tracks, mask, weights) -> Reconstruction:
-    """``rec`` with the points re-fitted to its cameras on the observed entries (its mirror untouched).
+def _refit_points(pair: Reconstruction, tracks, mask, weights) -> Reconstruction:
+    """``pair`` with the points re-fitted to its cameras on the observed entries (mirrors untouched).
 
-    The metric step turns the affine motion M̂A into cameras of the model (orthonormal rows, eqs. 33-34 /
-    47-48), which do not reproduce M̂A exactly; the affine points Ŝ were fitted to M̂A, not to them. With
-    the cameras fixed, every one of the four affine models projects a point by an affine map (about the
+    ``pair`` holds reconstructions stacked on a leading axis B (as in :func:`_refit_cameras`). The metric
+    step turns the affine motion M̂A into cameras of the model (orthonormal rows, eqs. 33-34 / 47-48),
+    which do not reproduce M̂A exactly; the affine points Ŝ were fitted to M̂A, not to them. With the
+    cameras fixed, every one of the four affine models projects a point by an affine map (about the
     points' centroid, the origin), so the best points for those cameras are a ``3 x 3`` weighted linear
     least-squares solve per point, here under the constraint that their centroid stays at the origin (the
     gauge, and the reference point of the paraperspective projection). Points seen in fewer than two
     frames, which this does not determine, keep their values. On the dinosaur (77% missing) this alone
     lowers the paraperspective reprojection RMS from 2.08 px to 1.70 px.
     """
-    dtype = rec.points.dtype
-    J, c = _affine_maps(rec.rotations, rec.positions, rec.model)
+    dtype = pair.points.dtype
+    B, P = pair.points.shape[:2]
+    J, c = _affine_maps(pair.rotations, pair.positions, pair.model)  # (B, F, 2, 3), (B, F, 2)
     w = mask.astype(dtype) if weights is None else jnp.where(mask, weights, 0).astype(dtype)
-    obs = jnp.where(mask[..., None], tracks, 0) - c[:, None, :]
-    A = jnp.einsum("fp,fik,fil->pkl", w, J, J)  # (P, 3, 3)
-    b = jnp.einsum("fp,fik,fpi->pk", w, J, obs)  # (P, 3)
+    obs = jnp.where(mask[..., None], tracks, 0)[None] - c[:, :, None, :]  # (B, F, P, 2)
+    A = jnp.einsum("fp,bfik,bfil->bpkl", w, J, J)  # (B, P, 3, 3)
+    b = jnp.einsum("fp,bfik,bfpi->bpk", w, J, obs)  # (B, P, 3)
     seen = jnp.sum(w > 0, axis=0) >= 2
-    eye = jnp.eye(3, dtype=dtype)
-    Ainv = spd_inverse(jnp.where(seen[:, None, None], A, eye))
-    Ainv = jnp.where(seen[:, None, None], Ainv, 0)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), (B, P, 3, 3))
+    Ainv = spd_inverse(jnp.where(seen[None, :, None, None], A, eye))
+    Ainv = jnp.where(seen[None, :, None, None], Ainv, 0)
     # Lagrange multiplier mu of sum_p s_p = 0 (the points not re-fitted count with their old values).
-    fixed = jnp.sum(jnp.where(seen[:, None], 0, rec.points), axis=0)
-    rhs = jnp.einsum("pkl,pl->k", Ainv, b) + fixed
-    mu = spd_solve(_ridge3(jnp.sum(Ainv, axis=0)), rhs[:, None])[:, 0]
-    pts = jnp.where(seen[:, None], jnp.einsum("pkl,pl->pk", Ainv, b - mu[None]), rec.points)
-    ok = jnp.all(jnp.isfinite(pts))
-    return dataclasses.replace(rec, points=jnp.where(ok, pts, rec.points))
+    fixed = jnp.sum(jnp.where(seen[None, :, None], 0, pair.points), axis=1)
+    rhs = jnp.einsum("bpkl,bpl->bk", Ainv, b) + fixed
+    mu = spd_solve(_ridge3(jnp.sum(Ainv, axis=1)), rhs[..., None])[..., 0]
+    pts = jnp.where(seen[None, :, None], jnp.einsum("bpkl,bpl->bpk", Ainv, b - mu[:, None]), pair.points)
+    ok = jnp.all(jnp.isfinite(pts), axis=(1, 2))
+    return dataclasses.replace(pair, points=jnp.where(ok[:, None, None], pts, pair.points))
 
 
 def _ridge3(S):
-    """``S + 1e-12 * trace(S) / 3 * I``: keeps the (positive semi-definite) 3 x 3 sum invertible."""
-    return S + (1e-12 * jnp.trace(S) / 3 + jnp.finfo(S.dtype).tiny) * jnp.eye(3, dtype=S.dtype)
+    """``S + 1e-12 * trace(S) / 3 * I`` for ``(B, 3, 3)`` S: keeps the (PSD) 3 x 3 sums invertible."""
+    scale = 1e-12 * jnp.trace(S, axis1=-2, axis2=-1) / 3 + jnp.finfo(S.dtype).tiny
+    return S + scale[:, None, None] * jnp.eye(3, dtype=S.dtype)[None]
 
 
 # One program per shape and option set (small ones compiled quickly: sfm_jax.runtime.jit_quick_when_small).

@@ -58,9 +58,9 @@ def depths(M: Float[Array, "2*F 3"], T: Float[Array, " 2*F"]) -> Float[Array, " 
 
 
 # Motion recovery is written on scalars: 3-vectors are tuples of three scalars and a rotation a tuple of
-# three such rows. Vmapped over frames (and scenes), every scalar becomes one contiguous array, so each
-# operation is a fully vectorized element-wise pass; with (..., 3)- and (..., 3, 3)-shaped intermediates
-# (and LAPACK 4 x 4 solves) the same algebra ran about 10x slower on XLA:CPU.
+# three such rows. Applied to the frames' (F,) arrays (and vmapped over scenes), every scalar is one
+# contiguous array, so each operation is a fully vectorized element-wise pass; with (..., 3)- and
+# (..., 3, 3)-shaped intermediates (and LAPACK 4 x 4 solves) the same algebra ran about 10x slower on XLA:CPU.
 
 
 def _dot(a, b):
@@ -169,8 +169,13 @@ def _gauss_newton_step(R, z, m, n, x, y):
     return R, z + delta[3]
 
 
-def _frame(m0, m1, m2, n0, n1, n2, x, y, z0):
-    """Motion recovery of one frame (on scalars): eqs. (35)-(39), closest orthonormals, the fit to (33)."""
+def _frames(m0, m1, m2, n0, n1, n2, x, y, z0):
+    """Motion recovery of every frame: eqs. (35)-(39), closest orthonormals, the fit to (33).
+
+    Each argument is ``(F,)``, one scalar per frame (the scalar code is element-wise); returns the
+    rotations ``(F, 3, 3)``. The Gauss-Newton loop runs on the whole ``(F,)`` arrays, outside any vmap (a
+    loop under ``vmap`` is traced again by its batching rule).
+    """
     m, n = (m0, m1, m2), (n0, n1, n2)
     dtype = jnp.result_type(m0)
     nm, nn = jnp.sqrt(_dot(m, m)), jnp.sqrt(_dot(n, n))
@@ -182,8 +187,8 @@ def _frame(m0, m1, m2, n0, n1, n2, x, y, z0):
     H = (jnp.ones((), dtype), -x, -y)  # eq. (36)
     k = _cross_rows_solve(_cross(mt, nt), mt, nt, H)  # eq. (38)
     # eq. (39) + the closest orthonormals (once per frame, so the shared (3,)-vector version is cheap here)
-    i, j = nearest_orthonormal_pair(jnp.stack(_cross(nt, k)), jnp.stack(_cross(k, mt)))
-    i, j = (i[0], i[1], i[2]), (j[0], j[1], j[2])
+    i, j = jax.vmap(nearest_orthonormal_pair)(jnp.stack(_cross(nt, k), -1), jnp.stack(_cross(k, mt), -1))
+    i, j = (i[:, 0], i[:, 1], i[:, 2]), (j[:, 0], j[:, 1], j[:, 2])
     R0 = (i, j, _cross(i, j))
 
     def step(_, carry):
@@ -191,13 +196,13 @@ def _frame(m0, m1, m2, n0, n1, n2, x, y, z0):
         return _gauss_newton_step(R, z, m, n, x, y)
 
     R, _ = jax.lax.fori_loop(0, GAUSS_NEWTON_STEPS, step, (R0, z0))
-    return jnp.stack([jnp.stack(row) for row in R])
+    return jnp.stack([jnp.stack(row, -1) for row in R], -2)
 
 
 def recover_motion(
     M: Float[Array, "2*F 3"], T: Float[Array, " 2*F"]
 ) -> tuple[Float[Array, "F 3 3"], Float[Array, " F"]]:
-    """Section 4.4's motion recovery for every frame (vmapped).
+    """Section 4.4's motion recovery for every frame (element-wise over the frames).
 
     k_f from ``G_f k_f = H_f`` (35)-(38), i_f, j_f from (39), the closest orthonormal pair, then a
     fixed-step Gauss-Newton fit of the orthonormal i_f, j_f and z_f to eq. (33).
@@ -209,5 +214,5 @@ def recover_motion(
     x, y = _split(T)
     z = depths(M, T)
     m, n = M[:F], M[F:]
-    R = jax.vmap(_frame)(m[:, 0], m[:, 1], m[:, 2], n[:, 0], n[:, 1], n[:, 2], x, y, z)
+    R = _frames(m[:, 0], m[:, 1], m[:, 2], n[:, 0], n[:, 1], n[:, 2], x, y, z)
     return R, z

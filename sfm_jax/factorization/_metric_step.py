@@ -55,12 +55,16 @@ def _row_sums(x):
     return x @ jnp.ones((x.shape[-1],), x.dtype)
 
 
-def _recover(Mhat, Shat, T, A, model: AffineModel):
-    """Motion recovery with a given A, the first-frame gauge, depths, translations; z_1 = 1."""
+def _recover(Mhat, Shat, T, A, model: AffineModel, motion=None):
+    """Motion recovery with a given A, the first-frame gauge, depths, translations; z_1 = 1.
+
+    ``motion``: the ``(R, z)`` of :func:`sfm_jax.factorization.metric.recover_motion` of ``M̂ A`` when the
+    caller has them (default: computed here).
+    """
     F = Mhat.shape[0] // 2
     M = Mhat @ A
     S = jnp.linalg.solve(A, Shat)  # S = A^{-1} Ŝ
-    R, z = metric.recover_motion(M, T, model)
+    R, z = metric.recover_motion(M, T, model) if motion is None else motion
     # Align the world with the first camera: R_f <- R_f R_1^T, s <- R_1 s, m <- m R_1^T (products
     # with K = 3 written out: small dots are slow on XLA:CPU under vmap).
     R1 = R[0]
@@ -147,12 +151,22 @@ def _from_affine_factors(
 
     J = jnp.diag(jnp.array([1.0, 1.0, -1.0], dtype))
 
-    def recover(A):
-        R, t, pts, z, M, Q = _recover(Mhat, Shat, T, A, model)
+    def recover(A, motion):
+        R, t, pts, z, M, Q = _recover(Mhat, Shat, T, A, model, motion)
         return R, t, pts, z, M, Q, _perspective_rms(pts, R, t, W, obs)
 
-    # Both members of the pair in one vmapped trace (A and A J).
-    pair = jax.vmap(recover)(jnp.stack([sol.A, sol.A @ J]))
+    # Both members of the pair in one vmapped trace (A and A J). Their motion recovery (per frame, with a
+    # loop for paraperspective) runs once on the 2F frames of both, outside the vmap (a loop under vmap is
+    # traced again by its batching rule).
+    As = jnp.stack([sol.A, sol.A @ J])
+    F = Mhat.shape[0] // 2
+    Ms = jax.vmap(lambda A: Mhat @ A)(As)  # (2, 2F, 3)
+    R2, z2 = metric.recover_motion(
+        jnp.concatenate([Ms[:, :F].reshape(2 * F, 3), Ms[:, F:].reshape(2 * F, 3)]),
+        jnp.concatenate([T[:F], T[:F], T[F:], T[F:]]),
+        model,
+    )
+    pair = jax.vmap(recover)(As, (R2.reshape(2, F, 3, 3), z2.reshape(2, F)))
     a = jax.tree_util.tree_map(lambda x: x[0], pair)
     b = jax.tree_util.tree_map(lambda x: x[1], pair)
     first_better = ~(b[-1] < a[-1])  # NaN-safe: prefer the first unless the mirror is strictly better

@@ -203,6 +203,31 @@ def test_cascade_gives_each_feature_the_steps_it_takes_alone(sequence):
         np.testing.assert_array_equal(eig, plain[1])
 
 
+def test_coarse_epsilon_saves_coarse_steps_and_keeps_the_converged_positions(sequence):
+    """Stopping coarser levels at a larger step: fewer steps there, the same optimum at full resolution."""
+    from sfm_jax.lucas_kanade import _kernels as _lk
+
+    window = 11
+    m = _lk.margin_for(window, window)
+    a, b = (_lk.level_images(jnp.asarray(sequence.images[i], jnp.float32), 2, m) for i in (0, 3))
+    pts = jnp.asarray(_corners(sequence.images[0], 120), jnp.float32)
+    kw = dict(window=window, iterations=30, epsilon=0.01, margin=m)
+    q0, _, used0 = _lk.lk_iterations_per_level(a, b, pts, **kw)
+    q1, _, used1 = _lk.lk_iterations_per_level(a, b, pts, coarse_epsilon=0.05, **kw)
+    same = _lk.lk_iterations_per_level(a, b, pts, coarse_epsilon=0.0, **kw)  # max(epsilon, 0): epsilon
+    np.testing.assert_array_equal(same[0], q0)
+    assert np.sum(used1[:-1]) < np.sum(used0[:-1])  # coarse levels (coarsest first) stop sooner
+    truth = sequence.truth(np.asarray(pts))[3]
+    e0 = np.linalg.norm(np.asarray(q0) - truth, axis=1)
+    e1 = np.linalg.norm(np.asarray(q1) - truth, axis=1)
+    good = e0 < 0.5  # converged to the true point: both stop within a few epsilon of the same optimum
+    assert good.mean() > 0.9
+    np.testing.assert_allclose(np.asarray(q1)[good], np.asarray(q0)[good], atol=0.05)
+    assert np.median(e1[good]) <= np.median(e0[good]) + 0.01
+    with pytest.raises(ValueError, match="coarse_epsilon"):
+        tracking.track(sequence.images[:2], coarse_epsilon=-1.0)
+
+
 def test_forward_backward_check_drops_features_pushed_onto_the_occluder(occluded_sequence):
     seq = occluded_sequence
     pts = _corners(seq.images[0])

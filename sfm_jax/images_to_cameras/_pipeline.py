@@ -304,6 +304,7 @@ def reconstruct_images(
     # 2. track
     say("track", 2, total)
     bar = (lambda d, t: progress("track", d, t)) if callable(progress) else bool(progress)
+    track_options = {"coarse_epsilon": None, **track_options}  # epsilon at every level, as tuned here
     tr = _tracking.track(work, progress=bar, **track_options)
     tk = tr.to_tracks(min_length=min_length)
     pix, mask = np.asarray(tk.pixels, np.float64), np.asarray(tk.mask, bool)

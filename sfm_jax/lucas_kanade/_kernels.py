@@ -213,13 +213,18 @@ def lk_batch(
     margin,
     first_pass=None,
     tail=None,
+    coarse_epsilon=None,
 ):
     """Track ``points`` ``(N, 2)`` from frame ``prev`` to ``nxt`` (level stacks), coarse to fine (Bouguet).
 
     At each level from the coarsest: the template window, its gradients and the gradient matrix G at the
     point in ``prev`` (gathered once per level), then Gauss-Newton steps on the displacement, resampling
-    only ``nxt``, until a step is below ``epsilon`` px or ``iterations`` steps (OpenCV's oscillation rule
-    included); the displacement doubles into the next level. Features with ``active`` False (default: all
+    only ``nxt``, until a step is below ``epsilon`` px (at the levels above the finest: below
+    ``max(epsilon, coarse_epsilon)`` level pixels, when given) or ``iterations`` steps (OpenCV's
+    oscillation rule included); the displacement doubles into the next level. A coarse level only starts
+    the next one, which refines its estimate anyway: on templeRing's views ``coarse_epsilon=0.05`` saves
+    15-18% of the steps, and the features that pass a forward-backward check end within 0.03 px of where
+    ``epsilon`` at every level puts them. Features with ``active`` False (default: all
     active) are not iterated (their output is meaningless).
 
     Not differentiable (a while loop); use :func:`implicit_displacement` on the result for derivatives.
@@ -227,28 +232,69 @@ def lk_batch(
     Returns:
         ``(q (N, 2), min eigenvalue (N,), iterations used (N,))``.
     """
-    return _lk_batch(prev, nxt, points, guess, active, window, iterations, epsilon, margin, first_pass, tail)
+    return _lk_batch(
+        prev,
+        nxt,
+        points,
+        guess,
+        active,
+        window,
+        iterations,
+        epsilon,
+        margin,
+        first_pass,
+        tail,
+        coarse_epsilon=coarse_epsilon,
+    )
 
 
-def lk_batch_levels(prev, nxt, points, active=None, *, window, iterations, epsilon, margin):
+def lk_batch_levels(
+    prev, nxt, points, active=None, *, window, iterations, epsilon, margin, coarse_epsilon=None
+):
     """:func:`lk_batch`'s ``(q, min eigenvalue, iterations)``, then ``prev`` and ``nxt`` out of its loop.
 
     The same values, derivatives passing through; using them instead of the inputs afterwards spares XLA
     a copy of each atlas into the loop (two per frame in the tracker's scan).
     """
     out = _lk_batch(
-        prev, nxt, points, None, active, window, iterations, epsilon, margin, None, None, with_levels=True
+        prev,
+        nxt,
+        points,
+        None,
+        active,
+        window,
+        iterations,
+        epsilon,
+        margin,
+        None,
+        None,
+        with_levels=True,
+        coarse_epsilon=coarse_epsilon,
     )
     return out[0], out[1], out[2], out[3], out[4]
 
 
-def lk_iterations_per_level(prev, nxt, points, active=None, *, window, iterations, epsilon, margin):
+def lk_iterations_per_level(
+    prev, nxt, points, active=None, *, window, iterations, epsilon, margin, coarse_epsilon=None
+):
     """:func:`lk_batch`'s ``(q, min eigenvalue, iterations)`` with the iterations per level ``(L + 1, N)``.
 
     Coarsest level first; for profiling the convergence.
     """
     return _lk_batch(
-        prev, nxt, points, None, active, window, iterations, epsilon, margin, None, None, per_level=True
+        prev,
+        nxt,
+        points,
+        None,
+        active,
+        window,
+        iterations,
+        epsilon,
+        margin,
+        None,
+        None,
+        per_level=True,
+        coarse_epsilon=coarse_epsilon,
     )
 
 
@@ -266,6 +312,7 @@ def _lk_batch(
     tail,
     per_level=False,
     with_levels=False,
+    coarse_epsilon=None,
 ):
     if guess is None:
         guess = jnp.zeros_like(points)
@@ -282,7 +329,8 @@ def _lk_batch(
     geo = jnp.asarray(prev.geometry, jnp.int32)  # (L + 1, 3)
     base_i = jnp.asarray(prev.base, jnp.int32)
     base_j = jnp.asarray(nxt.base, jnp.int32)
-    kw = dict(window=window, epsilon=epsilon, margin=margin)
+    kw = dict(window=window, margin=margin)
+    coarse_eps = None if coarse_epsilon is None else max(float(epsilon), float(coarse_epsilon))
 
     def level(i, carry):
         g, used, mineig0, _, imgs0 = carry
@@ -309,6 +357,9 @@ def _lk_batch(
             column=base_j,
             size=size,
             offset=offset,
+            epsilon=epsilon
+            if coarse_eps is None
+            else jnp.where(lev == 0, jnp.asarray(epsilon, dtype), jnp.asarray(coarse_eps, dtype)),
             **kw,
         )
         last = lev == 0

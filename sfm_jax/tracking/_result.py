@@ -44,6 +44,7 @@ class TrackOptions:
     levels: int = 3
     iterations: int = 30
     epsilon: float = 0.01
+    coarse_epsilon: float | None = 0.05
     min_eigenvalue: float = 1e-5
     fb_threshold: float | None = 1.0
     max_dissimilarity: float | None = 0.7
@@ -89,6 +90,10 @@ class TrackOptions:
         for name in ("epsilon", "min_eigenvalue"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 bad(name, "a finite number >= 0")
+        if self.coarse_epsilon is not None and not (
+            np.isfinite(self.coarse_epsilon) and self.coarse_epsilon >= 0
+        ):
+            bad("coarse_epsilon", "None or a finite number >= 0")
         if self.fb_threshold is not None and not (self.fb_threshold > 0):
             bad("fb_threshold", "None or a positive number of pixels")
         if self.max_dissimilarity is not None and not (self.max_dissimilarity > 0):

@@ -222,7 +222,13 @@ def _step(opts, target, detect, carry: _Carry, image):
     alive = carry.alive
     p = jnp.where(alive[:, None], carry.pos, 0.0)
     sg = jax.lax.stop_gradient
-    kw = dict(window=opts.window, iterations=opts.iterations, epsilon=opts.epsilon, margin=margin)
+    kw = dict(
+        window=opts.window,
+        iterations=opts.iterations,
+        epsilon=opts.epsilon,
+        margin=margin,
+        coarse_epsilon=opts.coarse_epsilon,
+    )
     if opts.fb_threshold is not None:
         q, eig, back, prev, nxt = _forward_backward(prev, nxt, sg(p), alive, (h, w), opts.min_eigenvalue, kw)
     else:

@@ -80,7 +80,8 @@ def track(
 
     Each step tracks every live feature from frame t to t + 1 coarse to fine over the pyramid (bilinear
     window sampling, Gauss-Newton on the window's gradient matrix G, at most ``iterations`` steps per
-    level, stopping when a step is below ``epsilon`` px), then applies the checks:
+    level, stopping when a step is below ``epsilon`` px at full resolution and below
+    ``max(epsilon, coarse_epsilon)`` level pixels above it), then applies the checks:
 
     * ``min_eigenvalue``: the smaller eigenvalue of G per window pixel (intensities in [0, 1]) in frame
       t; below it the feature is lost (no texture to track);
@@ -113,7 +114,8 @@ def track(
         dtype: the working dtype of float frames (default float32; float64 input arrays keep float64).
         **fields: single fields of :class:`TrackOptions`, replacing those of ``options``: ``window``
             (15, the side of the square window in pixels), ``levels`` (3, pyramid levels above full
-            resolution, OpenCV's maxLevel), ``iterations`` (30), ``epsilon`` (0.01 px), ``min_eigenvalue``
+            resolution, OpenCV's maxLevel), ``iterations`` (30), ``epsilon`` (0.01 px),
+            ``coarse_epsilon`` (0.05 px of the level; None = ``epsilon`` at every level), ``min_eigenvalue``
             (1e-5), ``fb_threshold`` (1.0 px), ``max_dissimilarity`` (0.7), ``affine_window`` (15 px;
             None = ``window``), ``affine_iterations`` (2), ``affine_every`` (1), ``max_features`` (500),
             ``quality`` (0.01), ``min_distance`` (7 px), ``block_size`` (3), ``border`` (3 px),

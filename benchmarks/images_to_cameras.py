@@ -18,6 +18,8 @@ Results: benchmarks/results/images_to_cameras.json and .md.
 Usage::
 
     python benchmarks/images_to_cameras.py [--skip-colmap] [--skip-unknown]
+
+``--skip-colmap`` keeps the COLMAP rows of the previous results file (they do not depend on sfm_jax).
 """
 
 from __future__ import annotations
@@ -126,7 +128,9 @@ def _ours(images, cams, *, focal_known: bool):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
-    parser.add_argument("--skip-colmap", action="store_true", help="only sfm_jax")
+    parser.add_argument(
+        "--skip-colmap", action="store_true", help="only sfm_jax; keep the previous COLMAP rows"
+    )
     parser.add_argument("--skip-unknown", action="store_true", help="only the K-given rows")
     args = parser.parse_args(argv)
     import jax
@@ -141,9 +145,13 @@ def main(argv=None):
     names = [c["file"] for c in meta_cams]
     rows = []
     cases = [True] if args.skip_unknown else [True, False]
+    previous = RESULTS / "images_to_cameras.json"
+    kept = json.loads(previous.read_text())["rows"] if args.skip_colmap and previous.exists() else []
     for known in cases:
         label = "K given" if known else "focal unknown"
-        if not args.skip_colmap:
+        if args.skip_colmap:
+            rows += [r for r in kept if r["pipeline"].startswith("COLMAP") and r["case"] == label]
+        else:
             for mapper in ("incremental", "global") if known else ("incremental",):
                 r = _colmap(mapper, cams, names, focal_known=known)
                 rows.append({"pipeline": f"COLMAP {mapper}", "case": label, **r})
@@ -182,6 +190,8 @@ def main(argv=None):
             f"{r['rotation_deg']:.2f} | {focal} | {comp} | {steady} |"
         )
     lines += ["", "COLMAP's steady time is extraction + matching + mapping."]
+    if args.skip_colmap and kept:
+        lines += ["The COLMAP rows are those of an earlier run of this script (not rerun with sfm_jax's)."]
     md = "\n".join(lines) + "\n"
     (RESULTS / "images_to_cameras.md").write_text(md)
     print(md)

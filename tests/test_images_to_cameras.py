@@ -191,6 +191,19 @@ def test_loop_closure_lowers_the_camera_error_on_a_full_ring():
     assert errs["closed"]["rotation_deg"] < errs["open"]["rotation_deg"]
 
 
+@pytest.mark.slow
+def test_self_calibration_recovers_the_focal_length_of_a_rendered_ring():
+    """Without intrinsics the focal length of a rendered full ring comes back within four of its reported
+    first-order standard deviations, and that deviation is small (the ring determines the focal length)."""
+    ring = tracking.turntable_sequence(24, (240, 180), step_deg=15.0, seed=1)
+    r = sj.reconstruct_images(ring.images, keypoints=False)
+    assert r.registered.all()
+    assert 0 < r.focal_std < 0.01 * ring.focal
+    assert abs(r.focal - ring.focal) < 4 * r.focal_std
+    e = tracking.camera_errors(r.rotations, r.positions, ring.rotations, ring.positions, ring.scene_size)
+    assert e["position"] < 0.03
+
+
 def _write_ring(folder, seq):
     from PIL import Image
 
@@ -291,3 +304,45 @@ def test_close_pairs_agree_with_all_distances():
     d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
     i, j = np.nonzero(np.triu(d <= 1.0, 1))
     assert {tuple(sorted(p)) for p in _close_pairs(xy, 1.0)} == set(zip(i.tolist(), j.tolist(), strict=True))
+
+
+def _look_at_ring(F, step_deg, distance):
+    """Rotations ``(F, 3, 3)`` and centres ``(F, 3)`` of cameras on a ring about the y axis (down), each
+    looking at the origin."""
+    a = np.radians(np.arange(F) * step_deg)
+    pos = np.stack([distance * np.sin(a), np.full(F, -1.0), -distance * np.cos(a)], -1)
+    z = -pos / np.linalg.norm(pos, axis=1, keepdims=True)
+    x = np.cross(np.array([0.0, 1.0, 0.0]), z)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    return np.stack([x, np.cross(z, x), z], 1), pos
+
+
+def test_the_free_focal_length_is_shared_and_recovered_within_its_sigma():
+    """Adjusting with the focal length free (one for all frames, principal point fixed) from 20% too low
+    recovers it within four first-order standard deviations, and every frame's K follows."""
+    from sfm_jax.bundle import intrinsics_covariance
+    from sfm_jax.images_to_cameras._pipeline import _State
+    from sfm_jax.images_to_cameras._reobserve import project_pixels
+
+    rng = np.random.default_rng(0)
+    F, P, f_true, pp = 18, 400, 500.0, (159.5, 119.5)
+    R, pos = _look_at_ring(F, 20.0, 6.0)
+    S = rng.uniform(-1.0, 1.0, (P, 3))
+    K = np.broadcast_to(np.array([[f_true, 0, pp[0]], [0, f_true, pp[1]], [0, 0, 1.0]]), (F, 3, 3))
+    px, z = project_pixels(K, R, pos, S)
+    assert np.all(z > 0)
+    # short tracks around the closed ring (6 consecutive frames each), as a tracker gives
+    start = rng.integers(0, F, P)
+    mask = ((np.arange(F)[:, None] - start[None]) % F) < 6
+    pix = np.where(mask[..., None], px + 0.3 * rng.standard_normal(px.shape), np.nan)
+    K0 = K.copy()
+    K0[:, 0, 0] = K0[:, 1, 1] = 0.8 * f_true
+    st = _State(pix, mask, K0, R, pos, S)
+    res = st.solve_focal("huber")
+    cov = intrinsics_covariance(res.problem, shared_intrinsics=True, fixed=("cx", "cy"))
+    f_hat, sigma = float(np.asarray(cov.values)[0]), float(np.asarray(cov.std)[0])
+    assert 0 < sigma < 0.01 * f_true
+    assert abs(f_hat - f_true) < 4 * sigma
+    np.testing.assert_allclose(st.K[:, 0, 0], f_hat, rtol=1e-12)
+    np.testing.assert_allclose(st.K[:, 1, 1], f_hat, rtol=1e-12)
+    np.testing.assert_allclose(st.K[:, :2, 2], np.broadcast_to(pp, (F, 2)), rtol=1e-12)

@@ -33,7 +33,7 @@ from .. import bundle as _bundle
 from .. import calibration as _calibration
 from .. import io as _io
 from .. import tracking as _tracking
-from .._results import RESULTS, result_name
+from .._results import RESULTS, raise_if_failed, result_name
 from ..bundle import bundle_adjust
 from ..robust import reconstruct_robust
 from ._keypoints import reference_frames, refine_keypoints
@@ -41,7 +41,11 @@ from ._order import order_by_similarity, sequence_breaks
 from ._patches import frame_stacks
 from ._reobserve import merge_tracks, project_pixels, reobserve
 
-__all__ = ["ImageReconstruction", "StageStats", "reconstruct_images"]
+__all__ = ["ImageReconstruction", "StageStats", "reconstruct_images", "DISTORTION_MIN_GAIN"]
+
+DISTORTION_MIN_GAIN = 0.01
+"""Self-calibration keeps the radial ``k1`` only when it lowers the final RMS reprojection error by at least
+this fraction (and lies more than three standard deviations from 0)."""
 
 
 class StageStats(eqx.Module):
@@ -198,11 +202,20 @@ class _State:
         out = res.problem
         R, pos, S = (np.asarray(a) for a in (out.rotations, out.positions, out.points))
         ok = np.isfinite(R).all() and np.isfinite(pos).all() and np.isfinite(S).all()
-        if ok:
+        f = float(np.asarray(out.intrinsics)[0]) if model != "normalized" else 1.0
+        if ok and np.isfinite(f) and f > 0:
             self.R, self.pos = R, pos
             self.S = self.S.copy()
             self.S[cols] = S
+            if model != "normalized":  # the shared focal length (principal point fixed)
+                self.K = self.K.copy()
+                self.K[:, 0, 0] = self.K[:, 1, 1] = f
         return res
+
+    def solve_focal(self, loss, *, throw=False):
+        """Adjust with the shared focal length free (pinhole, principal point fixed); ``self.K`` follows."""
+        intr = np.array([self.K[0, 0, 0], self.K[0, 0, 2], self.K[0, 1, 2]])
+        return self.solve(loss, model="pinhole", intrinsics=intr, fixed=("cx", "cy"), throw=throw)
 
 
 def reconstruct_images(
@@ -216,6 +229,7 @@ def reconstruct_images(
     keypoints: bool = True,
     min_length: int = 3,
     prune_px: float = 2.0,
+    final_prune_px: Sequence[float] = (1.0, 0.8),
     min_observations: int = 12,
     throw: bool = False,
     **track_options,
@@ -240,6 +254,10 @@ def reconstruct_images(
         min_length: tracks observed in fewer frames are dropped after tracking.
         prune_px: observations farther than this (pixels) from their reprojection are dropped after each
             adjustment.
+        final_prune_px: after the final adjustment, the observations farther than each of these (pixels,
+            in turn) from their reprojection are dropped and the adjustment repeated (a trimmed robust
+            fit: the last limit is about twice the reprojection RMS per coordinate of well-tracked
+            features); ``()`` for one adjustment.
         min_observations: frames with fewer tracked observations are not registered.
         throw: raise when the final bundle adjustment is not successful (refine's meaning); frames that
             cannot be registered never raise: see :attr:`ImageReconstruction.registered`.
@@ -257,6 +275,11 @@ def reconstruct_images(
     if isinstance(reobserve_rounds, bool) or not isinstance(reobserve_rounds, int) or reobserve_rounds < 0:
         raise ValueError(
             f"`reconstruct_images(reobserve_rounds=...)` must be an integer >= 0; got {reobserve_rounds!r}"
+        )
+    final_prune_px = tuple(final_prune_px)
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in final_prune_px):
+        raise ValueError(
+            f"`reconstruct_images(final_prune_px=...)` must be positive pixel limits; got {final_prune_px!r}"
         )
     if isinstance(images, (str, os.PathLike)) or (
         isinstance(images, (list, tuple)) and images and isinstance(images[0], (str, os.PathLike))
@@ -323,7 +346,7 @@ def reconstruct_images(
     pix, mask = pix[sub], mask[sub]
     # 3. reconstruct
     say("reconstruct", 3, total)
-    focal, focal_std, k1, est_determined = float("nan"), 0.0, 0.0, True
+    focal, focal_std, k1, est_determined, est_message = float("nan"), 0.0, 0.0, True, ""
     pp = ((W - 1) / 2.0, (H - 1) / 2.0)
     if K_in is None:
         est = _calibration.estimate_focal(
@@ -337,9 +360,7 @@ def reconstruct_images(
             ),
             principal_point=pp,
         )
-        focal, est_determined = est.focal, est.determined
-        if not est.determined:
-            messages.append(est.message)
+        focal, est_determined, est_message = est.focal, est.determined, est.message
         Kw = np.broadcast_to(np.array([[focal, 0, pp[0]], [0, focal, pp[1]], [0, 0, 1.0]]), (F, 3, 3)).copy()
     else:
         Kw = np.stack([_turn_K(K_in[f], W, H) if turned[f] else K_in[f] for f in perm])
@@ -351,9 +372,25 @@ def reconstruct_images(
     mask = mask & keep[None]
     st = _State(pix, mask, K, np.asarray(rec.rotations), np.asarray(rec.positions), np.asarray(rec.points))
     st.prune(prune_px)
-    res = st.solve(loss)
+    # without intrinsics the focal length is free in every adjustment from here on, so that the
+    # re-observation searches where the current cameras project (a focal length held at a poor first
+    # estimate would accept observations that fit it, and the final adjustment could not leave it)
+    free_focal = False
+    if K_in is None:
+        res = st.solve_focal(loss)
+        cov = _bundle.intrinsics_covariance(res.problem, shared_intrinsics=True, fixed=("cx", "cy"))
+        f1, s1 = float(np.asarray(cov.values)[0]), float(np.asarray(cov.std)[0])
+        free_focal = bool(np.isfinite(f1) and f1 > 0 and s1 < _calibration.DETERMINED_RELATIVE_STD * f1)
+        if not free_focal:  # not determined: back to the first estimate, held fixed
+            st.K = K.copy()
+            res = st.solve(loss)
+    else:
+        res = st.solve(loss)
     st.prune(prune_px)
-    stage("reconstruct", st, f"{int(np.sum(np.asarray(rob.rejected)))} tracks rejected")
+    note = f"{int(np.sum(np.asarray(rob.rejected)))} tracks rejected"
+    if free_focal:
+        note += f"; focal {focal:.1f} -> {float(st.K[0, 0, 0]):.1f} px"
+    stage("reconstruct", st, note)
     # 4. reobserve
     margin = 24
     stacks = frame_stacks(work[sub], margin)
@@ -369,7 +406,7 @@ def reconstruct_images(
         merged_total += merged
         if added == 0 and merged == 0:
             break
-        res = st.solve(loss)
+        res = st.solve_focal(loss) if free_focal else st.solve(loss)
         st.prune(prune_px)
     if reobserve_rounds:
         stage("reobserve", st, f"{added_total} observations added, {merged_total} tracks merged")
@@ -384,40 +421,39 @@ def reconstruct_images(
             st,
             f"{kr.moved} observations moved (median {kr.median_shift:.2f} px), {kr.kept} kept",
         )
-    # 6. bundle
+    # 6. bundle: adjust, then drop the observations beyond each limit of final_prune_px and adjust again
     say("bundle", 6, total)
-    calibrate = K_in is None and est_determined
-    if K_in is None and not calibrate:  # the focal length stays at the documented fallback
-        res = st.solve(loss, throw=throw)
+    adjust = st.solve_focal if free_focal else st.solve
+    for k, lim in enumerate((None, *final_prune_px)):
+        if lim is not None:
+            st.prune(lim)
+        res = adjust(loss, throw=throw and k == len(final_prune_px))
+    if K_in is None and not free_focal:  # the focal length stays at the first estimate
+        if not est_determined:
+            messages.append(est_message)
     elif K_in is None:
+        cov = _bundle.intrinsics_covariance(res.problem, shared_intrinsics=True, fixed=("cx", "cy"))
+        focal, focal_std = float(np.asarray(cov.values)[0]), float(np.asarray(cov.std)[0])
+        # k1 where the data support it: significant, and lowering the RMS error noticeably (a k1 that
+        # only trades off against the focal length, as it does in a narrow field of view, is not kept)
+        trial = _State(st.pix, st.mask, st.K, st.R, st.pos, st.S)
         intr = np.array([focal, pp[0], pp[1], 0.0, 0.0])
-        st.K = K
-        res = st.solve(loss, model="radial", intrinsics=intr, fixed=("cx", "cy", "k2"))
-        cov = _bundle.intrinsics_covariance(res.problem, shared_intrinsics=True, fixed=("cx", "cy", "k2"))
-        f_hat, k1_hat = (float(v) for v in np.asarray(cov.values))
-        f_std, k1_std = (float(v) for v in np.asarray(cov.std))
-        if not abs(k1_hat) > 3 * k1_std:  # k1 not supported by the data: the pinhole model
-            res = st.solve(loss, model="pinhole", intrinsics=intr[:3], fixed=("cx", "cy"), throw=throw)
-            cov = _bundle.intrinsics_covariance(res.problem, shared_intrinsics=True, fixed=("cx", "cy"))
-            f_hat, f_std, k1_hat = float(np.asarray(cov.values)[0]), float(np.asarray(cov.std)[0]), 0.0
-        elif throw:
-            res = st.solve(
-                loss,
-                model="radial",
-                intrinsics=np.asarray(res.problem.intrinsics),
-                fixed=("cx", "cy", "k2"),
-                throw=True,
-            )
-        focal, focal_std, k1 = f_hat, f_std, k1_hat
+        res_r = trial.solve(loss, model="radial", intrinsics=intr, fixed=("cx", "cy", "k2"))
+        cov_r = _bundle.intrinsics_covariance(res_r.problem, shared_intrinsics=True, fixed=("cx", "cy", "k2"))
+        f_r, k1_r = (float(v) for v in np.asarray(cov_r.values))
+        fs_r, k1_std = (float(v) for v in np.asarray(cov_r.std))
+        gain = 1.0 - float(res_r.stats.rms) / float(res.stats.rms)
+        if abs(k1_r) > 3 * k1_std and gain >= DISTORTION_MIN_GAIN:
+            if throw:
+                raise_if_failed(res_r, res_r.result, True, where="reconstruct_images")
+            st, res, focal, focal_std, k1 = trial, res_r, f_r, fs_r, k1_r
+            messages.append(f"radial distortion k1 = {k1:.4g} +/- {k1_std:.2g} (not applied to .intrinsics)")
         Kf = np.array([[focal, 0, pp[0]], [0, focal, pp[1]], [0, 0, 1.0]])
         st.K = np.broadcast_to(Kf, K.shape).copy()
         Kw = np.broadcast_to(Kf, (F, 3, 3)).copy()
-        if k1:
-            messages.append(f"radial distortion k1 = {k1:.4g} +/- {k1_std:.2g} (not applied to .intrinsics)")
     else:
-        res = st.solve(loss, throw=throw)
         focal = float(np.mean(K_in[:, 0, 0]))
-    st.prune(prune_px)
+    st.prune(final_prune_px[-1] if final_prune_px else prune_px)
     stage("bundle", st, f"{int(res.stats.num_steps)} LM steps")
     # back to the input frames
     registered = np.zeros(F, bool)

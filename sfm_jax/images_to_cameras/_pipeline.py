@@ -6,14 +6,16 @@ Stages (each timed and counted in :attr:`ImageReconstruction.stages`):
 2. ``track``: :func:`sfm_jax.tracking.track` (pyramidal KLT, forward-backward and affine checks);
 3. ``reconstruct``: :func:`sfm_jax.reconstruct_robust` on the tracks normalised by ``K^-1`` per frame
    (missing-data factorization, rejection and perspective refinement; Poelman & Kanade 1997, section 7);
-   without intrinsics, one focal length is first estimated by :func:`sfm_jax.calibration.estimate_focal`;
+   without intrinsics, one focal length is first estimated by :func:`sfm_jax.calibration.estimate_focal`
+   and is free (shared, principal point fixed) in every adjustment from here on;
 4. ``reobserve``: loop closure by guided re-observation and track merging (:mod:`._reobserve`), each
    round followed by :func:`sfm_jax.bundle_adjust`, until a round adds nothing;
 5. ``keypoints``: multi-view keypoint refinement against each track's own mean window (:mod:`._keypoints`;
    Lindenberger et al., ICCV 2021, section 3.2);
-6. ``bundle``: the final robust :func:`sfm_jax.bundle_adjust` over every observation; without intrinsics
-   the shared focal length (and ``k1`` where the data determine it) is refined, with its first-order
-   standard deviation from :func:`sfm_jax.bundle.intrinsics_covariance`.
+6. ``bundle``: the final robust :func:`sfm_jax.bundle_adjust` over every observation, repeated after
+   dropping the observations beyond each limit of ``final_prune_px``; without intrinsics the shared focal
+   length (and ``k1`` where the data support it, :data:`DISTORTION_MIN_GAIN`) is refined, with its
+   first-order standard deviation from :func:`sfm_jax.bundle.intrinsics_covariance`.
 """
 
 from __future__ import annotations

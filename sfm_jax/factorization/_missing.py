@@ -22,7 +22,7 @@ from ..camera import _project_one
 from ..lowrank import NUM_STARTS
 from ..reconstruction import Reconstruction
 from ..rotations import rotation_from_axis_angle
-from ..runtime import jit_quick_when_small
+from ..runtime import jit_quick_when_small, scoped_blas_threads
 from ._metric_step import _all_finite, _from_affine_factors
 
 __all__ = ["POLISH_ROUNDS"]
@@ -57,7 +57,8 @@ def _factorize_missing(tracks, mask, weights, model, rank_rtol, unique_rtol, psd
         psd_rtol=psd_rtol,
     )
     if xp is np:
-        return _missing_jit(*args, **static)
+        with scoped_blas_threads():  # one OpenBLAS thread for the Cholesky solves, restored after
+            return jax.block_until_ready(_missing_jit(*args, **static))
     return _missing_program(*args, **static)
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Bool, Float, PRNGKeyArray
 
 from .._results import RESULTS
-from ..runtime import jit_quick_when_small, use_default_compilation_cache
+from ..runtime import jit_quick_when_small, scoped_blas_threads, use_default_compilation_cache
 from . import _rowvp
 from ._prepare import _check_int, _check_options, _groups, _prepare
 from ._rowvp import _Problem
@@ -171,6 +171,7 @@ def _balanced(Q, V):
     return (Q @ Zt.T) * root[None, :], Y * root[None, :], s
 
 
+@scoped_blas_threads()
 def low_rank(
     W: Float[ArrayLike, "m n"],
     mask: Bool[ArrayLike, "m n"] | None,
@@ -259,11 +260,13 @@ def low_rank(
     Dg, group = _groups(D)
     prob = _Problem(Wc=Wc, D=D, C=np.zeros((n, 0), W.dtype), Dg=Dg, group=group)
     opts = _options(W, max_steps, rtol, damping, max_trials)
-    return _low_rank_jit(
+    res = _low_rank_jit(
         prob, obs, W, _key_arg(key), opts, r=rank, num_starts=num_starts, vmap_starts=bool(vmap_starts)
     )
+    return jax.block_until_ready(res)  # the solve runs inside the BLAS-thread scope (no-op on tracers)
 
 
+@scoped_blas_threads()
 def affine_low_rank(
     W: Float[ArrayLike, "m n"],
     mask: Bool[ArrayLike, "m n"] | None,
@@ -321,7 +324,8 @@ def affine_low_rank(
     prob, obs, W, seed, opts = _affine_setup(
         "affine_low_rank", W, mask, weights, key, num_starts, max_steps, rtol, damping, max_trials
     )
-    return _affine_jit(prob, obs, W, seed, opts, num_starts=num_starts, vmap_starts=bool(vmap_starts))
+    res = _affine_jit(prob, obs, W, seed, opts, num_starts=num_starts, vmap_starts=bool(vmap_starts))
+    return jax.block_until_ready(res)  # the solve runs inside the BLAS-thread scope (no-op on tracers)
 
 
 def _affine_setup(

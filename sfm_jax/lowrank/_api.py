@@ -13,7 +13,7 @@ from jaxtyping import ArrayLike, Bool, Float, PRNGKeyArray
 from .._results import RESULTS
 from ..runtime import jit_quick_when_small, scoped_blas_threads, use_default_compilation_cache
 from . import _rowvp
-from ._prepare import _check_int, _check_options, _groups, _prepare
+from ._prepare import _check_int, _check_options, _groups, _pairs, _prepare
 from ._rowvp import _Problem
 from ._types import AffineLowRankResult, LowRankResult
 
@@ -258,7 +258,8 @@ def low_rank(
     W, D, Wc, obs = _prepare(fn, W0, mask, weights, 1, 1)
     n = W.shape[1]
     Dg, group = _groups(D)
-    prob = _Problem(Wc=Wc, D=D, C=np.zeros((n, 0), W.dtype), Dg=Dg, group=group)
+    pairs, inv = _pairs(Dg, group)
+    prob = _Problem(Wc=Wc, D=D, C=np.zeros((n, 0), W.dtype), Dg=Dg, group=group, pairs=pairs, inv=inv)
     opts = _options(W, max_steps, rtol, damping, max_trials)
     res = _low_rank_jit(
         prob, obs, W, _key_arg(key), opts, r=rank, num_starts=num_starts, vmap_starts=bool(vmap_starts)
@@ -345,6 +346,7 @@ def _affine_setup(
     W, D, Wc, obs = _prepare(fn, W, mask, weights, 4, 4)
     n = W.shape[1]
     Dg, group = _groups(D)
+    pairs, inv = _pairs(Dg, group)
     xp = np if isinstance(D, np.ndarray) else jnp
-    prob = _Problem(Wc=Wc, D=D, C=xp.ones((n, 1), W.dtype), Dg=Dg, group=group)
+    prob = _Problem(Wc=Wc, D=D, C=xp.ones((n, 1), W.dtype), Dg=Dg, group=group, pairs=pairs, inv=inv)
     return prob, obs, W, _key_arg(key), _options(W, max_steps, rtol, damping, max_trials)

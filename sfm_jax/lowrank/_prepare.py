@@ -103,3 +103,45 @@ def _check_options(fn, num_starts, max_steps, max_trials, damping, side=None):
         raise ValueError(f"`{fn}(damping=...)` must be a number > 0; got {damping!r}")
     if side is not None and side not in ("auto", "columns", "rows"):
         raise ValueError(f"`{fn}(side=...)` must be 'auto', 'rows' or 'columns'; got {side!r}")
+
+
+_PAIR_BUCKETS: dict = {}
+"""Per problem shape ``(m, n, dtype)``, the largest padded number of row pairs used so far."""
+
+
+def _pairs(Dg, group):
+    """Row pairs ``i <= j`` that share an observed column, and where each ``(i, j)`` block of K comes from.
+
+    The cross term of the RW2 matrix, ``Σ_g P_g ⊗ V2_g``, has a nonzero ``(i, j)`` block only where rows i
+    and j are both observed in some column (``_rowvp._cross``); on real tracks most row pairs are not
+    (templeRing's SIFT tracks, 94 rows: 2,957 of the 4,465 pairs ``i <= j``). Returns ``pairs`` ``(2, Np)``
+    int32 (the rows ``i``, ``j`` of each pair) and ``inv`` ``(m * m,)`` int32: for a block ``(i, j)`` its
+    pair's index when ``i <= j``, ``Np`` plus it when ``i > j`` (the transposed block), ``2 Np`` when no
+    column observes both rows (a zero block). Np is padded (pairs ``(0, 0)`` that no block refers to) to a
+    multiple of 64, at most ``m (m + 1) / 2`` and never below the padding used before for a problem of
+    the same shape, so that re-solves with fewer observations reuse one compiled solver. Traced patterns
+    give every pair.
+    """
+    G, m = Dg.shape
+    if is_concrete(Dg) and is_concrete(group):
+        Dn = np.asarray(Dg)
+        used = np.zeros(G, bool)
+        used[np.asarray(group)] = True
+        nz = ((Dn != 0) & used[:, None]).astype(np.float64)
+        iu, ju = np.nonzero(np.triu(nz.T @ nz) > 0)
+        key = (m, int(np.asarray(group).shape[0]), str(Dn.dtype))
+        total = m * (m + 1) // 2
+        size = max(min(total, -(-iu.size // 64) * 64), _PAIR_BUCKETS.get(key, 0))
+        _PAIR_BUCKETS[key] = size
+        pad = size - iu.size
+        iu = np.concatenate([iu, np.zeros(pad, iu.dtype)])
+        ju = np.concatenate([ju, np.zeros(pad, ju.dtype)])
+        count = iu.size - pad
+    else:
+        iu, ju = np.triu_indices(m)
+        count = size = iu.size
+    inv = np.full((m, m), 2 * size, np.int64)
+    idx = np.arange(count)
+    inv[ju[:count], iu[:count]] = size + idx
+    inv[iu[:count], ju[:count]] = idx  # after the transposed ones: the diagonal blocks are i <= j
+    return np.stack([iu, ju]).astype(np.int32), inv.reshape(-1).astype(np.int32)

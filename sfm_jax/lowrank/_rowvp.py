@@ -13,7 +13,10 @@ in ``vec(Ũ)`` (row-major, index ``i (r + q) + k``) is the RW2 one,
 plus the projection constraint ``s · U Uᵀ ⊗ I_{r+q}`` (s: the mean diagonal of K at the start), which gives
 the gauge directions ``U X`` and ``T + U B`` (which leave the cost alone) curvature without touching the
 others. It is formed once per iteration (an ``m (r + q)`` square matrix); each trial is one Cholesky solve
-of ``K + lam I``.
+of ``K + lam I``. The cross term is summed only over the row pairs that share an observed column (found
+once on the host, ``_prepare._pairs``), as two matrix products; while the ridge continuation runs those
+products are float32 (for float64 problems), after it float64, so that the last steps and the stop use
+the float64 matrix.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ class _Problem(eqx.Module):
     C: jax.Array | np.ndarray  # (n, q) fixed columns of V (q = 0 for low_rank; the ones column for affine)
     Dg: jax.Array | np.ndarray  # (G, m) the distinct weight patterns of the columns
     group: jax.Array | np.ndarray  # (n,) int, pattern index of each column
+    pairs: jax.Array | np.ndarray  # (2, Np) int, row pairs i <= j observed together (_prepare._pairs)
+    inv: jax.Array | np.ndarray  # (m * m,) int, the pair (or its transpose, or none) of each block of K
 
 
 # Why a start stopped (the `stop` of the solver state): 0 still running, then these.
@@ -105,12 +110,39 @@ def _eliminate(prob: _Problem, Ut, mu):
     return V, R, cost, Cinv
 
 
-def _linearize(prob: _Problem, Ut, V, R, L, pscale):
+def _pair_weights(prob: _Problem, dtype):
+    """``w[p, g] = d_gi d_gj`` for each row pair ``p = (i, j)`` and column pattern g ``(Np, G)``."""
+    Dt = prob.Dg.T.astype(dtype)
+    return Dt[prob.pairs[0]] * Dt[prob.pairs[1]]
+
+
+def _cross(prob: _Problem, U, Cinv, V2, w):
+    """The cross term ``Σ_g P_g ⊗ V2_g`` of the RW2 matrix as ``(m, r, m, r)``, in the dtype of ``w``.
+
+    ``P_g[i, j] = d_gi d_gj u_iᵀ C_g⁻¹ u_j``, so each row pair's block is
+    ``Σ_g w[p, g] <u_i u_jᵀ, C_g⁻¹> V2_g``: two matrix products over the row pairs that share an
+    observed column (``prob.pairs``, found once on the host), the other blocks zero, the lower triangle
+    the transposes. On templeRing's SIFT tracks (94 rows, 2,000 patterns) that is 2,957 pairs instead of
+    the 2,000 dense ``94 x 94`` P_g.
+    """
+    m, r = U.shape[0], V2.shape[-1]
+    G = V2.shape[0]
+    dtype = w.dtype
+    iu, ju = prob.pairs[0], prob.pairs[1]
+    O = (U[iu][:, :, None] * U[ju][:, None, :]).reshape(iu.shape[0], -1).astype(dtype)  # (Np, (r-q)²)
+    S = w * (O @ Cinv.reshape(G, -1).astype(dtype).T)  # (Np, G)
+    Kp = (S @ V2.reshape(G, r * r).astype(dtype)).reshape(-1, r, r).astype(U.dtype)
+    blocks = jnp.concatenate([Kp, jnp.swapaxes(Kp, 1, 2), jnp.zeros((1, r, r), U.dtype)])
+    return blocks[prob.inv].reshape(m, m, r, r).transpose(0, 2, 1, 3)
+
+
+def _linearize(prob: _Problem, Ut, V, R, L, pscale, w, w_low=None, low: jax.Array | bool = False):
     """The gradient ``(D ∘ R) Ṽ`` (m, r + q) and the RW2 matrix K with the projection constraint.
 
-    K ``(m (r + q), m (r + q))`` is assembled as a dense ``[i, a, j, b]`` array in one contraction over the
-    patterns plus two broadcast terms (no scatter, no transpose: measured 3.7x faster than scattering the
-    blocks).
+    K ``(m (r + q), m (r + q))`` is assembled as a dense ``[i, a, j, b]`` array: the row blocks and the
+    projection constraint broadcast, the cross term over the row pairs that share a column
+    (:func:`_cross`) with the pair weights ``w`` of :func:`_pair_weights`, or with ``w_low`` (float32
+    products) where ``low`` is true. The gradient is always in the dtype of the iterate.
     """
     U = _split(prob, Ut)[0]
     V = jnp.concatenate([V, prob.C], axis=1)  # Ṽ = [V, C]
@@ -122,11 +154,11 @@ def _linearize(prob: _Problem, Ut, V, R, L, pscale):
     eye = jnp.eye(r, dtype=dtype)
     VV = V[:, :, None] * V[:, None, :]  # (n, r, r)
     A = (prob.D @ VV.reshape(n, r * r)).reshape(m, r, r)  # row blocks Σ_j d_ij v_j v_jᵀ
-    DU = prob.Dg[:, :, None] * U[None]  # (G, m, r - q)
-    Cinv = L  # (G, r - q, r - q), from _eliminate
-    P = jnp.einsum("gik,gjk->gij", jnp.einsum("gik,gkl->gil", DU, Cinv), DU)  # (G, m, m)
     V2 = jax.ops.segment_sum(VV, prob.group, num_segments=G)  # (G, r, r)
-    K = -jnp.einsum("gij,gab->iajb", P, V2)
+    if w_low is None:
+        K = -_cross(prob, U, L, V2, w)
+    else:
+        K = -jax.lax.cond(low, lambda: _cross(prob, U, L, V2, w_low), lambda: _cross(prob, U, L, V2, w))
     K = K + jnp.eye(m, dtype=dtype)[:, None, :, None] * A[:, :, None, :]
     K = K + pscale * (U @ U.T)[:, None, :, None] * eye[None, :, None, :]
     return grad, K.reshape(m * r, m * r)
@@ -181,7 +213,11 @@ def _solve(
     zero = jnp.asarray(0, jnp.int32)
     mu = mu_at(zero)
     V, R, cost, L = _eliminate(prob, U, mu)
-    grad, K = _linearize(prob, U, V, R, L, jnp.asarray(0, dtype))
+    # float32 products for the cross term while the continuation runs (mu > 0), float64 after: the
+    # float32 matrix alone left most starts short of the optimum at max_steps (templeRing's SIFT tracks)
+    w = _pair_weights(prob, dtype)
+    w_low = _pair_weights(prob, jnp.float32) if dtype == jnp.float64 else None
+    grad, K = _linearize(prob, U, V, R, L, jnp.asarray(0, dtype), w, w_low, mu > 0)
     hscale = jnp.maximum(jnp.trace(K) / (m * r), jnp.finfo(dtype).tiny)
     Uo = _split(prob, U)[0]
     K = K + proj * hscale * jnp.kron(Uo @ Uo.T, jnp.eye(r, dtype=dtype))
@@ -215,7 +251,7 @@ def _solve(
             V_n, R_n, cost_n, L_n = jax.lax.cond(
                 mu_n != s.mu, lambda _: _eliminate(prob, U_n, mu_n), lambda _: (V_t, R_t, cost_t, L_t), None
             )
-            g_n, K_n = _linearize(prob, U_n, V_n, R_n, L_n, proj * hscale)
+            g_n, K_n = _linearize(prob, U_n, V_n, R_n, L_n, proj * hscale, w, w_low, mu_n > 0)
             return V_n, R_n, cost_n, L_n, g_n, K_n
 
         V_n, R_n, cost_n, L_n, grad_n, K_n = jax.lax.cond(

@@ -391,8 +391,49 @@ def test_side_rows_is_the_transpose():
     np.testing.assert_allclose(c.cost.min(), a.cost.min(), rtol=1e-8)
     np.testing.assert_allclose(c.U @ c.V.T, a.U @ a.V.T, atol=1e-6)
     with pytest.raises(ValueError, match=r"low_rank\(side=\.\.\.\)"):
-        low_rank(W, mask, 2, side="both")
+        low_rank(W, mask, 2, side="both")  # pyright: ignore[reportArgumentType]
     with pytest.raises(ValueError, match=r"low_rank\(damping=\.\.\.\)"):
         low_rank(W, mask, 2, damping=0.0)
     with pytest.raises(ValueError, match=r"low_rank\(max_trials=\.\.\.\)"):
         low_rank(W, mask, 2, max_trials=0)
+
+
+@pytest.mark.parametrize("low", [False, True])
+def test_rw2_matrix_over_row_pairs_matches_its_definition(low):
+    """K from the row pairs (host-analysed) equals blockdiag(Σ d v vᵀ) − Σ_j P_j ⊗ ṽ_j ṽ_jᵀ + s U Uᵀ ⊗ I.
+
+    The independent computation forms every column's ``P_j = D_j U (Uᵀ D_j U)⁻¹ Uᵀ D_j`` densely in NumPy;
+    the float32 products (``low``) agree to float32 rounding of the cross term.
+    """
+    from sfm_jax.lowrank._api import _affine_setup
+    from sfm_jax.lowrank._rowvp import _eliminate, _linearize, _pair_weights, _retract
+
+    rng = np.random.default_rng(3)
+    m, n = 12, 40
+    W = rng.normal(size=(m, n))
+    mask = band_mask(m, n, 0.6, rng, 4) & (rng.random((m, n)) > 0.1)
+    mask[:, rng.integers(0, n, 3)] = False  # columns never observed
+    weights = rng.uniform(0.5, 2.0, size=(m, n))
+    prob, _, _, _, _ = _affine_setup("affine_low_rank", W, mask, weights)
+    assert prob.pairs.shape[1] < m * (m + 1) // 2 + 64  # padded to a multiple of 64 at most that
+    Ut = _retract(prob, jnp.asarray(rng.normal(size=(m, 4))))
+    V, R, _, Cinv = _eliminate(prob, Ut, jnp.asarray(0.0))
+    w = _pair_weights(prob, jnp.float32 if low else jnp.float64)
+    grad, K = _linearize(prob, Ut, V, R, Cinv, jnp.asarray(0.5), w)
+    U, Vt = np.asarray(Ut[:, :3]), np.concatenate([np.asarray(V), np.ones((n, 1))], axis=1)
+    D = np.where(mask, weights, 0.0)
+    ref = np.zeros((m, 4, m, 4))
+    for j in range(n):
+        if not D[:, j].any():
+            continue
+        DU = D[:, j, None] * U
+        P = DU @ np.linalg.inv(U.T @ DU) @ DU.T
+        vv = np.outer(Vt[j], Vt[j])
+        ref -= P[:, None, :, None] * vv[None, :, None, :]
+        ref[np.arange(m), :, np.arange(m), :] += D[:, j, None, None] * vv[None]
+    ref += 0.5 * (U @ U.T)[:, None, :, None] * np.eye(4)[None, :, None, :]
+    ref = ref.reshape(4 * m, 4 * m)
+    scale = np.abs(ref).max()
+    tol = 1e-5 if low else 1e-10
+    np.testing.assert_allclose(np.asarray(K), ref, atol=tol * scale)
+    np.testing.assert_allclose(np.asarray(grad), (D * np.asarray(R)) @ Vt, atol=1e-12 * np.abs(W).max() * n)

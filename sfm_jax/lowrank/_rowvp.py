@@ -130,7 +130,12 @@ def _cross(prob: _Problem, U, Cinv, V2, w):
     dtype = w.dtype
     iu, ju = prob.pairs[0], prob.pairs[1]
     O = (U[iu][:, :, None] * U[ju][:, None, :]).reshape(iu.shape[0], -1).astype(dtype)  # (Np, (r-q)²)
-    S = w * (O @ Cinv.reshape(G, -1).astype(dtype).T)  # (Np, G)
+    # a pattern with no observed row (a column never observed) has a huge ridged inverse and no pair
+    # weight: zero it, so that neither its product with O nor its float32 cast overflows (inf * 0)
+    seen = jnp.any(prob.Dg != 0, axis=1)[:, None]
+    Cg = jnp.where(seen, Cinv.reshape(G, -1), 0).astype(dtype)
+    Cg = jnp.where(jnp.isfinite(Cg), Cg, 0)
+    S = w * (O @ Cg.T)  # (Np, G)
     Kp = (S @ V2.reshape(G, r * r).astype(dtype)).reshape(-1, r, r).astype(U.dtype)
     blocks = jnp.concatenate([Kp, jnp.swapaxes(Kp, 1, 2), jnp.zeros((1, r, r), U.dtype)])
     return blocks[prob.inv].reshape(m, m, r, r).transpose(0, 2, 1, 3)
@@ -181,6 +186,10 @@ class _State(eqx.Module):
     stop: jax.Array
 
 
+LOW_PRECISION_MIN = 1_000_000
+"""Row pairs times column patterns from which a float64 problem's continuation forms the cross term with
+float32 products (templeRing's SIFT tracks: 2,957 x 2,000; the dinosaur, 1,600 x 112, stays float64)."""
+
 _LAST_STAGE = 10_000
 """A continuation stage past the last ridge (mu = 0)."""
 
@@ -213,10 +222,12 @@ def _solve(
     zero = jnp.asarray(0, jnp.int32)
     mu = mu_at(zero)
     V, R, cost, L = _eliminate(prob, U, mu)
-    # float32 products for the cross term while the continuation runs (mu > 0), float64 after: the
-    # float32 matrix alone left most starts short of the optimum at max_steps (templeRing's SIFT tracks)
+    # float32 products for the cross term while the continuation runs (mu > 0), float64 after, where the
+    # products are large enough to matter (LOW_PRECISION_MIN): the float32 matrix alone left most starts
+    # short of the optimum at max_steps (templeRing's SIFT tracks)
     w = _pair_weights(prob, dtype)
-    w_low = _pair_weights(prob, jnp.float32) if dtype == jnp.float64 else None
+    big = prob.pairs.shape[1] * prob.Dg.shape[0] >= LOW_PRECISION_MIN
+    w_low = _pair_weights(prob, jnp.float32) if dtype == jnp.float64 and big else None
     grad, K = _linearize(prob, U, V, R, L, jnp.asarray(0, dtype), w, w_low, mu > 0)
     hscale = jnp.maximum(jnp.trace(K) / (m * r), jnp.finfo(dtype).tiny)
     Uo = _split(prob, U)[0]

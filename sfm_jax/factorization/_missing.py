@@ -20,7 +20,7 @@ from .._checks import Model
 from .._numeric import spd_inverse, spd_solve
 from ..lowrank import NUM_STARTS
 from ..reconstruction import Reconstruction
-from ..runtime import jit_quick_when_small
+from ..runtime import jit_quick_when_small, scoped_blas_threads
 from ._metric_step import _all_finite, _from_affine_factors
 
 __all__ = ["POLISH_ROUNDS"]
@@ -55,7 +55,8 @@ def _factorize_missing(tracks, mask, weights, model, rank_rtol, unique_rtol, psd
         psd_rtol=psd_rtol,
     )
     if xp is np:
-        return _missing_jit(*args, **static)
+        with scoped_blas_threads():  # one OpenBLAS thread for the Cholesky solves, restored after
+            return jax.block_until_ready(_missing_jit(*args, **static))
     return _missing_program(*args, **static)
 
 

@@ -11,9 +11,9 @@ import numpy as np
 from jaxtyping import ArrayLike, Bool, Float, PRNGKeyArray
 
 from .._results import RESULTS
-from ..runtime import jit_quick_when_small, use_default_compilation_cache
+from ..runtime import jit_quick_when_small, scoped_blas_threads, use_default_compilation_cache
 from . import _rowvp
-from ._prepare import _check_int, _check_options, _groups, _prepare
+from ._prepare import _check_int, _check_options, _groups, _pairs, _prepare
 from ._rowvp import _Problem
 from ._types import AffineLowRankResult, LowRankResult
 
@@ -171,6 +171,7 @@ def _balanced(Q, V):
     return (Q @ Zt.T) * root[None, :], Y * root[None, :], s
 
 
+@scoped_blas_threads()
 def low_rank(
     W: Float[ArrayLike, "m n"],
     mask: Bool[ArrayLike, "m n"] | None,
@@ -257,13 +258,16 @@ def low_rank(
     W, D, Wc, obs = _prepare(fn, W0, mask, weights, 1, 1)
     n = W.shape[1]
     Dg, group = _groups(D)
-    prob = _Problem(Wc=Wc, D=D, C=np.zeros((n, 0), W.dtype), Dg=Dg, group=group)
+    pairs, inv = _pairs(Dg, group)
+    prob = _Problem(Wc=Wc, D=D, C=np.zeros((n, 0), W.dtype), Dg=Dg, group=group, pairs=pairs, inv=inv)
     opts = _options(W, max_steps, rtol, damping, max_trials)
-    return _low_rank_jit(
+    res = _low_rank_jit(
         prob, obs, W, _key_arg(key), opts, r=rank, num_starts=num_starts, vmap_starts=bool(vmap_starts)
     )
+    return jax.block_until_ready(res)  # the solve runs inside the BLAS-thread scope (no-op on tracers)
 
 
+@scoped_blas_threads()
 def affine_low_rank(
     W: Float[ArrayLike, "m n"],
     mask: Bool[ArrayLike, "m n"] | None,
@@ -321,7 +325,8 @@ def affine_low_rank(
     prob, obs, W, seed, opts = _affine_setup(
         "affine_low_rank", W, mask, weights, key, num_starts, max_steps, rtol, damping, max_trials
     )
-    return _affine_jit(prob, obs, W, seed, opts, num_starts=num_starts, vmap_starts=bool(vmap_starts))
+    res = _affine_jit(prob, obs, W, seed, opts, num_starts=num_starts, vmap_starts=bool(vmap_starts))
+    return jax.block_until_ready(res)  # the solve runs inside the BLAS-thread scope (no-op on tracers)
 
 
 def _affine_setup(
@@ -341,6 +346,7 @@ def _affine_setup(
     W, D, Wc, obs = _prepare(fn, W, mask, weights, 4, 4)
     n = W.shape[1]
     Dg, group = _groups(D)
+    pairs, inv = _pairs(Dg, group)
     xp = np if isinstance(D, np.ndarray) else jnp
-    prob = _Problem(Wc=Wc, D=D, C=xp.ones((n, 1), W.dtype), Dg=Dg, group=group)
+    prob = _Problem(Wc=Wc, D=D, C=xp.ones((n, 1), W.dtype), Dg=Dg, group=group, pairs=pairs, inv=inv)
     return prob, obs, W, _key_arg(key), _options(W, max_steps, rtol, damping, max_trials)

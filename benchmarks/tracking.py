@@ -459,8 +459,8 @@ def _markdown(meta, hotel, syn, turntable=None, default=None, kernel=None, first
         "# Tracking benchmark (benchmarks/tracking.py)",
         "",
         f"Machine: {meta['machine']}, {meta['cpus']} CPUs, load average {meta['load_before']} before and "
-        f"{meta['load_after']} after (the machine is shared by several jobs: times are inflated and noisy, "
-        "for both trackers alike). "
+        f"{meta['load_after']} after (both trackers ran interleaved in the same rounds, so a ratio compares "
+        "them under the same load). "
         f"jax {meta['jax']}, OpenCV {meta['opencv']} ({meta['opencv_threads']} threads).",
         "",
     ]

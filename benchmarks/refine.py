@@ -375,7 +375,7 @@ def _markdown(meta, runs):
         "# Perspective refinement benchmark (benchmarks/refine.py)",
         "",
         f"Machine: {meta['cpu_count']} CPUs, {meta['platform']}; load average before {meta['load_before']}, "
-        f"after {meta['load_after']} (shared machine: times are noisy). jax {meta['jax']}, numpy "
+        f"after {meta['load_after']} (every row ran in this one process). jax {meta['jax']}, numpy "
         f"{meta['numpy']}, scipy {meta['scipy']}, optimistix {meta['optimistix']}, pycolmap (Ceres) "
         f"{meta['pycolmap']}. Scene: Poelman & Kanade section 6.1 motion, depth {meta['depth']}, "
         f"{meta['noise_px']} px noise, paraperspective start.",

@@ -121,7 +121,7 @@ def _time(fn, repeats):
     """``(output, first call s, best steady wall s, best steady CPU s)``.
 
     CPU time (``time.process_time``, all threads of the process) is recorded beside wall time because the
-    machine is shared: under load, wall time mostly measures waiting for a core.
+    machine may be busy: under load, wall time mostly measures waiting for a core.
     """
     t0 = time.perf_counter()
     out = fn()

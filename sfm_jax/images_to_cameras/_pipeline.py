@@ -217,7 +217,23 @@ class _State:
     def solve_focal(self, loss, *, throw=False):
         """Adjust with the shared focal length free (pinhole, principal point fixed); ``self.K`` follows."""
         intr = np.array([self.K[0, 0, 0], self.K[0, 0, 2], self.K[0, 1, 2]])
-        return self.solve(loss, model="pinhole", intrinsics=intr, fixed=("cx", "cy"), throw=throw)
+        return self.solve(loss, model="pinhole", intrinsics=intr, fixed=_PRINCIPAL_POINT, throw=throw)
+
+
+#: The intrinsics held fixed when the shared focal length is free (COLMAP's convention).
+_PRINCIPAL_POINT = ("cx", "cy")
+
+
+def _focal_and_std(res) -> tuple[float, float]:
+    """The shared focal length of a :meth:`_State.solve_focal` result and its first-order sigma (pixels)."""
+    cov = _bundle.intrinsics_covariance(res.problem, shared_intrinsics=True, fixed=_PRINCIPAL_POINT)
+    return float(np.asarray(cov.values)[0]), float(np.asarray(cov.std)[0])
+
+
+def _shared_K(focal: float, pp: tuple[float, float], num_frames: int) -> np.ndarray:
+    """``(num_frames, 3, 3)`` copies of the pinhole K with one focal length and principal point ``pp``."""
+    K = np.array([[focal, 0, pp[0]], [0, focal, pp[1]], [0, 0, 1.0]])
+    return np.broadcast_to(K, (num_frames, 3, 3)).copy()
 
 
 def reconstruct_images(
@@ -364,7 +380,7 @@ def reconstruct_images(
             principal_point=pp,
         )
         focal, est_determined, est_message = est.focal, est.determined, est.message
-        Kw = np.broadcast_to(np.array([[focal, 0, pp[0]], [0, focal, pp[1]], [0, 0, 1.0]]), (F, 3, 3)).copy()
+        Kw = _shared_K(focal, pp, F)
     else:
         Kw = np.stack([_turn_K(K_in[f], W, H) if turned[f] else K_in[f] for f in perm])
     K = Kw[sub]
@@ -381,8 +397,7 @@ def reconstruct_images(
     free_focal = False
     if K_in is None:
         res = st.solve_focal(loss)
-        cov = _bundle.intrinsics_covariance(res.problem, shared_intrinsics=True, fixed=("cx", "cy"))
-        f1, s1 = float(np.asarray(cov.values)[0]), float(np.asarray(cov.std)[0])
+        f1, s1 = _focal_and_std(res)
         free_focal = bool(np.isfinite(f1) and f1 > 0 and s1 < _calibration.DETERMINED_RELATIVE_STD * f1)
         if not free_focal:  # not determined: back to the first estimate, held fixed
             st.K = K.copy()
@@ -435,8 +450,7 @@ def reconstruct_images(
         if not est_determined:
             messages.append(est_message)
     elif K_in is None:
-        cov = _bundle.intrinsics_covariance(res.problem, shared_intrinsics=True, fixed=("cx", "cy"))
-        focal, focal_std = float(np.asarray(cov.values)[0]), float(np.asarray(cov.std)[0])
+        focal, focal_std = _focal_and_std(res)
         # k1 where the data support it: significant, and lowering the RMS error noticeably (a k1 that
         # only trades off against the focal length, as it does in a narrow field of view, is not kept)
         trial = _State(st.pix, st.mask, st.K, st.R, st.pos, st.S)
@@ -451,9 +465,8 @@ def reconstruct_images(
                 raise_if_failed(res_r, res_r.result, True, where="reconstruct_images")
             st, res, focal, focal_std, k1 = trial, res_r, f_r, fs_r, k1_r
             messages.append(f"radial distortion k1 = {k1:.4g} +/- {k1_std:.2g} (not applied to .intrinsics)")
-        Kf = np.array([[focal, 0, pp[0]], [0, focal, pp[1]], [0, 0, 1.0]])
-        st.K = np.broadcast_to(Kf, K.shape).copy()
-        Kw = np.broadcast_to(Kf, (F, 3, 3)).copy()
+        st.K = _shared_K(focal, pp, K.shape[0])
+        Kw = _shared_K(focal, pp, F)
     else:
         focal = float(np.mean(K_in[:, 0, 0]))
     st.prune(final_prune_px[-1] if final_prune_px else prune_px)

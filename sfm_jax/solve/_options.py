@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import equinox as eqx
 
@@ -170,10 +170,10 @@ class LMOptions(eqx.Module):
         """Raise ``ValueError`` naming ``fn(options=...)`` for an option outside its ``Literal``."""
         from .._checks import check_option
 
-        for name, allowed in (
-            ("linear_solver", ("auto", "cholesky", "pcg")),
-            ("preconditioner", ("auto", "schur_jacobi", "jacobi")),
-            ("schur_precision", ("auto", "float64", "float32")),
-            ("jacobian_precision", ("auto", "float64", "float32")),
+        for name, kind in (
+            ("linear_solver", LinearSolver),
+            ("preconditioner", Preconditioner),
+            ("schur_precision", Precision),
+            ("jacobian_precision", Precision),
         ):
-            check_option(fn, f"options.{name}", getattr(self, name), allowed)
+            check_option(fn, f"options.{name}", getattr(self, name), get_args(kind))

@@ -13,6 +13,7 @@ import dataclasses
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Float
@@ -28,6 +29,13 @@ from ._checks import (
 from .camera import denormalize_tracks, normalize_tracks
 
 __all__ = ["Tracks", "tracks_from_normalized"]
+
+
+@jax.jit
+def _normalized(pixels, mask, focal, principal_point, aspect, fill):
+    """:meth:`Tracks.normalized` as one compiled program (eagerly, each operation would compile its own)."""
+    out = normalize_tracks(pixels, focal, principal_point, aspect)
+    return jnp.where(mask[..., None], out, jnp.asarray(fill, dtype=out.dtype))
 
 
 class Tracks(eqx.Module):
@@ -98,10 +106,9 @@ class Tracks(eqx.Module):
                 '{"focal": ..., "principal_point": [cx, cy]} next to the file'
             )
         warn_float32_once("Tracks.normalized()")
-        pixels = jnp.asarray(np.nan_to_num(self.pixels))
-        out = normalize_tracks(pixels, self.focal, self.principal_point, self.aspect)
-        mask = jnp.asarray(self.mask)[..., None]
-        return jnp.where(mask, out, jnp.asarray(fill, dtype=out.dtype))
+        pixels = np.nan_to_num(np.asarray(self.pixels))
+        pp = np.asarray(self.principal_point, float)
+        return _normalized(pixels, np.asarray(self.mask), self.focal, pp, self.aspect, fill)
 
     def to_pixels(self, tracks):
         """Convert normalized ``(..., 2)`` coordinates back to pixels with these intrinsics."""

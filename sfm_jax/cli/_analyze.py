@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import _CLIError, _load, _normalized
+from ._common import _CLIError, _load
 
 
 def _complete_block(tracks):
@@ -10,7 +10,7 @@ def _complete_block(tracks):
     import numpy as np
 
     full = np.all(tracks.mask, axis=0)
-    return _normalized(tracks.select(points=full), float("nan")), int(full.sum())
+    return tracks.select(points=full).normalized(), int(full.sum())
 
 
 DEFAULT_NOISE_PX = 1.0

@@ -7,7 +7,6 @@ from the options.
 from __future__ import annotations
 
 import argparse
-import functools
 import math
 from pathlib import Path
 
@@ -152,33 +151,3 @@ def _result_name(result) -> str:
     from .._results import result_name
 
     return str(result_name(result))
-
-
-def _normalized(tracks, fill: float = 0.0):
-    """``tracks.normalized(fill)`` as one compiled program: ``(F, P, 2)``, ``fill`` where not observed.
-
-    The same operations as :meth:`sfm_jax.Tracks.normalized` (:func:`sfm_jax.normalize_tracks`, then the
-    fill), jitted: eagerly, each operation compiles a program of its own per shape, which the command
-    line would wait for on every run.
-    """
-    import numpy as np
-
-    if tracks.focal is None:
-        return tracks.normalized(fill)  # raises the Tracks' own error
-    pixels = np.nan_to_num(np.asarray(tracks.pixels))
-    pp = np.asarray(tracks.principal_point, pixels.dtype)
-    return _normalize_program()(pixels, np.asarray(tracks.mask), tracks.focal, pp, tracks.aspect, fill)
-
-
-@functools.cache
-def _normalize_program():
-    import jax
-    import jax.numpy as jnp
-
-    from ..camera import normalize_tracks
-
-    def normalized(pixels, mask, focal, principal_point, aspect, fill):
-        out = normalize_tracks(pixels, focal, principal_point, aspect)
-        return jnp.where(mask[..., None], out, jnp.asarray(fill, dtype=out.dtype))
-
-    return jax.jit(normalized, static_argnames=("focal", "aspect", "fill"))

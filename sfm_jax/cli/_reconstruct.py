@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from ._analyze import _solutions, _uniqueness
-from ._common import _check_size, _load, _normalized, _result_name, _StepFailed
+from ._common import _check_size, _load, _result_name, _StepFailed
 
 
 class _Progress:
@@ -57,7 +57,7 @@ def _rms_px(tracks, recon) -> float:
 
     pred = np.asarray(_project_program()(recon.points, recon.rotations, recon.positions, recon.model))
     scale = np.array([tracks.focal, tracks.focal * tracks.aspect])[None, None, :]
-    res = (pred - np.asarray(_normalized(tracks))) * scale
+    res = (pred - np.asarray(tracks.normalized(fill=0.0))) * scale
     res = np.where(tracks.mask[..., None], res, 0.0)
     return float(np.sqrt(np.sum(res**2) / (2 * tracks.mask.sum())))
 
@@ -106,7 +106,7 @@ def _solve(tracks, args, progress, suffix=""):
 
     from .. import factorization
 
-    tn = _normalized(tracks)
+    tn = tracks.normalized(fill=0.0)
     mask = None if bool(tracks.mask.all()) else jnp.asarray(tracks.mask)
     weights = None
     if tracks.weights is not None:
@@ -257,7 +257,7 @@ def _reconstruct(args, out: Path) -> int:
 
         with progress(f"reject outliers (factor {args.reject_factor:g})", key=f"reject{tag}"):
             mask = None if bool(used.mask.all()) else jnp.asarray(used.mask)
-            tn = _normalized(used)
+            tn = used.normalized(fill=0.0)
             rejection = reject_outliers(tn, final, factor=args.reject_factor, mask=mask)
             kept_now = keep & np.asarray(rejection.keep, dtype=bool)
         dropped = np.nonzero(keep & ~kept_now)[0]

@@ -99,22 +99,41 @@ _STATIC = ("spec", "system", "max_steps", "options", "adjoint")
 #: which cost an LM step more CPU than they save on problem-49).
 SOLVE_COMPILER_OPTIONS = CPU_COMPILER_OPTIONS
 
+#: Those of the Cholesky solve: also XLA:CPU's memory-optimised schedule. Its default schedule runs all of
+#: the camera-pair gathers before their products, so that every gathered table is live at once; the
+#: program's scratch memory (templeRing: 84 MB, problem-49: 77 MB) is allocated afresh and first touched
+#: (page faults) in every call. In this order it is 36 MB and 33 MB, and one solve of templeRing takes
+#: about 15% less time (benchmarks/colmap.py). PCG keeps the default: it has no such tables, and its
+#: steps on the shrink-1800 subsample took longer in this order.
+CHOLESKY_COMPILER_OPTIONS = {
+    **CPU_COMPILER_OPTIONS,
+    "xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED",
+}
+
 
 _solve_filter = eqx.filter_jit(_solve_impl)
-_solve_tuned = jit_with_cpu_options(_solve_impl, _solve_filter, static_argnames=_STATIC)
+_solve_tuned = jit_with_cpu_options(
+    _solve_impl, _solve_filter, options=SOLVE_COMPILER_OPTIONS, static_argnames=_STATIC
+)
+_solve_tuned_cholesky = jit_with_cpu_options(
+    _solve_impl, _solve_filter, options=CHOLESKY_COMPILER_OPTIONS, static_argnames=_STATIC
+)
 
 
 def _solve(*args, **kw):
     """The solve as its own program with :data:`SOLVE_COMPILER_OPTIONS`, or by equinox's filtered jit.
 
-    The latter when the call is traced (under ``jit``, ``grad``, ``vmap``: compile options are only for
-    top-level programs; :func:`sfm_jax.runtime.jit_with_cpu_options`) or a static argument is not hashable
-    (e.g. an adjoint holding arrays).
+    :data:`CHOLESKY_COMPILER_OPTIONS` for the Cholesky solve. Equinox's filtered jit when the call is
+    traced (under ``jit``, ``grad``, ``vmap``: compile options are only for top-level programs;
+    :func:`sfm_jax.runtime.jit_with_cpu_options`) or a static argument is not hashable (e.g. an adjoint
+    holding arrays).
     """
     try:
         hash(tuple(kw[k] for k in _STATIC))
     except TypeError:
         return _solve_filter(*args, **kw)
+    if kw["system"].linear_solver == "cholesky":
+        return _solve_tuned_cholesky(*args, **kw)
     return _solve_tuned(*args, **kw)
 
 

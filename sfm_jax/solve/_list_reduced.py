@@ -24,10 +24,12 @@ from ._list_linearize import Blocks, Normal
 from ._observation_layout import Layout
 
 #: ``reduced_matrix`` forms the camera-pair blocks of a bucket in one batched product when the bucket has at
-#: most this many observation-pair slots, and in a loop over chunks of about this many beyond (the gathered
-#: pair tables then stay below ~14 MB in float32). One product per bucket is faster than small chunks (these
-#: paid a transposed copy and a small product per camera pair; benchmarks/bundle.py).
-PAIR_CHUNK = 1 << 16
+#: most this many observation-pair slots, and in a loop over chunks of about this many beyond: each gathered
+#: pair table then holds at most ~2.4 MB in float64, so that the program's scratch memory stays small (it is
+#: allocated and first touched afresh in every call; with ``1 << 16`` templeRing's solve took ~5% longer).
+#: One product per small bucket is faster than small chunks (these paid a transposed copy and a small
+#: product per camera pair; benchmarks/bundle.py).
+PAIR_CHUNK = 1 << 14
 
 
 def point_inverse(ne: Normal, mu, dpd):

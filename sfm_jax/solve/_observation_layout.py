@@ -67,20 +67,22 @@ def observation_layout(camera_index, point_index, num_cameras: int, num_points: 
     pt = np.asarray(point_index, np.int64)
     C, P = int(num_cameras), int(num_points)
     order = _argsort_stable(pt, P)
-    cam_s, pt_s = cam[order], pt[order]
+    # int32 from here on (half the memory traffic of int64 in the index arithmetic below)
+    order = order.astype(np.int32)
+    cam_s, pt_s = cam[order].astype(np.int32), pt[order].astype(np.int32)
     N = len(cam)
-    oc = _argsort_stable(cam_s, C)
+    oc = _argsort_stable(cam_s, C).astype(np.int32)
     cc = np.bincount(cam_s, minlength=C)
-    cstart = np.concatenate([[0], np.cumsum(cc)[:-1]])
+    cstart = np.cumsum(cc) - cc
     mc = max(int(cc.max()), 1)
-    cam_tab = np.full((C, mc), N, np.int64)
-    cam_tab[cam_s[oc], np.arange(N) - np.repeat(cstart, cc)] = oc
+    cam_tab = np.full((C, mc), N, np.int32)
+    cam_tab[cam_s[oc], np.arange(N, dtype=np.int32) - np.repeat(cstart.astype(np.int32), cc)] = oc
     cbucket = _buckets(cc)
     cam_tabs = []
     for k in np.unique(cbucket):
         cams = np.nonzero(cbucket == k)[0]
         m = max(int(cc[cams].max()), 1)
-        cam_tabs.append((cams.astype(np.int32), cam_tab[cams, :m].astype(np.int32)))
+        cam_tabs.append((cams.astype(np.int32), cam_tab[cams, :m]))
     tabs = same = None
     if pairs:
         # each observation pairs with the later observations of its point (sorted by point, so they are
@@ -88,39 +90,49 @@ def observation_layout(camera_index, point_index, num_cameras: int, num_points: 
         counts = np.bincount(pt_s, minlength=P)
         end = np.cumsum(counts)[pt_s]  # one past the last observation of each observation's point
         later = end - np.arange(N) - 1
-        pi = np.repeat(np.arange(N), later)
-        pj = pi + 1 + np.arange(len(pi)) - np.repeat(np.cumsum(later) - later, later)
-        swap = cam_s[pi] > cam_s[pj]
+        pi = np.repeat(np.arange(N, dtype=np.int32), later)
+        first = (np.cumsum(later) - later).astype(np.int32)  # where each observation's pairs start
+        pj = pi + (np.arange(1, len(pi) + 1, dtype=np.int32) - np.repeat(first, later))
+        ci, cj = cam_s[pi], cam_s[pj]
+        eq = ci == cj
+        same = (pi[eq], pj[eq])
+        keep = ~eq
+        pi, pj, ci, cj = pi[keep], pj[keep], ci[keep], cj[keep]
+        swap = ci > cj
         pi, pj = np.where(swap, pj, pi), np.where(swap, pi, pj)
-        eq = cam_s[pi] == cam_s[pj]
-        same = (pi[eq].astype(np.int32), pj[eq].astype(np.int32))
-        pi, pj = pi[~eq], pj[~eq]
-        blk = cam_s[pi] * C + cam_s[pj]
+        blk = np.minimum(ci, cj).astype(np.int64) * C + np.maximum(ci, cj)
         o = _argsort_stable(blk, C * C)
-        pi, pj, blk = pi[o], pj[o], blk[o]
-        ublk, bstart, bcount = np.unique(blk, return_index=True, return_counts=True)
+        pi, pj = pi[o], pj[o]
+        # the blocks in order, their first pair and pair count (a count per block: no second sort)
+        bcount = np.bincount(blk, minlength=C * C)
+        ublk = np.flatnonzero(bcount)
+        bcount = bcount[ublk]
+        bstart = np.cumsum(bcount) - bcount
         bucket = _buckets(bcount)
         tabs = []
         for k in np.unique(bucket):
             sel = np.nonzero(bucket == k)[0]
-            m = int(bcount[sel].max())
-            ti = np.full((len(sel), m), N, np.int64)
-            tj = np.full((len(sel), m), N, np.int64)
-            rows = np.repeat(np.arange(len(sel)), bcount[sel])
-            cols = np.arange(bcount[sel].sum()) - np.repeat(np.cumsum(bcount[sel]) - bcount[sel], bcount[sel])
-            src = np.repeat(bstart[sel], bcount[sel]) + cols
+            cnt = bcount[sel]
+            m = int(cnt.max())
+            ti = np.full((len(sel), m), N, np.int32)
+            tj = np.full((len(sel), m), N, np.int32)
+            rows = np.repeat(np.arange(len(sel), dtype=np.int32), cnt)
+            cols = np.arange(int(cnt.sum()), dtype=np.int32) - np.repeat(
+                (np.cumsum(cnt) - cnt).astype(np.int32), cnt
+            )
+            src = np.repeat(bstart[sel].astype(np.int32), cnt) + cols
             ti[rows, cols] = pi[src]
             tj[rows, cols] = pj[src]
-            tabs.append((ti.astype(np.int32), tj.astype(np.int32), ublk[sel].astype(np.int32)))
+            tabs.append((ti, tj, ublk[sel].astype(np.int32)))
         tabs = tuple(tabs)
     # every table goes to the device in one transfer (one jnp.asarray per table cost ~0.15 ms each: a
     # third of analyze's time on the shrink-1800 subsample)
     arrays = jax.device_put(
         (
-            order.astype(np.int32),
-            cam_s.astype(np.int32),
-            pt_s.astype(np.int32),
-            cam_tab.astype(np.int32),
+            order,
+            cam_s,
+            pt_s,
+            cam_tab,
             tuple(cam_tabs),
             tabs,
             same,
@@ -146,15 +158,14 @@ def _argsort_stable(keys, bound: int):
     problem-49's camera-pair keys). Keys below 2**16 take one pass, wider keys one pass per 16-bit digit from
     the lowest (least significant digit first, each pass stable).
     """
-    keys = np.asarray(keys, np.int64)
-    order = np.arange(len(keys))
-    shift = 0
-    while True:
+    keys = np.asarray(keys)
+    order = np.argsort((keys & 0xFFFF).astype(np.uint16), kind="stable")
+    shift = 16
+    while bound > (1 << shift):
         digit = ((keys[order] >> shift) & 0xFFFF).astype(np.uint16)
         order = order[np.argsort(digit, kind="stable")]
         shift += 16
-        if bound <= (1 << shift):
-            return order
+    return order
 
 
 def _buckets(counts, min_log2=4, slack=0.1, steps_per_octave=2):

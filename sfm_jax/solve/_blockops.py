@@ -92,14 +92,18 @@ def pad_rows(x):
 def camera_gram(a, b, lay: Layout):
     """``sum_{i in c} a_i^T b_i`` ``(C, da, db)`` for ``a`` ``(N, r, da)``, ``b`` ``(N, r, db)``.
 
-    One batched product per bucket of cameras with similar observation counts (``lay.cam_tabs``).
+    One batched product per bucket of cameras with similar observation counts (``lay.cam_tabs``). Only ``b``
+    gets the zero row that the tables' padding entries index (XLA writes it where it computes ``b``, an
+    operand formed for this product); ``a`` (e.g. the Jacobian blocks themselves) is read as it is, the
+    padding index clamped to its last row, whose product with the zero row is zero: no padded copy of
+    ``a`` in the program's memory.
     """
     r = a.shape[1]
-    ap, bp = pad_rows(a), pad_rows(b)
+    bp = pad_rows(b)
     out = jnp.zeros((lay.num_cameras, a.shape[-1], b.shape[-1]), jnp.result_type(a, b))
     for cams, tab in lay.cam_tabs:
         B, m = tab.shape
-        ga = ap[tab].reshape(B, m * r, a.shape[-1])
+        ga = a.at[tab].get(mode="clip").reshape(B, m * r, a.shape[-1])
         gb = bp[tab].reshape(B, m * r, b.shape[-1])
         out = out.at[cams].set(jnp.einsum("cja,cjb->cab", ga, gb), unique_indices=True)
     return out

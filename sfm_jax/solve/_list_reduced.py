@@ -25,11 +25,12 @@ from ._observation_layout import Layout
 
 #: ``reduced_matrix`` forms the camera-pair blocks of a bucket in one batched product when the bucket has at
 #: most this many observation-pair slots, and in a loop over chunks of about this many beyond: each gathered
-#: pair table then holds at most ~2.4 MB in float64, so that the program's scratch memory stays small (it is
-#: allocated and first touched afresh in every call; with ``1 << 16`` templeRing's solve took ~5% longer).
-#: One product per small bucket is faster than small chunks (these paid a transposed copy and a small
-#: product per camera pair; benchmarks/bundle.py).
-PAIR_CHUNK = 1 << 14
+#: pair table then holds at most ~1.2 MB in float64. The program's scratch memory, allocated and first
+#: touched afresh in every call, then stays below the 32 MiB up to which glibc's malloc reuses freed memory
+#: instead of mapping new pages (templeRing 29 MB, problem-49 30 MB; with ``1 << 14``, 32 and 34 MB:
+#: problem-49 then took 8k page faults per call). One product per small bucket is faster than small
+#: chunks (these paid a transposed copy and a small product per camera pair; benchmarks/bundle.py).
+PAIR_CHUNK = 1 << 13
 
 
 def point_inverse(ne: Normal, mu, dpd):

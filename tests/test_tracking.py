@@ -136,6 +136,13 @@ def test_select_corners_follows_the_greedy_rule_with_exclusion(candidates):
     want = _greedy_corners(score, 150, 0.01, 6.5, candidates, exclude[:30])
     assert int(got.count) == len(want) > 20
     np.testing.assert_array_equal(np.asarray(got.points)[: len(want)], want)
+    # a limit stops the selection after that many corners: the first ones of the full selection
+    part = select_corners(
+        jnp.asarray(score), 150, 0.01, 6.5, candidates=candidates, exclude=jnp.asarray(exclude), limit=9
+    )
+    assert int(part.count) == 9
+    np.testing.assert_array_equal(np.asarray(part.points)[:9], want[:9])
+    assert np.all(np.isnan(np.asarray(part.points)[9:]))
 
 
 @pytest.mark.parametrize(

@@ -45,7 +45,9 @@ def min_eigenvalue(image: Float[Array, "H W"], block_size: int = 3) -> Float[Arr
     return 0.5 * ((a + c) - jnp.sqrt((a - c) ** 2 + 4.0 * b * b))
 
 
-def select_corners(score, max_features, quality, min_distance, *, candidates, exclude=None, floor=0.0):
+def select_corners(
+    score, max_features, quality, min_distance, *, candidates, exclude=None, floor=0.0, limit=None
+):
     """Non-maximum suppression, a relative quality threshold and greedy minimum-distance selection.
 
     Args:
@@ -56,6 +58,8 @@ def select_corners(score, max_features, quality, min_distance, *, candidates, ex
         candidates: static, how many of the strongest local maxima are considered.
         exclude: optional ``(N, 2)`` points (NaN rows ignored) that new corners keep ``min_distance`` from.
         floor: an absolute lower bound on the score.
+        limit: optional int (may be traced), at most ``max_features``: the selection stops after this many
+            corners (the first ``limit`` are those of a full selection; the rest are padding).
 
     Returns:
         :class:`Corners`.
@@ -70,29 +74,35 @@ def select_corners(score, max_features, quality, min_distance, *, candidates, ex
     k = min(int(candidates), h * w)
     md2 = jnp.asarray(min_distance, dtype) ** 2
     near = None if exclude is None else _near(exclude.astype(dtype), (h, w), min_distance, md2)
+    stop = max_features if limit is None else jnp.minimum(jnp.asarray(limit, jnp.int32), max_features)
 
     def pick(k):
         """The greedy selection among the ``k`` strongest local maxima."""
         vals, idx = jax.lax.top_k(local.reshape(-1), k)
-        cand = jnp.stack([(idx % w).astype(dtype), (idx // w).astype(dtype)], axis=-1)
         ok = vals > 0
         if near is not None:
             ok = ok & ~near[idx]
-        last = jnp.sum(vals > 0)  # the candidates are sorted: the ones past the last maximum are 0
+        # the candidates that can be taken move to the front, in their order (a stable sort of k flags):
+        # the loop below then visits only them, and takes the same corners
+        order = jnp.argsort(~ok, stable=True)
+        vals, idx = vals[order], idx[order]
+        cand = jnp.stack([(idx % w).astype(dtype), (idx // w).astype(dtype)], axis=-1)
+        last = jnp.sum(ok)
 
         def body(state):
             i, pts, sc, n = state
             c = cand[i]
             d2 = jnp.sum((pts - c[None, :]) ** 2, axis=-1)
-            good = ok[i] & jnp.all(d2 >= md2)
+            good = jnp.all(d2 >= md2)
             slot = jnp.minimum(n, max_features - 1)
-            pts = jnp.where(good, pts.at[slot].set(c), pts)
-            sc = jnp.where(good, sc.at[slot].set(vals[i]), sc)
+            # written in place: the slot keeps its value unless the corner is taken
+            pts = pts.at[slot].set(jnp.where(good, c, pts[slot]))
+            sc = sc.at[slot].set(jnp.where(good, vals[i], sc[slot]))
             return i + 1, pts, sc, n + good.astype(jnp.int32)
 
         far = jnp.full((max_features, 2), 1e9, dtype)
         init = (jnp.int32(0), far, jnp.zeros((max_features,), dtype), jnp.int32(0))
-        _, pts, sc, n = jax.lax.while_loop(lambda s: (s[0] < last) & (s[3] < max_features), body, init)
+        _, pts, sc, n = jax.lax.while_loop(lambda s: (s[0] < last) & (s[3] < stop), body, init)
         return pts, sc, n
 
     # the top-k costs about k: when the local maxima fit in half the candidates (the usual case), the

@@ -99,6 +99,8 @@ def _refill(opts, image, pos, alive, gen, target, when):
     def do(_):
         score = eigen_score(image, opts.block_size, opts.border)
         excl = jnp.where(alive[:, None], pos, jnp.nan)
+        need = jnp.maximum(target - jnp.sum(alive), 0)
+        # the selection stops at the corners that are taken (the first ones of a full selection)
         det = select_corners(
             score,
             c,
@@ -107,8 +109,8 @@ def _refill(opts, image, pos, alive, gen, target, when):
             candidates=max(8 * c, 2000),
             exclude=excl,
             floor=opts.min_eigenvalue,
+            limit=need,
         )
-        need = jnp.maximum(target - jnp.sum(alive), 0)
         take = jnp.minimum(need, det.count)
         order = jnp.argsort(alive.astype(jnp.int32), stable=True)  # dead slots first
         rank = jnp.zeros((c,), jnp.int32).at[order].set(jnp.arange(c, dtype=jnp.int32))

@@ -12,15 +12,17 @@ reprojection error exceeded twice the average, and re-ran the recovery on the ot
 :func:`reconstruct_robust` does that ``rounds`` times (default 2), with the refinement of section 5 after
 each re-factorization::
 
-    rec0 = factorize(tracks, mask=m)                        # section 7.2 when m has holes
+    rec = factorize(tracks, mask=m)                         # section 7.2 when m has holes
     for round in range(rounds):
         m = reject_outliers(tracks, latest, factor, mask=m).mask
-        rec = factorize(tracks, mask=m)                       # re-factorize: a fresh affine fit
+        rec = factorize(tracks, mask=m, init=(rec.M, rec.T), num_starts=1)  # re-factorize, warm
         latest = refine(tracks, rec, mask=m)                  # perspective refinement (section 5)
 
 Re-factorizing matters on real tracks: the first factorization was fitted with the slipping features
 still in, so refining from it starts from cameras those features pulled away; a fresh affine fit on the
-kept features gives the refinement a start they have not biased.
+kept features gives the refinement a start they have not biased. That fit starts from the previous
+factorization (``warm_start``): removing observations moves the affine optimum only a little, and one start
+from the old one reaches it in a few steps, where the random starts take dozens.
 
 **One compilation.** Rejected features are *masked* (their observations set to missing), not dropped, so
 every round solves a problem of the same shape: the low-rank solver's pattern padding is sticky per
@@ -186,6 +188,7 @@ def reconstruct_robust(
     loss_scale: float | None = None,
     options: LMOptions | None = None,
     throw: bool = False,
+    warm_start: bool = True,
     **lowrank_kwargs,
 ) -> RobustReconstruction:
     """Factorize, then ``rounds`` times: reject outliers (section 7.1), re-factorize and refine.
@@ -210,7 +213,13 @@ def reconstruct_robust(
         throw: raise when the final reconstruction is not successful, as :func:`sfm_jax.refine` does
             (a ``ResultError`` when called eagerly, at run time under a user's ``jit``); with False
             (default) nothing is raised on numerical outcomes: inspect ``reconstruction.result``.
-        **lowrank_kwargs: passed to :func:`sfm_jax.factorize` (``num_starts``, ``key``, ...).
+        warm_start: re-factorize from the previous factorization (its ``M`` and ``T`` as the low-rank
+            fit's ``init``, one start, no ridge continuation) rather than from ``num_starts`` random
+            starts. The rejection only removes observations, so the previous optimum is next to the new
+            one: on templeRing's SIFT tracks (47 x 7,484) and the dinosaur both reach the cost of the
+            five random starts in a fraction of their steps (``benchmarks/sift_tracks.py``).
+        **lowrank_kwargs: passed to :func:`sfm_jax.factorize` (``num_starts``, ``key``, ...); with
+            ``warm_start`` the re-factorizations take one start whatever ``num_starts`` says.
 
     Returns:
         A :class:`RobustReconstruction`.
@@ -237,8 +246,11 @@ def reconstruct_robust(
         method=method, loss=loss, loss_scale=loss_scale, options=options, throw=False
     )
 
-    def solve(m):
-        rec = factorize(filled, model, mask=m, weights=weights, throw=False, **lowrank_kwargs)
+    def solve(m, previous):
+        kwargs = dict(lowrank_kwargs)
+        if warm_start:
+            kwargs.update(init=(previous.M, previous.T), num_starts=1)
+        rec = factorize(filled, model, mask=m, weights=weights, throw=False, **kwargs)
         if not refine:
             return rec, rec
         return rec, _refine(filled, rec, mask=m, **refine_kw)
@@ -254,7 +266,7 @@ def reconstruct_robust(
         rejected.append(xp.sum(keep & ~new_keep))
         keep = new_keep
         m = observed & keep[None, :]
-        fact, latest = solve(jnp.asarray(m))
+        fact, latest = solve(jnp.asarray(m), fact)
     out = RobustReconstruction(
         reconstruction=latest,
         factorization=fact,

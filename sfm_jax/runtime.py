@@ -114,20 +114,25 @@ def jit_with_cpu_options(fun, fallback, *, options: dict | None = None, **jit_kw
     return call
 
 
-def jit_quick_when_small(fun, *, max_elements: int | None = None, **jit_kwargs):
+def jit_quick_when_small(
+    fun, *, max_elements: int | None = None, large_options: dict | None = None, **jit_kwargs
+):
     """``jax.jit(fun, **jit_kwargs)`` that compiles small problems with :data:`QUICK_COMPILE_OPTIONS`.
 
     A call whose array arguments hold at most ``max_elements`` elements in all (default
-    :data:`QUICK_COMPILE_MAX_ELEMENTS`) runs the quickly compiled program; a larger one, or one under an
-    enclosing transformation, runs the plain jit. The size is static (shapes), so one problem size always
-    gets the same program and a pipeline that repeats a shape compiles once. The two option sets differ
-    only in rounding (LLVM's instruction selection), never in the algorithm.
+    :data:`QUICK_COMPILE_MAX_ELEMENTS`) runs the quickly compiled program; a larger one runs the plain
+    jit, or the program compiled with ``large_options`` when given; one under an enclosing transformation
+    runs the plain jit. The size is static (shapes), so one problem size always gets the same program and
+    a pipeline that repeats a shape compiles once. The option sets differ only in rounding (LLVM's
+    instruction selection), never in the algorithm.
     """
     import jax
 
     limit = QUICK_COMPILE_MAX_ELEMENTS if max_elements is None else int(max_elements)
     plain = jax.jit(fun, **jit_kwargs)
     quick = jit_with_cpu_options(fun, plain, options=QUICK_COMPILE_OPTIONS, **jit_kwargs)
+    if large_options is not None:
+        plain = jit_with_cpu_options(fun, plain, options=large_options, **jit_kwargs)
 
     @functools.wraps(fun)
     def call(*args, **kwargs):

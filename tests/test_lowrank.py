@@ -414,7 +414,7 @@ def test_rw2_matrix_over_row_pairs_matches_its_definition(low):
     mask = band_mask(m, n, 0.6, rng, 4) & (rng.random((m, n)) > 0.1)
     mask[:, rng.integers(0, n, 3)] = False  # columns never observed
     weights = rng.uniform(0.5, 2.0, size=(m, n))
-    prob, _, _, _, _ = _affine_setup("affine_low_rank", W, mask, weights)
+    prob = _affine_setup("affine_low_rank", W, mask, weights)[0]
     assert prob.pairs.shape[1] < m * (m + 1) // 2 + 64  # padded to a multiple of 64 at most that
     Ut = _retract(prob, jnp.asarray(rng.normal(size=(m, 4))))
     V, R, _, Cinv = _eliminate(prob, Ut, jnp.asarray(0.0))
@@ -437,3 +437,78 @@ def test_rw2_matrix_over_row_pairs_matches_its_definition(low):
     tol = 1e-5 if low else 1e-10
     np.testing.assert_allclose(np.asarray(K), ref, atol=tol * scale)
     np.testing.assert_allclose(np.asarray(grad), (D * np.asarray(R)) @ Vt, atol=1e-12 * np.abs(W).max() * n)
+
+
+# ---------------------------------------------------------------------------------------------
+# Warm starts (init=).
+# ---------------------------------------------------------------------------------------------
+
+
+def test_init_value_errors_name_the_argument():
+    W, _, mask = low_rank_problem(10, 30, 3, 0.01, 0.4, 11)
+    for bad in ((np.zeros((10, 4)), np.zeros(10)), (np.zeros((10, 3)), np.zeros(9)), np.zeros((10, 4))):
+        with pytest.raises(ValueError, match=r"affine_low_rank\(init=\.\.\.\).*\(10, 3\)"):
+            affine_low_rank(W, mask, init=bad)  # pyright: ignore[reportArgumentType]  (wrong on purpose)
+    M = np.ones((10, 3))
+    M[2, 1] = np.nan
+    with pytest.raises(ValueError, match=r"affine_low_rank\(init=\.\.\.\)` must be finite"):
+        affine_low_rank(W, mask, init=(M, np.zeros(10)))
+    tracks = np.zeros((5, 30, 2))
+    with pytest.raises(ValueError, match=r"factorize\(init=\.\.\.\).*\(10, 3\)"):
+        sj.factorize(tracks + 0.1, mask=np.ones((5, 30), bool), init=(np.zeros((9, 3)), np.zeros(10)))
+
+
+def test_warm_start_from_the_optimum_stays_there_and_shares_the_program():
+    """One start from a five-start optimum: the same cost (to the stopping test's 1e-10) in a few steps."""
+    from helpers import count_compilations
+
+    W, _, mask = low_rank_problem(24, 80, 4, 0.01, 0.5, 12)
+    cold = affine_low_rank(W, mask)
+    best = int(cold.best)
+    assert is_ok(cold.result)[best]
+    with count_compilations() as compiled:
+        warm = affine_low_rank(W, mask, init=cold, num_starts=1)
+        jax.block_until_ready(warm.cost)
+    assert compiled.names == []  # up to NUM_STARTS starts, warm or cold: one program
+    assert warm.cost.shape == (1,) and is_ok(warm.result)[0]
+    c0, c1 = float(cold.cost[best]), float(warm.cost[0])
+    # the fit stops when a step lowers the cost by less than rtol = 1e-10 relative: both are at the
+    # optimum to a few such steps
+    assert abs(c1 - c0) <= 1e-8 * c0
+    assert int(warm.iterations[0]) < int(np.min(np.asarray(cold.iterations)))
+    fit0 = np.asarray(cold.Mhat @ cold.Shat + cold.T[:, None])
+    fit1 = np.asarray(warm.Mhat @ warm.Shat + warm.T[:, None])
+    # a strict minimum: a cost difference d moves the fit by about sqrt(d / curvature) at most
+    np.testing.assert_allclose(fit1[mask], fit0[mask], atol=1e-4 * np.abs(W).max())
+    # a warm start plus a random one: the random one also reaches it, and agree counts both
+    both = affine_low_rank(W, mask, init=(cold.Mhat, cold.T), num_starts=2)
+    assert both.cost.shape == (2,) and int(both.agree) == 2
+
+
+def test_warm_start_after_removing_observations_reaches_the_cold_optimum():
+    """The robust loop's case: the previous fit on a superset of the observations starts the re-fit."""
+    W, _, mask = low_rank_problem(24, 80, 4, 0.01, 0.5, 13)
+    W = W.copy()
+    W[3, 5] += 0.5  # an outlier, then masked out
+    first = affine_low_rank(W, mask)
+    fewer = mask.copy()
+    fewer[:, 5] = False
+    fewer[:, 17] = False
+    cold = affine_low_rank(W, fewer)
+    warm = affine_low_rank(W, fewer, init=first, num_starts=1)
+    c0, c1 = float(cold.cost[int(cold.best)]), float(warm.cost[0])
+    assert is_ok(warm.result)[0]
+    assert abs(c1 - c0) <= 1e-8 * c0
+
+
+def test_warm_start_under_jit_matches_eager():
+    W, _, mask = low_rank_problem(12, 40, 3, 0.01, 0.4, 14)
+    cold = affine_low_rank(W, mask, num_starts=2)
+
+    def cost(M, T):
+        return affine_low_rank(W, mask, init=(M, T), num_starts=1).cost[0]
+
+    eager = float(cost(cold.Mhat, cold.T))
+    traced = float(jax.jit(cost)(cold.Mhat, cold.T))
+    assert np.isfinite(traced)
+    assert abs(traced - eager) <= 1e-8 * eager

@@ -95,29 +95,34 @@ def test_polish_rodrigues_and_its_derivative_match_the_rotation_module(w):
 
 
 @pytest.mark.parametrize("model", ["orthographic", "scaled_orthographic", "paraperspective"])
-def test_polish_camera_jacobian_matches_jacfwd_of_project(model):
-    # The camera re-fit's hand-written Jacobian against forward-mode AD of the public projection, at a
-    # nonzero increment (the Gauss-Newton iterates are not at zero after the first step).
-    from sfm_jax.factorization._missing import _camera_linearization
+def test_polish_camera_normal_equations_match_jacfwd_of_project(model):
+    # The camera re-fit's normal equations from the point moments against forward-mode AD of the public
+    # projection, summed over the points, at a nonzero increment (the iterates after the first step).
+    from sfm_jax.factorization._missing import _camera_normal_equations, _homogeneous
 
     sc = scene(model, F=4, P=9, seed=3)
     rng = np.random.default_rng(4)
     pts = sc.points - jnp.mean(sc.points, axis=0, keepdims=True)  # paraperspective: reference point at 0
-    x = jnp.asarray(rng.normal(scale=0.1, size=(1, 4, 9, 2)))
-    sw = jnp.asarray(rng.uniform(0.5, 2.0, size=(1, 4, 9, 1)))
-    th = jnp.asarray(rng.normal(scale=0.05, size=(1, 4, 6)))
+    x = jnp.asarray(rng.normal(scale=0.1, size=(4, 9, 2)))
+    w = jnp.asarray(rng.uniform(0.5, 2.0, size=(4, 9)))
+    th = jnp.asarray(rng.normal(scale=0.05, size=(4, 6)))
 
-    def residual(th_f, R, t, x_f, sw_f):
+    def residual(th_f, R, t, x_f, w_f):
         Rf = sj.rotations.rotation_from_axis_angle(th_f[:3]) @ R
         uv = sj.project(pts, Rf[None], (t + th_f[3:])[None], model)[0]
-        return sw_f * (uv - x_f)
+        return jnp.sqrt(w_f)[:, None] * (uv - x_f)
 
-    args = (sc.rotations, sc.positions, x[0], sw[0])
-    r_ad = jax.vmap(residual)(th[0], *args)
-    J_ad = jax.vmap(jax.jacfwd(residual))(th[0], *args)
-    r, J = _camera_linearization(th, sc.rotations[None], sc.positions[None], pts[None], x, sw, model)
-    np.testing.assert_allclose(r[0], r_ad, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(J[0], J_ad, rtol=1e-10, atol=1e-13)
+    args = (sc.rotations, sc.positions, x, w)
+    r_ad = jax.vmap(residual)(th, *args)  # (F, P, 2)
+    J_ad = jax.vmap(jax.jacfwd(residual))(th, *args)  # (F, P, 2, 6)
+    sh = _homogeneous(pts)
+    M2 = jnp.einsum("fp,pk,pl->fkl", w, sh, sh)[None]
+    X = jnp.einsum("fp,pk,fpc->fkc", w, sh, x)[None]
+    JtJ, Jtr = _camera_normal_equations(th[None], sc.rotations[None], sc.positions[None], M2, X, model)
+    ref_JtJ = np.einsum("fpck,fpcl->fkl", J_ad, J_ad)
+    ref_Jtr = np.einsum("fpck,fpc->fk", J_ad, r_ad)
+    np.testing.assert_allclose(JtJ[0], ref_JtJ, rtol=1e-10, atol=1e-12 * np.abs(ref_JtJ).max())
+    np.testing.assert_allclose(Jtr[0], ref_Jtr, rtol=1e-9, atol=1e-11 * np.abs(ref_Jtr).max())
 
 
 def test_factorize_band_missing_with_noise_fits_at_noise_level():

@@ -84,8 +84,12 @@ def factorize(
         **lowrank_kwargs: passed to ``affine_low_rank`` on the missing-data path (``key``,
             ``num_starts`` (default 5: the start with the lowest weighted residual is used; one start
             can fall into a local minimum on real tracks), ``max_steps``, ``rtol``, ``damping``,
-            ``max_trials``, ``vmap_starts``). The fit's per-start statuses are not kept; its best
-            start's status becomes ``result`` (``stagnated`` or ``not_converged`` included).
+            ``max_trials``, ``vmap_starts``, ``init``). ``init=(M (2F, 3), T (2F,))``, e.g. ``(rec.M,
+            rec.T)`` of a factorization of the same tracks under another mask, is a warm start: the
+            first start begins there (no ridge continuation), the other ``num_starts - 1`` are random.
+            Up to 5 starts, warm or cold, share one compiled program. The fit's per-start statuses are
+            not kept; its best start's status becomes ``result`` (``stagnated`` or ``not_converged``
+            included).
 
     Returns:
         A :class:`~sfm_jax.Reconstruction` in the first-frame gauge (``rotations[0] = I``, centroid at

@@ -19,6 +19,7 @@ import numpy as np
 from .._checks import Model
 from .._numeric import spd_inverse, spd_solve
 from ..lowrank import NUM_STARTS
+from ..lowrank._rowvp import LARGE_COMPILE_OPTIONS
 from ..reconstruction import Reconstruction
 from ..runtime import jit_quick_when_small, scoped_blas_threads
 from ._metric_step import _all_finite, _from_affine_factors
@@ -34,7 +35,7 @@ def _factorize_missing(tracks, mask, weights, model, rank_rtol, unique_rtol, psd
     formed in NumPy and everything else (the low-rank fit's starts, the metric step, the polish) is one
     program, compiled once per shape and option set; under a user's transformation it is traced inline.
     """
-    from ..lowrank._api import _affine_setup
+    from ..lowrank._api import _affine_setup, _slots
 
     vmap_starts = bool(lowrank_kwargs.pop("vmap_starts", False))
     num_starts = lowrank_kwargs.get("num_starts", NUM_STARTS)
@@ -44,10 +45,10 @@ def _factorize_missing(tracks, mask, weights, model, rank_rtol, unique_rtol, psd
     W = xp.concatenate([obs_tracks[..., 0], obs_tracks[..., 1]], axis=0)  # eq. (5) layout, (2F, P)
     mask2 = xp.concatenate([mask, mask], axis=0)
     weights2 = None if weights is None else xp.concatenate([weights, weights], axis=0)
-    prob, obs, W, key, opts = _affine_setup("affine_low_rank", W, mask2, weights2, **lowrank_kwargs)
-    args = (tracks, mask, weights, prob, obs, W, key, opts)
+    prob, obs, W, key, opts, start = _affine_setup("factorize", W, mask2, weights2, **lowrank_kwargs)
+    args = (tracks, mask, weights, prob, obs, W, key, opts, start)
     static = dict(
-        num_starts=num_starts,
+        slots=_slots(num_starts),
         vmap_starts=vmap_starts,
         model=model,
         rank_rtol=rank_rtol,
@@ -61,7 +62,7 @@ def _factorize_missing(tracks, mask, weights, model, rank_rtol, unique_rtol, psd
 
 
 def _missing_program(
-    tracks, mask, weights, prob, obs, W, key, opts, num_starts, vmap_starts, model, rank_rtol, unique_rtol,
+    tracks, mask, weights, prob, obs, W, key, opts, start, slots, vmap_starts, model, rank_rtol, unique_rtol,
     psd_rtol,
 ):  # fmt: skip
     """The low-rank fit (:func:`sfm_jax.lowrank.affine_low_rank`), the metric step and the polish."""
@@ -69,7 +70,7 @@ def _missing_program(
 
     F, P = tracks.shape[:2]
     dtype = tracks.dtype
-    fit = _affine_fit(prob, obs, W, key, opts, num_starts, vmap_starts)
+    fit = _affine_fit(prob, obs, W, key, opts, start, slots, vmap_starts)
     r = min(2 * F, P)
     s = jnp.concatenate([fit.singular_values.astype(dtype), jnp.zeros((r - 3,), dtype)])
     res0 = jax.tree_util.tree_map(lambda v: v[fit.best] if jnp.ndim(v) else v, fit.result)
@@ -169,44 +170,49 @@ def _rodrigues(w):
     return R, jnp.moveaxis(dR, -3, -1)
 
 
-def _camera_coordinates(R, t, pts):
-    """Camera-frame points ``X = R (s - t)`` ``(B, F, P, 3)`` and origin ``O = -R t`` ``(B, F, 3)``.
-
-    ``R`` ``(B, F, 3, 3)``, ``t`` ``(B, F, 3)``, ``pts`` ``(B, P, 3)``; the K = 3 products written out.
-    """
-    d = pts[:, None] - t[:, :, None]  # (B, F, P, 3)
-    X = R[:, :, None, :, 0] * d[..., 0, None] + R[:, :, None, :, 1] * d[..., 1, None]
-    X = X + R[:, :, None, :, 2] * d[..., 2, None]
-    return X, _origin(R, t)
-
-
 def _origin(R, t):
     """The world origin in the camera frame, ``-R t`` ``(..., 3)``, for ``R (..., 3, 3)``, ``t (..., 3)``."""
     return -(R[..., 0] * t[..., 0, None] + R[..., 1] * t[..., 1, None] + R[..., 2] * t[..., 2, None])
 
 
-def _camera_linearization(th, R0, t0, pts, x, sw, model: Model):
-    """Weighted residuals ``(B, F, P, 2)`` of the cameras ``exp([a]_x) R0``, ``t0 + dt`` and their Jacobian.
+def _homogeneous(pts):
+    """``[s, 1]`` ``(..., 4)`` for points ``s`` ``(..., 3)``."""
+    return jnp.concatenate([pts, jnp.ones_like(pts[..., :1])], axis=-1)
 
-    ``th`` ``(B, F, 6)`` is ``(a, dt)``; ``R0`` ``(B, F, 3, 3)``, ``t0`` ``(B, F, 3)``, ``pts`` ``(B, P, 3)``,
-    ``x`` ``(1, F, P, 2)`` the observations and ``sw`` ``(1, F, P, 1)`` the square roots of their weights.
-    The Jacobian ``(B, F, P, 2, 6)`` is the chain rule written out: :func:`_affine_projection`'s
-    derivatives times those of the camera coordinates ``X = R (s - t)``, ``O = -R t``
-    (``dX / da_k = dR_k (s - t)`` with :func:`_rodrigues`' ``dR_k``, ``dX / dt = -R``).
+
+def _camera_maps(th, R0, t0, model: Model):
+    """Each camera ``exp([a]_x) R0``, ``t0 + dt`` as its affine projection ``H`` ``(..., 2, 4)``.
+
+    ``th`` ``(..., 6)`` is ``(a, dt)``; ``R0`` ``(..., 3, 3)``, ``t0`` ``(..., 3)``. Every affine model
+    projects a point s by ``H [s, 1]`` (:func:`_affine_maps`), exactly.
     """
-    a, t = th[..., :3], t0 + th[..., 3:]
-    E, dE = _rodrigues(a)
-    R = E @ R0
-    dR = jnp.einsum("bfijk,bfjl->bfkil", dE, R0)  # (B, F, k, 3, 3): d R / d a_k
-    X, O = _camera_coordinates(R, t, pts)
-    uv, g_X, g_O = _affine_projection(X, O[:, :, None], model)  # (B, F, P, 2), (B, F, P, 2, 3) x 2
-    d = pts[:, None] - t[:, :, None]  # (B, F, P, 3)
-    dX = jnp.sum(dR[:, :, None] * d[:, :, :, None, None, :], axis=-1)  # (B, F, P, k, 3)
-    dO = -jnp.sum(dR * t[:, :, None, None, :], axis=-1)  # (B, F, k, 3)
-    J_a = jnp.sum(g_X[..., None, :] * dX[..., None, :, :], axis=-1)
-    J_a = J_a + jnp.sum(g_O[..., None, :] * dO[:, :, None, None], axis=-1)  # (B, F, P, 2, 3)
-    J_t = -jnp.sum((g_X + g_O)[..., :, None] * R[:, :, None, None], axis=-2)  # (B, F, P, 2, 3)
-    return sw * (uv - x), sw[..., None] * jnp.concatenate([J_a, J_t], axis=-1)
+    R = _rodrigues(th[..., :3])[0] @ R0
+    J, c = _affine_maps(R, t0 + th[..., 3:], model)
+    return jnp.concatenate([J, c[..., None]], axis=-1)
+
+
+def _camera_normal_equations(th, R0, t0, M2, X, model: Model):
+    """Gauss-Newton normal equations ``(JᵀJ (B, F, 6, 6), Jᵀr (B, F, 6))`` of every camera's re-fit.
+
+    The residual of point p in frame f is ``r = H_f(th) [s_p, 1] - x_fp`` (weighted by ``w_fp``), affine
+    in ``[s_p, 1]``, so its Jacobian is ``(dH_f / dth) [s_p, 1]`` and the sums over the points only need
+    each frame's weighted moments ``M2 = Σ_p w [s, 1][s, 1]ᵀ`` ``(B, F, 4, 4)`` and
+    ``X = Σ_p w [s, 1] xᵀ`` ``(B, F, 4, 2)``: ``JᵀJ = Σ_c D_cᵀ M2 D_c`` and ``Jᵀr = Σ_c D_cᵀ (M2 H_cᵀ - X_c)``
+    with ``D = dH / dth`` ``(2, 4, 6)`` (forward mode on the 6 parameters of one camera). The points'
+    dense ``(F, P)`` arrays are summed once per round, not in every step.
+    """
+    lead = th.shape[:-1]
+
+    def one(th_f, R_f, t_f):
+        return _camera_maps(th_f, R_f, t_f, model)
+
+    flat = (th.reshape(-1, 6), R0.reshape(-1, 3, 3), t0.reshape(-1, 3))
+    H = jax.vmap(one)(*flat).reshape(lead + (2, 4))
+    D = jax.vmap(jax.jacfwd(one))(*flat).reshape(lead + (2, 4, 6))
+    E = jnp.einsum("...kl,...cl->...kc", M2, H) - X  # Σ_p w [s, 1] rᵀ  (..., 4, 2)
+    JtJ = jnp.einsum("...ckl,...km,...cmn->...ln", D, M2, D)
+    Jtr = jnp.einsum("...ckl,...kc->...l", D, E)
+    return JtJ, Jtr
 
 
 def _refit_cameras(pair: Reconstruction, tracks, w, steps: int = 3) -> Reconstruction:
@@ -215,31 +221,32 @@ def _refit_cameras(pair: Reconstruction, tracks, w, steps: int = 3) -> Reconstru
     ``pair`` holds reconstructions of an affine model stacked on a leading axis B (the member and its
     mirror, or the member alone); each of their frames is a separate 6-parameter least-squares problem
     over its observed points (weights ``w`` ``(F, P)``): the camera ``exp([a]_x) R``, ``t + dt`` with
-    ``theta = (a, dt)`` from zero. A frame whose fit does not improve keeps its camera. The Jacobian is
-    written out (:func:`_camera_linearization`) on ``(B, F, P)`` arrays: no ``jacfwd`` or ``vmap`` to
-    trace, and the loop outside any vmap (a loop under ``vmap`` is traced again by its batching rule).
+    ``theta = (a, dt)`` from zero. The normal equations come from the frames' weighted point moments
+    (:func:`_camera_normal_equations`), formed once; the cost before and after, which decides whether a
+    frame keeps its new camera (it does not when its fit did not improve), from the residuals themselves.
     """
     dtype = pair.points.dtype
     model = pair.model
     R0, t0, pts = pair.rotations, pair.positions, pair.points
-    sw = jnp.sqrt(w)[None, ..., None]  # (1, F, P, 1)
-    x = jnp.where(w[..., None] > 0, tracks, 0)[None]
+    sh = _homogeneous(pts)  # (B, P, 4)
+    x = jnp.where(w[..., None] > 0, tracks, 0)  # (F, P, 2)
+    M2 = jnp.einsum("fp,bpkl->bfkl", w, sh[..., :, None] * sh[..., None, :])
+    X = jnp.einsum("fpc,bpk->bfkc", w[..., None] * x, sh)
     eye6 = jnp.broadcast_to(jnp.eye(6, dtype=dtype), t0.shape[:-1] + (6, 6))
 
-    def residual(th):  # (B, F, P, 2), weighted
-        X, O = _camera_coordinates(_rodrigues(th[..., :3])[0] @ R0, t0 + th[..., 3:], pts)
-        return sw * (_affine_projection(X, O[:, :, None], model)[0] - x)
+    def cost(th):  # (B, F): Σ_p w |H [s, 1] - x|², from the residuals (no cancellation)
+        H = _camera_maps(th, R0, t0, model)
+        r = jnp.einsum("bfck,bpk->bfpc", H, sh) - x[None]
+        return jnp.einsum("fp,bfpc->bf", w, r * r)
 
     def step(_, th):
-        r, Jw = _camera_linearization(th, R0, t0, pts, x, sw, model)
-        H = jnp.einsum("bfpck,bfpcl->bfkl", Jw, Jw)
-        H = H + (1e-6 * jnp.trace(H, axis1=-2, axis2=-1) / 6 + jnp.finfo(dtype).tiny)[..., None, None] * eye6
-        return th - spd_solve(H, jnp.einsum("bfpck,bfpc->bfk", Jw, r)[..., None])[..., 0]
+        JtJ, Jtr = _camera_normal_equations(th, R0, t0, M2, X, model)
+        ridge = 1e-6 * jnp.trace(JtJ, axis1=-2, axis2=-1) / 6 + jnp.finfo(dtype).tiny
+        return th - spd_solve(JtJ + ridge[..., None, None] * eye6, Jtr[..., None])[..., 0]
 
     zero = jnp.zeros(t0.shape[:-1] + (6,), dtype)  # (B, F, 6)
     th = jax.lax.fori_loop(0, steps, step, zero)
-    cost0 = jnp.sum(residual(zero) ** 2, axis=(-2, -1))
-    cost1 = jnp.sum(residual(th) ** 2, axis=(-2, -1))
+    cost0, cost1 = cost(zero), cost(th)
     th = jnp.where((jnp.isfinite(cost1) & (cost1 < cost0))[..., None], th, zero)
     R = _rodrigues(th[..., :3])[0] @ R0
     t = t0 + th[..., 3:]
@@ -335,8 +342,10 @@ def _ridge3(S):
     return S + scale[:, None, None] * jnp.eye(3, dtype=S.dtype)[None]
 
 
-# One program per shape and option set (small ones compiled quickly: sfm_jax.runtime.jit_quick_when_small).
+# One program per shape and option set (small ones compiled quickly: sfm_jax.runtime.jit_quick_when_small;
+# large ones with the low-rank engine's options).
 _missing_jit = jit_quick_when_small(
     _missing_program,
-    static_argnames=("num_starts", "vmap_starts", "model", "rank_rtol", "unique_rtol", "psd_rtol"),
+    static_argnames=("slots", "vmap_starts", "model", "rank_rtol", "unique_rtol", "psd_rtol"),
+    large_options=LARGE_COMPILE_OPTIONS,
 )

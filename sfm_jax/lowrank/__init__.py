@@ -31,9 +31,12 @@ successful). The starts draw U from a standard normal and run one after another 
 program (``lax.map``; ``vmap_starts=True`` batches them, running each batch to its slowest start), which
 also picks the best: the one with the lowest cost is returned and ``agree`` counts the starts within 1e-6
 of it. One call is one execution: starts dispatched as separate programs ran concurrently on XLA:CPU's
-intra-op thread pool. The OpenBLAS threads of the Cholesky solves are limited to one for the call and
-restored after (:func:`sfm_jax.runtime.scoped_blas_threads`): threaded, a loaded machine's OpenBLAS made
-the whole solve several times slower.
+intra-op thread pool. ``affine_low_rank(..., init=(M̂, T))`` begins the first start at a previous fit, with
+no ridge continuation (a warm start: the robust loop's re-fits after removing observations); the program
+has room for :data:`NUM_STARTS` starts and skips those not asked for, so that up to five starts, warm or
+cold, share one compiled program. The OpenBLAS threads of the Cholesky solves are limited to one for the
+call and restored after (:func:`sfm_jax.runtime.scoped_blas_threads`): threaded, a loaded machine's
+OpenBLAS made the whole solve several times slower.
 
 :func:`affine_low_rank` runs the same engine with the ones column of V held fixed (``prob.C``): the
 iterate is ``[M̂, T]`` (``m x 4``), M̂ orthonormal, the points eliminated as for :func:`low_rank`, T

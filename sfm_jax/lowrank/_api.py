@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Float, PRNGKeyArray
 
+from .._checks import is_concrete
 from .._results import RESULTS
 from ..runtime import jit_quick_when_small, scoped_blas_threads, use_default_compilation_cache
 from . import _rowvp
@@ -47,10 +48,71 @@ def _keys(key, num_starts):
     return jax.random.split(key, num_starts)
 
 
-def _options(W, max_steps, rtol, damping, max_trials):
+def _slots(num_starts: int) -> int:
+    """The starts a program has room for: ``num_starts``, at least :data:`NUM_STARTS`.
+
+    Up to :data:`NUM_STARTS` starts (and with or without ``init``) one compiled program serves: the
+    unused slots are skipped inside it, so that a warm-started re-fit (one start) reuses the program of
+    the cold fit (five).
+    """
+    return max(int(num_starts), NUM_STARTS)
+
+
+def _options(W, max_steps, rtol, damping, max_trials, num_starts):
     """The numeric options as arrays (traced in the program: a new value is no new program)."""
     dtype = np.dtype(W.dtype)
-    return (np.int32(max_steps), np.asarray(rtol, dtype), np.asarray(damping, dtype), np.int32(max_trials))
+    return (
+        np.int32(max_steps),
+        np.asarray(rtol, dtype),
+        np.asarray(damping, dtype),
+        np.int32(max_trials),
+        np.int32(num_starts),
+    )
+
+
+def _check_init(fn: str, init, m: int, dtype):
+    """``affine_low_rank``'s ``init`` as ``(Ũ (m, 4), used)``: ``[M̂, T]`` of a previous fit, or zeros.
+
+    ``init`` is None, an :class:`AffineLowRankResult` or a pair ``(Mhat (m, 3), T (m,))``; concrete values
+    must be finite. ``used`` is a boolean array (traced in the program, so that a start from ``init`` and
+    random starts only share one compiled program).
+    """
+    if init is None:
+        return np.zeros((m, 4), dtype), np.asarray(False)
+    if isinstance(init, AffineLowRankResult):
+        init = (init.Mhat, init.T)
+    if not isinstance(init, tuple | list) or len(init) != 2:
+        raise ValueError(
+            f"`{fn}(init=...)` must be a pair (Mhat, T) of shapes ({m}, 3) and ({m},), or an "
+            f"AffineLowRankResult; got {type(init).__name__}"
+        )
+    Mhat, T = init
+    shapes = (tuple(np.shape(Mhat)), tuple(np.shape(T)))
+    if shapes != ((m, 3), (m,)):
+        raise ValueError(
+            f"`{fn}(init=...)` must be a pair (Mhat, T) of shapes ({m}, 3) and ({m},); got shapes "
+            f"{shapes[0]} and {shapes[1]}"
+        )
+    if is_concrete(Mhat) and is_concrete(T):
+        U = np.concatenate([np.asarray(Mhat, dtype), np.asarray(T, dtype)[:, None]], axis=1)
+        if not np.all(np.isfinite(U)):
+            bad = int(np.sum(~np.isfinite(U)))
+            raise ValueError(f"`{fn}(init=...)` must be finite; got {bad} non-finite values")
+        return U, np.asarray(True)
+    U = jnp.concatenate([jnp.asarray(Mhat, dtype), jnp.asarray(T, dtype)[:, None]], axis=1)
+    return U, np.asarray(True)
+
+
+def _first(res, num_starts: int):
+    """``res`` with its per-start fields cut to the ``num_starts`` requested (from :func:`_slots`)."""
+    if res.rms.shape[0] == num_starts:
+        return res
+    fields = lambda t: (t.rms, t.cost, t.iterations, t.evaluations, t.result)  # noqa: E731
+
+    def cut(x):  # on the host when concrete: no slicing program is compiled
+        return jax.device_put(np.asarray(x)[:num_starts]) if is_concrete(x) else x[:num_starts]
+
+    return eqx.tree_at(fields, res, jax.tree.map(cut, fields(res)))
 
 
 def _summary(prob, obs, W, r, U, V, cost, stop):
@@ -85,38 +147,59 @@ def _summary(prob, obs, W, r, U, V, cost, stop):
     return rms, status, best, agree
 
 
-def _starts(prob, obs, W, key, r, num_starts, max_steps, rtol, damping, max_trials, vmap_starts):
-    """Every random start of the engine (``_rowvp``) and the summary, inside one program.
+def _starts(prob, obs, W, key, r, slots, opts, vmap_starts, start=None):
+    """Every start of the engine (``_rowvp``) and the summary, inside one program.
 
-    The starts run one after another inside the program (``lax.map``; ``vmap_starts`` batches them instead),
-    so that one call is one execution: independent solves dispatched as separate programs ran concurrently
-    on XLA:CPU's intra-op thread pool, each parking pool workers, and on the SIFT tracks of templeRing
-    (47 x 7,484) the pool could wedge with every worker waiting.
+    ``slots`` (static) starts have room; the first ``opts[4]`` (traced) run, the others are skipped and
+    never picked. ``start`` is ``(Ũ (m, r + q), used)``: when ``used``, the first start begins at Ũ with
+    no ridge continuation (a warm start at or near an optimum: the ridge would pull it away), the others
+    draw U from a standard normal. The starts run one after another inside the program (``lax.map``;
+    ``vmap_starts`` batches them instead), so that one call is one execution: independent solves
+    dispatched as separate programs ran concurrently on XLA:CPU's intra-op thread pool, each parking pool
+    workers, and on the SIFT tracks of templeRing (47 x 7,484) the pool could wedge with every worker
+    waiting.
     """
-    m = W.shape[0]
+    max_steps, rtol, damping, max_trials, num_starts = opts
+    m, n = W.shape
     q = prob.C.shape[1]
     dtype = W.dtype
-    keys = _keys(key, num_starts)
+    keys = _keys(key, slots)
     U0 = jax.vmap(lambda k: jax.random.normal(k, (m, r + q), dtype))(keys)  # (S, m, r + q) ~ N(0, 1)
-    consts = (_rowvp.DOWN, _rowvp.MU0, _rowvp.MU_DECAY)
+    index = jnp.arange(slots)
+    warm = jnp.zeros((slots,), bool)
+    if start is not None:
+        warm = (index == 0) & start[1]
+        U0 = jnp.where(warm[:, None, None], jnp.asarray(start[0], dtype)[None], U0)
+    mu0 = jnp.where(warm, 0, _rowvp.MU0).astype(dtype)
+    active = index < num_starts
 
-    def one(u0):
-        return _rowvp._solve(prob, u0, max_steps, rtol, damping, max_trials, *consts)
+    def one(args):
+        u0, mu0_s, active_s = args
+
+        def solve(_):
+            return _rowvp._solve(
+                prob, u0, max_steps, rtol, damping, max_trials, _rowvp.DOWN, mu0_s, _rowvp.MU_DECAY
+            )
+
+        def skip(_):
+            zero = jnp.asarray(0, jnp.int32)
+            inf = jnp.asarray(jnp.inf, dtype)
+            return u0, jnp.zeros((n, r), dtype), inf, zero, zero, zero, inf
+
+        return jax.lax.cond(active_s, solve, skip, None)
 
     if vmap_starts:
-        U, V, cost, iters, trials, stop, _ = jax.vmap(one)(U0)
+        U, V, cost, iters, trials, stop, _ = jax.vmap(one)((U0, mu0, active))
     else:
-        U, V, cost, iters, trials, stop, _ = jax.lax.map(one, U0)
-    rms, status, best, agree = _summary(prob, obs, W, r, U, V, cost, stop)
+        U, V, cost, iters, trials, stop, _ = jax.lax.map(one, (U0, mu0, active))
+    rms, status, best, agree = _summary(prob, obs, W, r, U, V, jnp.where(active, cost, jnp.inf), stop)
     return U[best], V[best], cost, rms, iters, trials, status, best, agree
 
 
-def _low_rank_fit(prob, obs, W, key, opts, r, num_starts, vmap_starts) -> LowRankResult:
-    """:func:`low_rank`'s computation after the host-side preparation (one program)."""
-    max_steps, rtol, damping, max_trials = opts
-    U, V, cost, rms, iters, trials, status, best, agree = _starts(
-        prob, obs, W, key, r, num_starts, max_steps, rtol, damping, max_trials, vmap_starts
-    )
+def _low_rank_fit(prob, obs, W, key, opts, r, slots, vmap_starts) -> LowRankResult:
+    """:func:`low_rank`'s computation after the host-side preparation (one program, ``slots`` starts)."""
+    out = _starts(prob, obs, W, key, r, slots, opts, vmap_starts)
+    U, V, cost, rms, iters, trials, status, best, agree = out
     Ub, Vb, s = _balanced(U, V)
     return LowRankResult(
         U=Ub,
@@ -132,11 +215,13 @@ def _low_rank_fit(prob, obs, W, key, opts, r, num_starts, vmap_starts) -> LowRan
     )
 
 
-def _affine_fit(prob, obs, W, key, opts, num_starts, vmap_starts) -> AffineLowRankResult:
-    """:func:`affine_low_rank`'s computation after the host-side preparation (traced: one program)."""
-    max_steps, rtol, damping, max_trials = opts
+def _affine_fit(prob, obs, W, key, opts, start, slots, vmap_starts) -> AffineLowRankResult:
+    """:func:`affine_low_rank`'s computation after the host-side preparation (traced: one program).
+
+    ``start`` is :func:`_check_init`'s ``(Ũ, used)``; ``slots`` (static) as in :func:`_starts`.
+    """
     U, V, cost, rms, iters, trials, status, best, agree = _starts(
-        prob, obs, W, key, 3, num_starts, max_steps, rtol, damping, max_trials, vmap_starts
+        prob, obs, W, key, 3, slots, opts, vmap_starts, start
     )
     # Gauge: centroid of the observed points at the origin (U = [U3, T], U3 orthonormal; V the points'
     # factor); points never observed (e.g. masked-out tracks) are put at the centroid, where they do not
@@ -160,8 +245,12 @@ def _affine_fit(prob, obs, W, key, opts, num_starts, vmap_starts) -> AffineLowRa
     )
 
 
-_low_rank_jit = jit_quick_when_small(_low_rank_fit, static_argnames=("r", "num_starts", "vmap_starts"))
-_affine_jit = jit_quick_when_small(_affine_fit, static_argnames=("num_starts", "vmap_starts"))
+_low_rank_jit = jit_quick_when_small(
+    _low_rank_fit, static_argnames=("r", "slots", "vmap_starts"), large_options=_rowvp.LARGE_COMPILE_OPTIONS
+)
+_affine_jit = jit_quick_when_small(
+    _affine_fit, static_argnames=("slots", "vmap_starts"), large_options=_rowvp.LARGE_COMPILE_OPTIONS
+)
 
 
 def _balanced(Q, V):
@@ -260,11 +349,12 @@ def low_rank(
     Dg, group = _groups(D)
     pairs, inv = _pairs(Dg, group)
     prob = _Problem(Wc=Wc, D=D, C=np.zeros((n, 0), W.dtype), Dg=Dg, group=group, pairs=pairs, inv=inv)
-    opts = _options(W, max_steps, rtol, damping, max_trials)
+    opts = _options(W, max_steps, rtol, damping, max_trials, num_starts)
     res = _low_rank_jit(
-        prob, obs, W, _key_arg(key), opts, r=rank, num_starts=num_starts, vmap_starts=bool(vmap_starts)
+        prob, obs, W, _key_arg(key), opts, r=rank, slots=_slots(num_starts), vmap_starts=bool(vmap_starts)
     )
-    return jax.block_until_ready(res)  # the solve runs inside the BLAS-thread scope (no-op on tracers)
+    # the solve runs inside the BLAS-thread scope (no-op on tracers)
+    return jax.block_until_ready(_first(res, num_starts))
 
 
 @scoped_blas_threads()
@@ -280,6 +370,7 @@ def affine_low_rank(
     damping: float = 1e-4,
     max_trials: int = 50,
     vmap_starts: bool = False,
+    init: AffineLowRankResult | tuple[Float[ArrayLike, "m 3"], Float[ArrayLike, " m"]] | None = None,
 ) -> AffineLowRankResult:
     """Affine factorization ``W ≈ M̂ Ŝ + T 1ᵀ`` with missing and weighted entries, T estimated jointly.
 
@@ -312,6 +403,12 @@ def affine_low_rank(
         vmap_starts: run the starts as one vmapped solve rather than one after another. Default False:
             one after another is faster per start (``benchmarks/lowrank.py``), since a vmapped loop
             runs every start to the slowest. Either way all starts are one compiled program, run once.
+        init: a warm start, ``(Mhat (m, 3), T (m,))`` or the :class:`AffineLowRankResult` of a previous
+            fit (e.g. of the same W with a few entries masked out since): the first start begins at
+            ``[M̂, T]``, with no ridge continuation (it would pull a start that is already near an
+            optimum away from it), and the other ``num_starts - 1`` are random. With ``num_starts=1`` the
+            fit is a local refinement of ``init``; ``agree`` then says nothing. Up to :data:`NUM_STARTS`
+            starts, with or without ``init``, share one compiled program.
 
     Returns:
         An :class:`AffineLowRankResult`; ``result`` is ``insufficient_data`` for every start when a point
@@ -319,14 +416,18 @@ def affine_low_rank(
 
     Raises:
         ValueError: for a W that is not an ``(m, n)`` matrix with m, n >= 4, a mask or weights of another
-            shape, bad weights, or a bad ``num_starts`` / ``max_steps`` / ``max_trials`` / ``damping``.
+            shape, bad weights, a bad ``num_starts`` / ``max_steps`` / ``max_trials`` / ``damping``, or
+            an ``init`` that is not a pair of shapes ``(m, 3)`` and ``(m,)`` or (concrete) not finite.
     """
     use_default_compilation_cache()
-    prob, obs, W, seed, opts = _affine_setup(
-        "affine_low_rank", W, mask, weights, key, num_starts, max_steps, rtol, damping, max_trials
+    prob, obs, W, seed, opts, start = _affine_setup(
+        "affine_low_rank", W, mask, weights, key, num_starts, max_steps, rtol, damping, max_trials, init
     )
-    res = _affine_jit(prob, obs, W, seed, opts, num_starts=num_starts, vmap_starts=bool(vmap_starts))
-    return jax.block_until_ready(res)  # the solve runs inside the BLAS-thread scope (no-op on tracers)
+    res = _affine_jit(
+        prob, obs, W, seed, opts, start, slots=_slots(num_starts), vmap_starts=bool(vmap_starts)
+    )
+    # the solve runs inside the BLAS-thread scope (no-op on tracers)
+    return jax.block_until_ready(_first(res, num_starts))
 
 
 def _affine_setup(
@@ -340,13 +441,16 @@ def _affine_setup(
     rtol=1e-10,
     damping=1e-4,
     max_trials=50,
+    init=None,
 ):
-    """Checks and host-side preparation of :func:`affine_low_rank`: ``(prob, obs, W, key, opts)``."""
+    """Checks and host-side preparation of :func:`affine_low_rank`: ``(prob, obs, W, key, opts, start)``."""
     _check_options(fn, num_starts, max_steps, max_trials, damping)
     W, D, Wc, obs = _prepare(fn, W, mask, weights, 4, 4)
+    start = _check_init(fn, init, W.shape[0], W.dtype)
     n = W.shape[1]
     Dg, group = _groups(D)
     pairs, inv = _pairs(Dg, group)
     xp = np if isinstance(D, np.ndarray) else jnp
     prob = _Problem(Wc=Wc, D=D, C=xp.ones((n, 1), W.dtype), Dg=Dg, group=group, pairs=pairs, inv=inv)
-    return prob, obs, W, _key_arg(key), _options(W, max_steps, rtol, damping, max_trials)
+    opts = _options(W, max_steps, rtol, damping, max_trials, num_starts)
+    return prob, obs, W, _key_arg(key), opts, start

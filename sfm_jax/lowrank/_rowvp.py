@@ -186,6 +186,13 @@ class _State(eqx.Module):
     stop: jax.Array
 
 
+LARGE_COMPILE_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+"""XLA:CPU compile options of the engine's programs above the quick-compile size
+(:func:`sfm_jax.runtime.jit_quick_when_small`): XLA's classic loop emitters instead of its MLIR fusion
+emitters, at LLVM's default optimisation. On templeRing's SIFT tracks (47 x 7,484) the whole
+``factorize(..., mask=)`` program compiled in 11 s of CPU instead of 24 s and ran as fast (7.8 s against
+8.1 s for the five starts and the polish; ``benchmarks/sift_tracks.py``)."""
+
 LOW_PRECISION_MIN = 1_000_000
 """Row pairs times column patterns from which a float64 problem's continuation forms the cross term with
 float32 products (templeRing's SIFT tracks: 2,957 x 2,000; the dinosaur, 1,600 x 112, stays float64)."""

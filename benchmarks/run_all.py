@@ -12,6 +12,7 @@ HERE = Path(__file__).resolve().parent
 #: the benchmarks of benchmarks/README.md (the one-off measurements in experiments/ are run by hand)
 SCRIPTS = ["factorization", "lowrank", "refine", "layout_crossover", "studies", "flow", "tracking"]
 SCRIPTS += ["tracking_temple", "bundle", "bundle_scale", "colmap", "images_to_cameras", "compile"]
+SCRIPTS += ["sift_tracks"]
 
 
 def main(argv: list[str]) -> int:

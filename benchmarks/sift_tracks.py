@@ -113,7 +113,11 @@ def run_child(code_root: Path, what: str) -> list[dict]:
 def commit(path: Path) -> str:
     try:
         out = subprocess.run(["git", "-C", str(path), "rev-parse", "--short", "HEAD"], capture_output=True)
-        return out.stdout.decode().strip() or "unknown"
+        dirty = subprocess.run(
+            ["git", "-C", str(path), "status", "--porcelain", "--untracked-files=no", "sfm_jax"],
+            capture_output=True,
+        )
+        return (out.stdout.decode().strip() or "unknown") + ("+changes" if dirty.stdout.strip() else "")
     except OSError:
         return "unknown"
 

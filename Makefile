@@ -5,22 +5,23 @@ PY := $(VENV)/bin/python
 
 .PHONY: demo test test-all docs bench lint typecheck clean clean-cache
 
-$(VENV)/.base: pyproject.toml
+$(VENV)/.pip:
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	touch $@
+
+$(VENV)/.base: pyproject.toml $(VENV)/.pip
 	$(PY) -m pip install -q -e .
 	touch $@
 
-$(VENV)/.dev: pyproject.toml $(VENV)/.base
-	$(PY) -m pip install -q -e '.[dev]'
-	touch $@
-
-$(VENV)/.docs: pyproject.toml $(VENV)/.dev
+# The dev set includes the docs extra (`make test` builds the docs): one pip call resolves and builds the
+# editable wheel once, where a call per extra repeated both (about 30 s each on a slow index).
+$(VENV)/.dev: pyproject.toml $(VENV)/.pip
 	$(PY) -m pip install -q -e '.[dev,docs]'
-	touch $@
+	touch $(VENV)/.base $@
 
 $(VENV)/.bench: pyproject.toml $(VENV)/.dev
-	$(PY) -m pip install -q -e '.[dev,bench]'
+	$(PY) -m pip install -q -e '.[dev,docs,bench]'
 	touch $@
 
 demo: $(VENV)/.base
@@ -35,7 +36,7 @@ typecheck: $(VENV)/.dev
 
 # The documentation site (mkdocs-material, API reference from the docstrings, notebooks with their stored
 # outputs) into site/; --strict turns every broken reference or docstring warning into an error.
-docs: $(VENV)/.docs
+docs: $(VENV)/.dev
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet
 
 # One BLAS thread per test worker: jax's CPU LAPACK calls go through scipy's OpenBLAS, whose threads
@@ -46,10 +47,16 @@ docs: $(VENV)/.docs
 # the ten slowest tests at the end.
 XDIST := -n 2 --dist loadgroup --no-loadscope-reorder --durations=10
 
-test: lint typecheck docs
+# The checks before pytest run side by side (pyright and mkdocs are one thread each, so on two cores the
+# docs build takes no time of its own); their outputs are not interleaved (--output-sync).
+CHECKS := $(MAKE) --no-print-directory -j3 --output-sync=target lint typecheck docs
+
+test: $(VENV)/.dev
+	$(CHECKS)
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest $(XDIST)
 
-test-all: lint typecheck docs
+test-all: $(VENV)/.dev
+	$(CHECKS)
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest $(XDIST) -m ''
 
 bench: $(VENV)/.bench

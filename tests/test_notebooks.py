@@ -28,7 +28,7 @@ FIGURE_CALL = re.compile(r"sj\.plotting\.(fig5|fig6|plot_\w+)\(|plt\.(subplots|f
 #: Per notebook, code run in its kernel after the notebook: its key results, at the quick-mode sizes.
 CHECKS = {
     "experiment_design": """
-assert QUICK and STEPS == 2 and SAMPLES == 40
+assert QUICK and STEPS == 2 and SAMPLES == 40 and list(fd_rel) == ["alpha", "depth"]
 assert max(fd_rel.values()) < 1e-4, fd_rel                 # the gradient matches central differences
 assert float(f) < 0.8 * float(f0), (float(f0), float(f))   # the design steps lower the objective
 (_, _, first0, mc0), (_, _, first1, mc1) = rows

@@ -371,7 +371,8 @@ def test_implicit_gradient_matches_finite_differences():
 
     f, f_other = f_from(init), f_from(_perturbed(scene, seed=22))
     tracks = scene.tracks
-    g = jax.grad(f)(tracks)
+    grad_f = jax.jit(jax.grad(f))  # one program: an eager grad compiles each piece of refine on its own
+    g = grad_f(tracks)
     assert np.all(np.isfinite(np.asarray(g)))
     tiny = 8 * np.finfo(float).eps
     rng = np.random.default_rng(4)
@@ -401,13 +402,14 @@ def test_implicit_gradient_matches_finite_differences():
     # forward mode through the same implicit derivative: its program stops the solver at its own iterate,
     # so it agrees with reverse mode within the same bound as the finite difference
     d = jnp.asarray(rng.normal(size=tracks.shape))
-    _, jvp = jax.jvp(f, (tracks,), (d,))
+    jvp_f = jax.jit(lambda t, d: jax.jvp(f, (t,), (d,))[1])
+    jvp = jvp_f(tracks, d)
     _, bound = richardson(d)
     assert abs(float(jvp) - float(jnp.sum(g * d))) <= 2 * bound
     # no host callback (eqx.error_if) in the differentiated programs, so that they persist in JAX's
     # compilation cache (sfm_jax/_adjoint.py; optimistix's own adjoint puts two in each)
-    for program in (jax.grad(f), lambda t: jax.jvp(f, (t,), (d,))[1]):
-        assert "callback" not in jax.jit(program).lower(tracks).as_text()
+    for program, args in ((grad_f, (tracks,)), (jvp_f, (tracks, d))):
+        assert "callback" not in program.lower(*args).as_text()
 
 
 def test_public_names():

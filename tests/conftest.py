@@ -43,11 +43,18 @@ if _CACHE != "0":
 
 # Tests are dominated by XLA compilation, not by running the programs: LLVM optimisation level 0 cuts the
 # CPU time of a compile-heavy test by about 30% (measured: the paraperspective factorization gradient test,
-# 35.0 s -> 24.7 s of CPU). The programs compute the same IEEE operations; only their speed changes.
-# SFM_JAX_TEST_FAST_COMPILE=0 compiles with XLA's default optimisation instead.
+# 35.0 s -> 24.7 s of CPU), and XLA's classic loop emitters instead of its MLIR fusion emitters cut that of
+# tests/test_flow.py by another third (the library's QUICK_COMPILE_OPTIONS, sfm_jax/runtime.py, applied to
+# every program: under grad, vmap and a user's jit too). The programs compute the same operations; only their
+# speed and the rounding of LLVM's instruction selection change.
+# SFM_JAX_TEST_FAST_COMPILE=0 compiles with XLA's defaults instead.
 _FLAGS = os.environ.get("XLA_FLAGS", "")
-if os.environ.get("SFM_JAX_TEST_FAST_COMPILE", "1") != "0" and "xla_backend_optimization_level" not in _FLAGS:
-    os.environ["XLA_FLAGS"] = (_FLAGS + " --xla_backend_optimization_level=0").strip()
+if os.environ.get("SFM_JAX_TEST_FAST_COMPILE", "1") != "0":
+    if "xla_backend_optimization_level" not in _FLAGS:
+        _FLAGS += " --xla_backend_optimization_level=0"
+    if "xla_cpu_use_fusion_emitters" not in _FLAGS:
+        _FLAGS += " --xla_cpu_use_fusion_emitters=false"
+    os.environ["XLA_FLAGS"] = _FLAGS.strip()
 
 import jax  # noqa: E402
 

@@ -346,3 +346,30 @@ def test_the_free_focal_length_is_shared_and_recovered_within_its_sigma():
     np.testing.assert_allclose(st.K[:, 0, 0], f_hat, rtol=1e-12)
     np.testing.assert_allclose(st.K[:, 1, 1], f_hat, rtol=1e-12)
     np.testing.assert_allclose(st.K[:, :2, 2], np.broadcast_to(pp, (F, 2)), rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_the_reconstruction_is_repeated_until_the_free_focal_length_settles():
+    """From a first focal length 30% too low, stage 3 reconstructs again at the focal length reached until
+    it stops moving, and ends within four first-order standard deviations of the truth."""
+    from sfm_jax.images_to_cameras._pipeline import REFOCUS_TOLERANCE, _focal_and_std, _reconstruct
+    from sfm_jax.images_to_cameras._reobserve import project_pixels
+
+    rng = np.random.default_rng(1)
+    F, P, f_true, pp = 18, 300, 500.0, (159.5, 119.5)
+    R, pos = _look_at_ring(F, 20.0, 6.0)
+    S = rng.uniform(-1.0, 1.0, (P, 3))
+    K = np.broadcast_to(np.array([[f_true, 0, pp[0]], [0, f_true, pp[1]], [0, 0, 1.0]]), (F, 3, 3))
+    px, _ = project_pixels(K, R, pos, S)
+    start = rng.integers(0, F, P)
+    mask = ((np.arange(F)[:, None] - start[None]) % F) < 6
+    pix = np.where(mask[..., None], px + 0.3 * rng.standard_normal(px.shape), np.nan)
+    K0 = K.copy()
+    K0[:, 0, 0] = K0[:, 1, 1] = 0.7 * f_true
+    st, res, _, focals = _reconstruct(pix, mask, K0, "huber", 2.0, free=True)
+    f_hat, sigma = _focal_and_std(res)
+    assert len(focals) >= 3 and focals[0] == 0.7 * f_true
+    assert abs(focals[-1] - focals[-2]) <= REFOCUS_TOLERANCE * focals[-1]
+    assert 0 < sigma < 0.01 * f_true
+    assert abs(f_hat - f_true) < 4 * sigma
+    np.testing.assert_allclose(st.K[:, 0, 0], focals[-1], rtol=1e-12)

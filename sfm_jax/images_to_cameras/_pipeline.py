@@ -7,7 +7,9 @@ Stages (each timed and counted in :attr:`ImageReconstruction.stages`):
 3. ``reconstruct``: :func:`sfm_jax.reconstruct_robust` on the tracks normalised by ``K^-1`` per frame
    (missing-data factorization, rejection and perspective refinement; Poelman & Kanade 1997, section 7);
    without intrinsics, one focal length is first estimated by :func:`sfm_jax.calibration.estimate_focal`
-   and is free (shared, principal point fixed) in every adjustment from here on;
+   and is free (shared, principal point fixed) in every adjustment from here on, and the stage is
+   repeated from the tracks normalised at the focal length it reached until that settles
+   (:data:`REFOCUS_TOLERANCE`, :data:`REFOCUS_PASSES`);
 4. ``reobserve``: loop closure by guided re-observation and track merging (:mod:`._reobserve`), each
    round followed by :func:`sfm_jax.bundle_adjust`, until a round adds nothing;
 5. ``keypoints``: multi-view keypoint refinement against each track's own mean window (:mod:`._keypoints`;
@@ -43,11 +45,25 @@ from ._order import order_by_similarity, sequence_breaks
 from ._patches import frame_stacks
 from ._reobserve import merge_tracks, project_pixels, reobserve
 
-__all__ = ["ImageReconstruction", "StageStats", "reconstruct_images", "DISTORTION_MIN_GAIN"]
+__all__ = [
+    "ImageReconstruction",
+    "StageStats",
+    "reconstruct_images",
+    "DISTORTION_MIN_GAIN",
+    "REFOCUS_TOLERANCE",
+    "REFOCUS_PASSES",
+]
 
 DISTORTION_MIN_GAIN = 0.01
 """Self-calibration keeps the radial ``k1`` only when it lowers the final RMS reprojection error by at least
 this fraction (and lies more than three standard deviations from 0)."""
+
+REFOCUS_TOLERANCE = 0.002
+"""Self-calibration repeats the reconstruction from the tracks, normalised at the focal length that the
+previous one reached, while that moves by more than this fraction of it."""
+
+REFOCUS_PASSES = 4
+"""The most reconstructions from the tracks that self-calibration runs for the focal length to settle."""
 
 
 class StageStats(eqx.Module):
@@ -236,6 +252,49 @@ def _shared_K(focal: float, pp: tuple[float, float], num_frames: int) -> np.ndar
     return np.broadcast_to(K, (num_frames, 3, 3)).copy()
 
 
+def _reconstruct(pix, mask, K, loss, prune_px, *, free: bool):
+    """``reconstruct_robust`` on the tracks normalised by ``K``, then one adjustment (stage 3).
+
+    With ``free``, the adjustment has the shared focal length free when its covariance determines it
+    (relative sigma below ``DETERMINED_RELATIVE_STD``), and the reconstruction is repeated from the tracks
+    normalised at the focal length reached while that moves by more than :data:`REFOCUS_TOLERANCE` (at
+    most :data:`REFOCUS_PASSES` reconstructions): the rejections and the starting cameras of
+    ``reconstruct_robust`` depend on the focal length the tracks were normalised by, and from a poor one
+    the adjustment settles short of the focal length the tracks support (on the templeRing 1480 px from a
+    first estimate of 1001 px, 1528 px from 1480 px or from the calibration's 1520 px).
+
+    Returns:
+        ``(state, adjustment, robust reconstruction, focals)``: ``focals`` the focal length each
+        reconstruction was normalised by and then the last one reached, ``[K[0, 0, 0]]`` where the focal
+        length was not free.
+    """
+    focals = [float(K[0, 0, 0])]
+    while True:
+        xy = np.where(mask[..., None], _normalize(pix, K[:, None]), 0.0)
+        rob = reconstruct_robust(xy, mask=mask, loss=loss)
+        rec = rob.reconstruction
+        R0, pos0, S0 = (np.asarray(a) for a in (rec.rotations, rec.positions, rec.points))
+        st = _State(pix, mask & np.asarray(rob.keep)[None], K, R0, pos0, S0)
+        st.prune(prune_px)
+        if free:
+            res = st.solve_focal(loss)
+            f1, s1 = _focal_and_std(res)
+            if np.isfinite(f1) and f1 > 0 and s1 < _calibration.DETERMINED_RELATIVE_STD * f1:
+                focals.append(float(st.K[0, 0, 0]))
+                moved = abs(focals[-1] - focals[-2]) > REFOCUS_TOLERANCE * focals[-1]
+                if moved and len(focals) <= REFOCUS_PASSES:
+                    K = st.K.copy()
+                    continue
+                return st, res, rob, focals
+            # not determined: held fixed at the first estimate (or, in a repeat, where the previous
+            # reconstruction had taken it; the later adjustments free it again)
+            st.K = K.copy()
+        res = st.solve(loss)
+        if len(focals) > 1:
+            focals.append(focals[-1])
+        return st, res, rob, focals
+
+
 def reconstruct_images(
     images: Real[ArrayLike, "F H W"] | str | os.PathLike | Sequence,
     *,
@@ -258,7 +317,8 @@ def reconstruct_images(
         images: ``(F, H, W)`` uint8 or float in [0, 1], or a list of paths, a glob or a folder
             (:func:`sfm_jax.io.load_images`), as for :func:`sfm_jax.tracking.track`.
         intrinsics: None (self-calibration: one focal length shared by all frames, principal point at the
-            image centre, with the radial ``k1`` when the data determine it), a ``(3, 3)`` calibration
+            image centre, with the radial ``k1`` when the data determine it; the reconstruction is
+            repeated at the focal length it reaches until that settles), a ``(3, 3)`` calibration
             matrix shared by all frames or ``(F, 3, 3)`` per frame. Skew and any principal point (inside
             the image or not) are allowed: the tracks are normalised by ``K^-1``.
         progress: True for lines on stderr and the tracker's bar, or a callable ``f(stage, done, total)``.
@@ -384,30 +444,12 @@ def reconstruct_images(
     else:
         Kw = np.stack([_turn_K(K_in[f], W, H) if turned[f] else K_in[f] for f in perm])
     K = Kw[sub]
-    xy = np.where(mask[..., None], _normalize(pix, K[:, None]), 0.0)
-    rob = reconstruct_robust(xy, mask=mask, loss=loss)
-    rec = rob.reconstruction
-    keep = np.asarray(rob.keep)
-    mask = mask & keep[None]
-    st = _State(pix, mask, K, np.asarray(rec.rotations), np.asarray(rec.positions), np.asarray(rec.points))
-    st.prune(prune_px)
-    # without intrinsics the focal length is free in every adjustment from here on, so that the
-    # re-observation searches where the current cameras project (a focal length held at a poor first
-    # estimate would accept observations that fit it, and the final adjustment could not leave it)
-    free_focal = False
-    if K_in is None:
-        res = st.solve_focal(loss)
-        f1, s1 = _focal_and_std(res)
-        free_focal = bool(np.isfinite(f1) and f1 > 0 and s1 < _calibration.DETERMINED_RELATIVE_STD * f1)
-        if not free_focal:  # not determined: back to the first estimate, held fixed
-            st.K = K.copy()
-            res = st.solve(loss)
-    else:
-        res = st.solve(loss)
+    st, res, rob, focals = _reconstruct(pix, mask, K, loss, prune_px, free=K_in is None)
+    free_focal = len(focals) > 1
     st.prune(prune_px)
     note = f"{int(np.sum(np.asarray(rob.rejected)))} tracks rejected"
     if free_focal:
-        note += f"; focal {focal:.1f} -> {float(st.K[0, 0, 0]):.1f} px"
+        note += "; focal " + " -> ".join(f"{f:.1f}" for f in focals) + " px"
     stage("reconstruct", st, note)
     # 4. reobserve
     margin = 24

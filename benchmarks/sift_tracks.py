@@ -36,29 +36,13 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/_compile_log.py
+from _compile_log import PREAMBLE  # noqa: E402
+
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 DATA = ROOT / "tests" / "data" / "temple_sift_tracks.npz"
 
-CHILD = r"""
-import json, logging, re, sys, time
-import jax
-jax.config.update("jax_enable_x64", True)
-jax.config.update("jax_log_compiles", True)
-import numpy as np
-import sfm_jax as sj
-
-compiles = []
-
-
-class _Count(logging.Handler):
-    def emit(self, record):
-        m = re.search(r"Finished XLA compilation of (.*) in ([0-9.e-]+) s", record.getMessage())
-        if m:
-            compiles.append((m.group(1)[:80], float(m.group(2))))
-
-
-logging.getLogger("jax").addHandler(_Count())
-logging.getLogger("jax").setLevel(logging.DEBUG)
+CHILD = PREAMBLE + r"""
 for h in logging.getLogger().handlers:
     h.setLevel(logging.ERROR)
 logging.getLogger("sfm_jax").setLevel(logging.ERROR)

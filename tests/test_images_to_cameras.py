@@ -317,24 +317,31 @@ def _look_at_ring(F, step_deg, distance):
     return np.stack([x, np.cross(z, x), z], 1), pos
 
 
-def test_the_free_focal_length_is_shared_and_recovered_within_its_sigma():
-    """Adjusting with the focal length free (one for all frames, principal point fixed) from 20% too low
-    recovers it within four first-order standard deviations, and every frame's K follows."""
-    from sfm_jax.bundle import intrinsics_covariance
-    from sfm_jax.images_to_cameras._pipeline import _State
+def _ring_tracks(seed, P, f_true, pp, F=18):
+    """A closed ring of ``F`` cameras looking at ``P`` points in a cube, with short tracks (6 consecutive
+    frames each, as a tracker gives) and 0.3 px of noise: ``(K, R, positions, points, pixels, mask)``."""
     from sfm_jax.images_to_cameras._reobserve import project_pixels
 
-    rng = np.random.default_rng(0)
-    F, P, f_true, pp = 18, 400, 500.0, (159.5, 119.5)
+    rng = np.random.default_rng(seed)
     R, pos = _look_at_ring(F, 20.0, 6.0)
     S = rng.uniform(-1.0, 1.0, (P, 3))
     K = np.broadcast_to(np.array([[f_true, 0, pp[0]], [0, f_true, pp[1]], [0, 0, 1.0]]), (F, 3, 3))
     px, z = project_pixels(K, R, pos, S)
     assert np.all(z > 0)
-    # short tracks around the closed ring (6 consecutive frames each), as a tracker gives
     start = rng.integers(0, F, P)
     mask = ((np.arange(F)[:, None] - start[None]) % F) < 6
     pix = np.where(mask[..., None], px + 0.3 * rng.standard_normal(px.shape), np.nan)
+    return K, R, pos, S, pix, mask
+
+
+def test_the_free_focal_length_is_shared_and_recovered_within_its_sigma():
+    """Adjusting with the focal length free (one for all frames, principal point fixed) from 20% too low
+    recovers it within four first-order standard deviations, and every frame's K follows."""
+    from sfm_jax.bundle import intrinsics_covariance
+    from sfm_jax.images_to_cameras._pipeline import _State
+
+    F, f_true, pp = 18, 500.0, (159.5, 119.5)
+    K, R, pos, S, pix, mask = _ring_tracks(0, 400, f_true, pp)
     K0 = K.copy()
     K0[:, 0, 0] = K0[:, 1, 1] = 0.8 * f_true
     st = _State(pix, mask, K0, R, pos, S)
@@ -353,17 +360,9 @@ def test_the_reconstruction_is_repeated_until_the_free_focal_length_settles():
     """From a first focal length 30% too low, stage 3 reconstructs again at the focal length reached until
     it stops moving, and ends within four first-order standard deviations of the truth."""
     from sfm_jax.images_to_cameras._pipeline import REFOCUS_TOLERANCE, _focal_and_std, _reconstruct
-    from sfm_jax.images_to_cameras._reobserve import project_pixels
 
-    rng = np.random.default_rng(1)
-    F, P, f_true, pp = 18, 300, 500.0, (159.5, 119.5)
-    R, pos = _look_at_ring(F, 20.0, 6.0)
-    S = rng.uniform(-1.0, 1.0, (P, 3))
-    K = np.broadcast_to(np.array([[f_true, 0, pp[0]], [0, f_true, pp[1]], [0, 0, 1.0]]), (F, 3, 3))
-    px, _ = project_pixels(K, R, pos, S)
-    start = rng.integers(0, F, P)
-    mask = ((np.arange(F)[:, None] - start[None]) % F) < 6
-    pix = np.where(mask[..., None], px + 0.3 * rng.standard_normal(px.shape), np.nan)
+    f_true = 500.0
+    K, _, _, _, pix, mask = _ring_tracks(1, 300, f_true, (159.5, 119.5))
     K0 = K.copy()
     K0[:, 0, 0] = K0[:, 1, 1] = 0.7 * f_true
     st, res, _, focals = _reconstruct(pix, mask, K0, "huber", 2.0, free=True)

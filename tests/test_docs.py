@@ -96,29 +96,34 @@ def test_a_missing_figure_fails(hooks):
         hooks.on_page_markdown("<!-- figure bundle:no_such_key -->", page, None, None)
 
 
-def _pattern(value: str) -> str:
+def _pattern(value: str, key: str = "") -> str:
     """How a figure would read if a page copied it by hand.
 
     Numbers of 3+ significant digits, ratios and percentages as they are; integers and shorter numbers
     (also sizes, counts and iteration numbers) only with a unit of time, memory or throughput after them.
+    A time (a key ending in ``_s``) followed by pixels or degrees on the page is another quantity that
+    happens to share its digits.
     """
     import re
 
     significant = sum(c.isdigit() for c in re.sub(r"^[0.,]+", "", value))
+    other_unit = r"(?! (?:px|deg)\b)" if key.endswith("_s") else ""
     if value[-1] in "x%" or (significant >= 3 and not re.fullmatch(r"[\d,]+", value)):
-        return rf"(?<![\w.,]){re.escape(value)}(?![\w]|\.\d|,\d)"
+        return rf"(?<![\w.,]){re.escape(value)}(?![\w]|\.\d|,\d){other_unit}"
     return rf"(?<![\w.,]){re.escape(value)} (?:ms|MB|GB|s|scenes/s)\b"
 
 
 def test_no_page_hard_codes_a_benchmark_figure(hooks):
     import re
 
-    values = {v for stem in hooks.FIGURES for v in hooks.figures(stem).values()}
-    patterns = {v: _pattern(v) for v in values}
+    patterns = {}
+    for stem in hooks.FIGURES:
+        for key, v in hooks.figures(stem).items():
+            patterns.setdefault(v, set()).add(_pattern(v, key))
     for page in PAGES:
         text = hooks.FIGURE.sub("", page.read_text())
         text = re.sub(r"<!--.*?-->", "", text, flags=re.S)
-        found = sorted(v for v, p in patterns.items() if re.search(p, text))
+        found = sorted(v for v, ps in patterns.items() if any(re.search(p, text) for p in ps))
         assert not found, f"{page.relative_to(ROOT)} quotes benchmark figures by hand: {found}"
 
 
@@ -131,6 +136,9 @@ def test_hand_copied_figures_are_recognised():
     assert not re.search(_pattern("351"), "351 points")
     assert not re.search(_pattern("0.20"), "the 0.20 m object")
     assert not re.search(_pattern("0.389"), "13,308.3891")
+    assert re.search(_pattern("0.433", "problem-49.best_s"), "problem-49 in 0.433 s")
+    assert not re.search(_pattern("0.433", "problem-49.best_s"), "RMS error 0.433 px per coordinate")
+    assert re.search(_pattern("0.433", "tracks.rms_px"), "RMS error 0.433 px per coordinate")
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -72,7 +72,7 @@ from sfm_jax import runtime
 if sys.argv[1] == "disabled":
     runtime.disable_compilation_cache()
 ex = sj.data.load_example()
-sj.factorize(ex.normalized(fill=0.0), "paraperspective", mask=ex.mask, num_starts=1, throw=False)
+sj.factorize(ex.normalized(fill=0.0), "orthographic", throw=False)  # an entry point with a small program
 print(json.dumps({"dir": jax.config.jax_compilation_cache_dir}))
 """
 

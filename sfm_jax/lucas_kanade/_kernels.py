@@ -236,14 +236,14 @@ def lk_batch(
         prev,
         nxt,
         points,
-        guess,
         active,
-        window,
-        iterations,
-        epsilon,
-        margin,
-        first_pass,
-        tail,
+        window=window,
+        iterations=iterations,
+        epsilon=epsilon,
+        margin=margin,
+        guess=guess,
+        first_pass=first_pass,
+        tail=tail,
         coarse_epsilon=coarse_epsilon,
     )
 
@@ -256,21 +256,8 @@ def lk_batch_levels(
     The same values, derivatives passing through; using them instead of the inputs afterwards spares XLA
     a copy of each atlas into the loop (two per frame in the tracker's scan).
     """
-    out = _lk_batch(
-        prev,
-        nxt,
-        points,
-        None,
-        active,
-        window,
-        iterations,
-        epsilon,
-        margin,
-        None,
-        None,
-        with_levels=True,
-        coarse_epsilon=coarse_epsilon,
-    )
+    kw = dict(window=window, iterations=iterations, epsilon=epsilon, margin=margin)
+    out = _lk_batch(prev, nxt, points, active, with_levels=True, coarse_epsilon=coarse_epsilon, **kw)
     return out[0], out[1], out[2], out[3], out[4]
 
 
@@ -281,35 +268,23 @@ def lk_iterations_per_level(
 
     Coarsest level first; for profiling the convergence.
     """
-    return _lk_batch(
-        prev,
-        nxt,
-        points,
-        None,
-        active,
-        window,
-        iterations,
-        epsilon,
-        margin,
-        None,
-        None,
-        per_level=True,
-        coarse_epsilon=coarse_epsilon,
-    )
+    kw = dict(window=window, iterations=iterations, epsilon=epsilon, margin=margin)
+    return _lk_batch(prev, nxt, points, active, per_level=True, coarse_epsilon=coarse_epsilon, **kw)
 
 
 def _lk_batch(
     prev,
     nxt,
     points,
-    guess,
     active,
+    *,
     window,
     iterations,
     epsilon,
     margin,
-    first_pass,
-    tail,
+    guess=None,
+    first_pass=None,
+    tail=None,
     per_level=False,
     with_levels=False,
     coarse_epsilon=None,

@@ -193,15 +193,22 @@ def test_synthetic_accuracy_median_below_a_tenth_of_a_pixel(sequence):
     np.testing.assert_array_equal(res.pixels[0], pts.astype(np.float32))  # given points first, in order
 
 
-def test_cascade_gives_each_feature_the_steps_it_takes_alone(sequence):
-    """The compacted cascade (default first pass, 5 at small windows, and 1) = one batch run to the end."""
+def _frames_0_and_3(sequence, *, window):
+    """Frames 0 and 3 as 2-level atlases, 120 corners of frame 0, and LK's options at ``window``."""
     from sfm_jax.lucas_kanade import _kernels as _lk
 
-    window = 7
     m = _lk.margin_for(window, window)
     a, b = (_lk.level_images(jnp.asarray(sequence.images[i], jnp.float32), 2, m) for i in (0, 3))
     pts = jnp.asarray(_corners(sequence.images[0], 120), jnp.float32)
     kw = dict(window=window, iterations=30, epsilon=0.01, margin=m)
+    return a, b, pts, kw
+
+
+def test_cascade_gives_each_feature_the_steps_it_takes_alone(sequence):
+    """The compacted cascade (default first pass, 5 at small windows, and 1) = one batch run to the end."""
+    from sfm_jax.lucas_kanade import _kernels as _lk
+
+    a, b, pts, kw = _frames_0_and_3(sequence, window=7)
     plain = _lk.lk_batch(a, b, pts, tail=len(pts), **kw)  # no compaction: the batch runs to its slowest
     for first_pass in (None, 1):
         q, eig, used = _lk.lk_batch(a, b, pts, first_pass=first_pass, tail=8, **kw)
@@ -214,11 +221,7 @@ def test_coarse_epsilon_saves_coarse_steps_and_keeps_the_converged_positions(seq
     """Stopping coarser levels at a larger step: fewer steps there, the same optimum at full resolution."""
     from sfm_jax.lucas_kanade import _kernels as _lk
 
-    window = 11
-    m = _lk.margin_for(window, window)
-    a, b = (_lk.level_images(jnp.asarray(sequence.images[i], jnp.float32), 2, m) for i in (0, 3))
-    pts = jnp.asarray(_corners(sequence.images[0], 120), jnp.float32)
-    kw = dict(window=window, iterations=30, epsilon=0.01, margin=m)
+    a, b, pts, kw = _frames_0_and_3(sequence, window=11)
     q0, _, used0 = _lk.lk_iterations_per_level(a, b, pts, **kw)
     q1, _, used1 = _lk.lk_iterations_per_level(a, b, pts, coarse_epsilon=0.05, **kw)
     same = _lk.lk_iterations_per_level(a, b, pts, coarse_epsilon=0.0, **kw)  # max(epsilon, 0): epsilon

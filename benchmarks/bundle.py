@@ -11,12 +11,12 @@ threads; the same tolerances everywhere (function 1e-6, gradient 1e-10, paramete
 ``synthetic-1M`` only the defaults (PCG) and Ceres' SPARSE_SCHUR run, one solve each.
 
 Each run is a fresh subprocess (peak RSS = its ``ru_maxrss``). For sfm_jax: ``one_shot`` = the first call
-(compile + solve), ``steady`` = the best of 3 calls after it, ``compile`` = one_shot - steady,
-``second_process`` = the one-shot time of another process reading JAX's persistent compilation cache that
-the first one wrote (not on ``synthetic-1M``). Ceres has no compilation: its time is the best of 3 solves
-from the file's start (``ceres_total_s``, Ceres' own total time, preprocessing included). The whole set
-runs in ``--rounds`` interleaved rounds (default 2), and each row is the solver's best round, with all
-rounds' times kept.
+(compile + solve), ``steady`` = the best of ``REPEATS`` calls after it (5 on problem-49, 20 on
+shrink-1800, 1 on synthetic-1M), ``compile`` = one_shot - steady, ``second_process`` = the one-shot time
+of another process reading JAX's persistent compilation cache that the first one wrote (not on
+``synthetic-1M``). Ceres has no compilation: its time is the best of as many solves from the file's start
+(``ceres_total_s``, Ceres' own total time, preprocessing included). The whole set runs in ``--rounds``
+interleaved rounds (default 2), and each row is the solver's best round, with all rounds' times kept.
 
 Scale part (``--scale``): synthetic sequences of 2,000 frames, tracks of 10-40 frames, 100k / 300k / 1M /
 2.5M observations, PCG, a few LM steps: seconds per LM iteration and peak RSS; the log-log slope of time
@@ -61,7 +61,10 @@ CERES_SOLVERS = ["DENSE_SCHUR", "SPARSE_SCHUR", "ITERATIVE_SCHUR"]
 #: for our Cholesky); the defaults (PCG) against Ceres' fastest solver there (SPARSE_SCHUR; its
 #: ITERATIVE_SCHUR took about three times as long), one solve each.
 LARGE = {"synthetic-1M": (["defaults"], ["SPARSE_SCHUR"])}
-LARGE_REPEATS = 1
+#: Steady solves per process (the best one is kept), for sfm_jax and Ceres alike: enough that a problem's
+#: solves add up to a second or more, so that the minimum is not one lucky or unlucky scheduling slice
+#: (a shrink-1800 solve takes 0.06-0.25 s, and with 3 solves its best varied by 1.5x between rounds).
+REPEATS = {"problem-49": 5, "shrink-1800": 20, "synthetic-1M": 1}
 OURS = ["defaults", "cholesky", "cholesky-f32", "cholesky-f32j", "pcg", "pcg-f32", "pcg-f32j"]
 _F64 = {"schur_precision": "float64", "jacobian_precision": "float64"}
 #: ``sj.LMOptions`` of each of our rows (``defaults``: ``LMOptions()``; ``-f32``:
@@ -211,7 +214,7 @@ def _scale_worker(num_obs):
     }
 
 
-def _run(args, timeout=1800):
+def _run(args, timeout=1800) -> dict[str, Any]:
     # no OPENBLAS_NUM_THREADS: Ceres runs in its default environment, and sfm_jax's workers opt in to one
     # LAPACK thread through sfm_jax.runtime.limit_blas_threads, as the command line does
     env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
@@ -261,17 +264,17 @@ def bal_part(problems, rounds=1, ours_solvers=None):
         for name in problems:
             path = str(PROBLEMS[name])
             ours, ceres = LARGE.get(name, (ours_solvers or OURS, CERES_SOLVERS))
-            repeats = str(LARGE_REPEATS if name in LARGE else 3)
+            repeats = str(REPEATS.get(name, 3))
             for solver in ours:
                 cache = tempfile.mkdtemp(prefix="sfm_jax_bundle_cache_")
                 row = _run(["--worker", "ours", path, solver, cache, repeats], timeout=3600)
                 if "error" not in row and name not in LARGE:
                     row.update(_run(["--worker", "second", path, solver, cache]))
-                row["problem"] = name
+                row.update(problem=name, repeats=int(repeats))
                 _keep(best, times, row, "steady_s")
             for solver in ceres:
                 row = _run(["--worker", "ceres", path, solver, repeats], timeout=3600)
-                row["problem"] = name
+                row.update(problem=name, repeats=int(repeats))
                 row["solver"] = f"Ceres {solver}" + (" + SCHUR_JACOBI" if solver == "ITERATIVE_SCHUR" else "")
                 _keep(best, times, row, "ceres_total_s")
     rows = []
@@ -314,22 +317,22 @@ def write_bal(rows, machine):
         f"{machine.get('pycolmap', '-')}. Compare solvers within this table: they ran interleaved in "
         "one run.",
         "",
-        f"Steady time: the best of 3 solves per process, for sfm_jax and for Ceres alike; the whole set "
-        f"ran in {machine.get('rounds', 1)} interleaved round(s), each row is the solver's best round and "
-        "`rounds` lists every round's time.",
+        "Steady time: the best of `solves` solves per process, for sfm_jax and for Ceres alike; the whole "
+        f"set ran in {machine.get('rounds', 1)} interleaved round(s), each row is the solver's best round "
+        "and `rounds` lists every round's time.",
         "",
-        "| problem | solver | steady s | rounds s | steady CPU s | compile s | one-shot s | 2nd-process s | "
-        "iterations | final cost | peak RSS MB |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| problem | solver | steady s | rounds s | solves | steady CPU s | compile s | one-shot s | "
+        "2nd-process s | iterations | final cost | peak RSS MB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['problem']} | {r.get('solver', '?')} | error | | | | | | | | |")
+            lines.append(f"| {r['problem']} | {r.get('solver', '?')} | error | | | | | | | | | |")
             continue
         steady = r.get("steady_s", r.get("ceres_total_s"))
         lines.append(
             f"| {r['problem']} | {r['solver']} | {_fmt(steady, '.3f')} | "
-            f"{' / '.join(_fmt(t, '.3f') for t in r.get('steady_rounds_s', []))} | "
+            f"{' / '.join(_fmt(t, '.3f') for t in r.get('steady_rounds_s', []))} | {r.get('repeats', 3)} | "
             f"{_fmt(r.get('steady_cpu_s'), '.3f')} | {_fmt(r.get('compile_s'), '.1f')} | "
             f"{_fmt(r.get('one_shot_s'), '.1f')} | {_fmt(r.get('second_process_s'), '.2f')} | "
             f"{r['iterations']} | "

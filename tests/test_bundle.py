@@ -513,3 +513,28 @@ def test_bundle_adjust_leaves_the_blas_threads_as_it_found_them():
             runtime.limit_blas_threads(before[0])
         np.testing.assert_array_equal(np.asarray(a.problem.points), np.asarray(b.problem.points))
     assert runtime.blas_threads() == before
+
+
+@pytest.mark.parametrize("solver", ["pcg", "cholesky"])
+def test_quickly_compiled_small_solve_reaches_the_same_optimum(solver, monkeypatch):
+    """A small problem's solve compiles with the quick options (LLVM -O0, classic emitters), a larger one
+    with the tuned options: the same algorithm, so both stop at the same optimum, to the stopping rule's
+    resolution (``rtol``: the last accepted step decreased the cost by less than that fraction)."""
+    from sfm_jax.bundle import _adjust
+
+    _, init = synthetic_sequence(8, 60, camera_model="bal", perturb=0.01, seed=5)
+    used = []
+    for quick, program in list(_adjust._solve_programs.items()):
+        monkeypatch.setitem(
+            _adjust._solve_programs,
+            quick,
+            lambda *a, p=program, q=quick, **k: (used.append(q), p(*a, **k))[1],
+        )
+    opts = LMOptions(linear_solver=solver, rtol=1e-10)
+    small = bundle_adjust(init, options=opts)
+    monkeypatch.setattr(_adjust, "QUICK_COMPILE_MAX_ELEMENTS", 0)
+    large = bundle_adjust(init, options=opts)
+    assert used == [(True, solver == "cholesky"), (False, solver == "cholesky")]
+    assert small.result == large.result == RESULTS.successful
+    np.testing.assert_allclose(small.stats.final_cost, large.stats.final_cost, rtol=1e-10)
+    np.testing.assert_allclose(small.stats.final_cost, cost(small.problem), rtol=1e-10)

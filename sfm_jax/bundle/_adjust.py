@@ -15,7 +15,14 @@ from jaxtyping import ArrayLike, Float
 
 from .._results import RESULTS, raise_if_failed
 from ..intrinsics import get_model
-from ..runtime import CPU_COMPILER_OPTIONS, jit_with_cpu_options, scoped_blas_threads, uses_compilation_cache
+from ..runtime import (
+    CPU_COMPILER_OPTIONS,
+    QUICK_COMPILE_MAX_ELEMENTS,
+    QUICK_COMPILE_OPTIONS,
+    jit_with_cpu_options,
+    scoped_blas_threads,
+    uses_compilation_cache,
+)
 from ..solve import (
     Layout,
     ListSystem,
@@ -111,30 +118,46 @@ CHOLESKY_COMPILER_OPTIONS = {
 }
 
 
+#: Those of a small problem's solve (at most :data:`sfm_jax.runtime.QUICK_COMPILE_MAX_ELEMENTS` array
+#: elements in its arguments, e.g. 24 cameras x 400 points): also
+#: :data:`sfm_jax.runtime.QUICK_COMPILE_OPTIONS` (LLVM at -O0, classic emitters). The solve program then
+#: compiles in about a third of the time (24 x 400 points: the first call 5.6 s -> about 2 s,
+#: benchmarks/compile.py), and its solves, a few tens of milliseconds each, take several times longer: a
+#: user of a small problem waits for the compilation, not for the solves.
+QUICK_SOLVE_COMPILER_OPTIONS = {**CPU_COMPILER_OPTIONS, **QUICK_COMPILE_OPTIONS}
+
 _solve_filter = eqx.filter_jit(_solve_impl)
-_solve_tuned = jit_with_cpu_options(
-    _solve_impl, _solve_filter, options=SOLVE_COMPILER_OPTIONS, static_argnames=_STATIC
-)
-_solve_tuned_cholesky = jit_with_cpu_options(
-    _solve_impl, _solve_filter, options=CHOLESKY_COMPILER_OPTIONS, static_argnames=_STATIC
-)
+_solve_programs = {
+    (quick, cholesky): jit_with_cpu_options(
+        _solve_impl,
+        _solve_filter,
+        options={
+            **(QUICK_SOLVE_COMPILER_OPTIONS if quick else SOLVE_COMPILER_OPTIONS),
+            **(CHOLESKY_COMPILER_OPTIONS if cholesky else {}),
+        },
+        static_argnames=_STATIC,
+    )
+    for quick in (False, True)
+    for cholesky in (False, True)
+}
 
 
 def _solve(*args, **kw):
     """The solve as its own program with :data:`SOLVE_COMPILER_OPTIONS`, or by equinox's filtered jit.
 
-    :data:`CHOLESKY_COMPILER_OPTIONS` for the Cholesky solve. Equinox's filtered jit when the call is
-    traced (under ``jit``, ``grad``, ``vmap``: compile options are only for top-level programs;
-    :func:`sfm_jax.runtime.jit_with_cpu_options`) or a static argument is not hashable (e.g. an adjoint
-    holding arrays).
+    :data:`CHOLESKY_COMPILER_OPTIONS` for the Cholesky solve, and :data:`QUICK_SOLVE_COMPILER_OPTIONS`
+    added for a small problem (the size is static: one problem size always gets the same program).
+    Equinox's filtered jit when the call is traced (under ``jit``, ``grad``, ``vmap``: compile options are
+    only for top-level programs; :func:`sfm_jax.runtime.jit_with_cpu_options`) or a static argument is not
+    hashable (e.g. an adjoint holding arrays).
     """
     try:
         hash(tuple(kw[k] for k in _STATIC))
     except TypeError:
         return _solve_filter(*args, **kw)
-    if kw["system"].linear_solver == "cholesky":
-        return _solve_tuned_cholesky(*args, **kw)
-    return _solve_tuned(*args, **kw)
+    size = sum(int(getattr(x, "size", 0)) for x in jax.tree.leaves((args, kw)))
+    quick = size <= QUICK_COMPILE_MAX_ELEMENTS
+    return _solve_programs[quick, kw["system"].linear_solver == "cholesky"](*args, **kw)
 
 
 def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):

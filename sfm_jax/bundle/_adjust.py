@@ -64,7 +64,28 @@ def _rms_behind(x, base, obs_s, spec: Spec, lay: Layout):
     return jnp.sqrt(jnp.mean(r * r)), jnp.sum(camera_coords(R, T, S, lay)[1][2] <= 0)
 
 
-def _solve_impl(obs, R0, T0, base, kc0, ks0, S0, lay, scale, *, spec, system, max_steps, options, adjoint):
+def _free_intrinsics(base, spec: Spec, num_cameras: int):
+    """``(kc (C, free), ks (free,))``: the free per-camera or shared intrinsics of ``base``."""
+    idx = jnp.asarray(spec.free, jnp.int32)
+    none = jnp.zeros((0,), base.dtype)
+    if spec.shared:
+        return jnp.zeros((num_cameras, 0), base.dtype), base[idx] if spec.free else none
+    return base[:, idx] if spec.free else jnp.zeros((num_cameras, 0), base.dtype), none
+
+
+def _solve_impl(obs, R0, T0, intr, S0, lay, scale, *, spec, system, max_steps, options, adjoint):
+    """The solve from the problem's arrays: ``((R, T, intrinsics, S), stats)``.
+
+    ``intr``: ``problem.intrinsics`` as given; the base intrinsics (shared: their mean over cameras when
+    given per camera; per camera: broadcast when given shared), their free entries and the refined
+    intrinsics are formed here, in the program, rather than by one small program each.
+    """
+    C = R0.shape[0]
+    if spec.shared:
+        base = intr if intr.ndim == 1 else jnp.mean(intr, axis=0)
+    else:
+        base = jnp.broadcast_to(intr, (C, spec.num_intrinsics)) if intr.ndim == 1 else intr
+    kc0, ks0 = _free_intrinsics(base, spec, C)
     obs_s = obs[lay.order]
     sol = solve_list(
         system,
@@ -97,7 +118,11 @@ def _solve_impl(obs, R0, T0, base, kc0, ks0, S0, lay, scale, *, spec, system, ma
         linear_solver=system.linear_solver,
         layout="sparse",
     )
-    return sol.x, stats
+    R, T, kc, ks, S = sol.x
+    if spec.free:
+        idx = jnp.asarray(spec.free, jnp.int32)
+        base = base.at[idx].set(ks) if spec.shared else base.at[:, idx].set(kc)
+    return (R, T, base, S), stats
 
 
 _STATIC = ("spec", "system", "max_steps", "options", "adjoint")
@@ -160,7 +185,7 @@ def _solve(*args, **kw):
     return _solve_programs[quick, kw["system"].linear_solver == "cholesky"](*args, **kw)
 
 
-def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):
+def _intrinsics_layout(problem: BundleProblem, model, shared, fixed, with_base: bool = True):
     K = len(model.names)
     unknown = [n for n in fixed if n not in model.names]
     if unknown:
@@ -169,9 +194,11 @@ def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):
             f"got {unknown}"
         )
     free = tuple(j for j, n in enumerate(model.names) if n not in fixed)
-    intr = jnp.asarray(problem.intrinsics)
     if shared is None:
-        shared = intr.ndim == 1
+        shared = jnp.ndim(problem.intrinsics) == 1
+    if not with_base:
+        return bool(shared), free, None
+    intr = jnp.asarray(problem.intrinsics)
     if shared:
         base = intr if intr.ndim == 1 else jnp.mean(intr, axis=0)
     else:
@@ -179,14 +206,15 @@ def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):
     return bool(shared), free, base
 
 
-def _spec(problem: BundleProblem, model, shared, fixed, loss, behind) -> tuple:
+def _spec(problem: BundleProblem, model, shared, fixed, loss, behind, with_base: bool = True) -> tuple:
     """``(Spec, base intrinsics)`` of a problem: the free intrinsics, shared or per camera, and the rules.
 
     ``fixed``: names held fixed, one name, or None for the camera model's
-    :attr:`~sfm_jax.intrinsics.CameraModel.fixed`.
+    :attr:`~sfm_jax.intrinsics.CameraModel.fixed`. ``with_base=False``: None for the base intrinsics
+    (``bundle_adjust`` forms them in its solve program).
     """
     fixed = model.fixed if fixed is None else (fixed,) if isinstance(fixed, str) else fixed
-    shared, free, base = _intrinsics_layout(problem, model, shared, tuple(fixed))
+    shared, free, base = _intrinsics_layout(problem, model, shared, tuple(fixed), with_base)
     spec = Spec(
         project=model.project,
         num_intrinsics=len(model.names),
@@ -273,7 +301,7 @@ def bundle_adjust(
     if not isinstance(layout, Layout):
         check_option("bundle_adjust", "layout", layout, ("auto", "sparse"))
     model = get_model(problem.camera_model)
-    spec, base = _spec(problem, model, shared_intrinsics, fixed, loss, behind)
+    spec, _ = _spec(problem, model, shared_intrinsics, fixed, loss, behind, with_base=False)
     C = problem.num_cameras
     linear_solver = options.linear_solver
     N = problem.num_observations
@@ -295,14 +323,9 @@ def bundle_adjust(
                 "linear_solver='cholesky'; got a layout without pairs"
             )
     dtype = problem.points.dtype
-    if shared:
-        kc0 = jnp.zeros((C, 0), dtype)
-        ks0 = base[jnp.asarray(free, jnp.int32)] if free else jnp.zeros((0,), dtype)
-    else:
-        kc0 = base[:, jnp.asarray(free, jnp.int32)] if free else jnp.zeros((C, 0), dtype)
-        ks0 = jnp.zeros((0,), dtype)
     if adjoint is None:
-        adjoint = default_adjoint(6 * C + 3 * problem.num_points + kc0.size + ks0.size)
+        num_free = len(free) * (1 if shared else C)
+        adjoint = default_adjoint(6 * C + 3 * problem.num_points + num_free)
     system = ListSystem(
         linear_solver=linear_solver,
         preconditioner=options.preconditioner_for("list"),
@@ -312,13 +335,11 @@ def bundle_adjust(
         phased=options.phased(linear_solver, problem.points.dtype, "list", N),
     )
     t1 = time.perf_counter()
-    (R, T, kc, ks, S), stats = _solve(
+    (R, T, intr, S), stats = _solve(
         problem.observations,
         problem.rotations,
         problem.translations,
-        base,
-        kc0,
-        ks0,
+        jnp.asarray(problem.intrinsics),
         problem.points,
         layout,
         None if loss_scale is None else jnp.asarray(loss_scale, dtype),
@@ -328,10 +349,6 @@ def bundle_adjust(
         options=options,
         adjoint=adjoint,
     )
-    intr = base
-    if free:
-        idx = jnp.asarray(free, jnp.int32)
-        intr = intr.at[idx].set(ks) if shared else intr.at[:, idx].set(kc)
     jax.block_until_ready(S)  # a no-op on tracers
     t2 = time.perf_counter()
     out = eqx.tree_at(

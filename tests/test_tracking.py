@@ -217,6 +217,33 @@ def test_cascade_gives_each_feature_the_steps_it_takes_alone(sequence):
         np.testing.assert_array_equal(eig, plain[1])
 
 
+def test_stored_templates_stand_in_for_the_computed_ones(sequence):
+    """LK from templates of an earlier call (level_templates) = LK that takes them from the frame itself."""
+    from sfm_jax.lucas_kanade import _kernels as _lk
+
+    a, b, pts, kw = _frames_0_and_3(sequence, window=11)
+    q, eig, used, _, _, none = _lk.lk_batch_levels(a, b, pts, **kw)
+    assert none is None
+    stored = _lk.level_templates(a, pts, window=kw["window"], margin=kw["margin"])
+    assert stored.patch.shape == (3, len(pts), 3, 11, 11) and stored.structure.shape == (3, len(pts), 5)
+    # the templates are the window of the frame's level image around p / 2^l (independent computation)
+    lev = 1
+    off = a.geometry[lev][0]
+    c = np.asarray(pts[5]) / 2.0 + np.array([off, 0.0])
+    patch = sj.lucas_kanade.window_patch(a.atlas, kw["margin"], jnp.asarray(c), 11)
+    np.testing.assert_allclose(stored.patch[lev, 5], patch, atol=1e-6)
+    for reuse in (True, False):
+        blank = _lk.empty_templates(2, len(pts), 11, jnp.float32)
+        given = stored if reuse else blank
+        q1, eig1, used1, _, _, back = _lk.lk_batch_levels(a, b, pts, templates=given, reuse=reuse, **kw)
+        np.testing.assert_array_equal(used1, used)
+        np.testing.assert_allclose(q1, q, atol=1e-4)  # float rounding (other fusions)
+        np.testing.assert_allclose(eig1, eig, rtol=1e-5)
+        # reused templates come back unchanged; otherwise those taken from the frame come back
+        np.testing.assert_allclose(back.patch, stored.patch, atol=1e-6)
+        np.testing.assert_allclose(back.structure, stored.structure, rtol=1e-5, atol=1e-9)
+
+
 def test_coarse_epsilon_saves_coarse_steps_and_keeps_the_converged_positions(sequence):
     """Stopping coarser levels at a larger step: fewer steps there, the same optimum at full resolution."""
     from sfm_jax.lucas_kanade import _kernels as _lk

@@ -9,12 +9,15 @@ its implicit derivative (:func:`implicit_displacement`) and Shi & Tomasi's affin
 """
 
 from ._kernels import Levels as Levels
+from ._kernels import Templates as Templates
 from ._kernels import affine_align as affine_align
 from ._kernels import affine_dissimilarity as affine_dissimilarity
 from ._kernels import affine_template as affine_template
+from ._kernels import empty_templates as empty_templates
 from ._kernels import gradient_stack as gradient_stack
 from ._kernels import implicit_displacement as implicit_displacement
 from ._kernels import level_images as level_images
+from ._kernels import level_templates as level_templates
 from ._kernels import lk_batch as lk_batch
 from ._kernels import lk_batch_levels as lk_batch_levels
 from ._kernels import margin_for as margin_for
@@ -29,6 +32,9 @@ from ._pyramid import window_patch as window_patch
 
 __all__ = [
     "Levels",
+    "Templates",
+    "level_templates",
+    "empty_templates",
     "level_images",
     "write_levels",
     "gradient_stack",

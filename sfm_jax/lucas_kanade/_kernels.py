@@ -125,6 +125,74 @@ def _structure(tpl):
     return a, b, c, det, mineig
 
 
+class Templates(eqx.Module):
+    """The LK templates of a frame's features at every pyramid level (what the Gauss-Newton steps fix).
+
+    For each level ``l`` (finest first, as in :attr:`Levels.geometry`) and feature: the window patch of
+    the frame and its derivatives at the feature, and its gradient matrix G (Bouguet eq. 24). The backward
+    pass of a forward-backward check takes them at the features' positions in frame t + 1, where the next
+    frame's forward pass needs them again (:func:`lk_batch_levels` with ``reuse``).
+    """
+
+    patch: jax.Array
+    """``(L + 1, N, 3, w, w)``: intensity, dI/du, dI/dv of each window."""
+    structure: jax.Array
+    """``(L + 1, N, 5)``: G's entries ``a, b, c`` (``[[a, b], [b, c]]``), ``1 / det G`` (0 when G is
+    singular) and G's smaller eigenvalue per window pixel."""
+
+
+def empty_templates(levels: int, n: int, window: int, dtype) -> Templates:
+    """Zero :class:`Templates` for ``levels + 1`` levels and ``n`` features of a ``window``-pixel window."""
+    return Templates(
+        patch=jnp.zeros((levels + 1, n, 3, window, window), dtype),
+        structure=jnp.zeros((levels + 1, n, 5), dtype),
+    )
+
+
+def _level_frame(geo, lev, dtype):
+    """Level ``lev``'s ``(size (H_l, W_l), offset (2,))``; ``geo`` ``(L + 1, 3)``: :attr:`Levels.geometry`."""
+    off, hl, wl = geo[lev, 0], geo[lev, 1], geo[lev, 2]
+    return (hl.astype(dtype), wl.astype(dtype)), jnp.stack([off.astype(dtype), jnp.zeros((), dtype)])
+
+
+def _level_points(points, geo, lev, margin, window):
+    """``points`` ``(N, 2)`` at level ``lev`` (p / 2^l), clipped so that their windows stay in the atlas."""
+    dtype = points.dtype
+    size, _ = _level_frame(geo, lev, dtype)
+    scale = jnp.exp2(-jnp.asarray(lev).astype(dtype))
+    return jax.vmap(lambda p: _clip_centre(p * scale, size, margin, window))(points)
+
+
+def _level_template(img, column, pl, offset, *, window, margin):
+    """The templates ``(N, 3, w, w)`` at level points ``pl`` ``(N, 2)`` and their ``(N, 5)`` structure.
+
+    See :class:`Templates`; ``img`` is the atlas, ``column`` the frame's :attr:`Levels.base`.
+    """
+    dtype = pl.dtype
+    min_det = jnp.finfo(dtype).eps * 16
+    tpl = jax.vmap(lambda c: window_patch(img, margin, c + offset, window, column=column))(pl)
+    a, b, c, det, mineig = jax.vmap(_structure)(tpl)
+    ok = det > min_det * (a + c + 1e-30) ** 2
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
+    return tpl, jnp.stack([a, b, c, inv, mineig], axis=-1)
+
+
+def level_templates(levels: Levels, points, *, window, margin, dtype=None) -> Templates:
+    """The :class:`Templates` of ``points`` ``(N, 2)`` (level-0 pixels) in the frame ``levels``.
+
+    The same values :func:`lk_batch` computes for its start points (so that stored templates can stand in
+    for them).
+    """
+    geo = jnp.asarray(levels.geometry, jnp.int32)
+    base = jnp.asarray(levels.base, jnp.int32)
+    out = []
+    for lev in range(len(levels.geometry)):
+        _, offset = _level_frame(geo, lev, points.dtype)
+        pl = _level_points(points, geo, lev, margin, window)
+        out.append(_level_template(levels.atlas, base, pl, offset, window=window, margin=margin))
+    return Templates(patch=jnp.stack([o[0] for o in out]), structure=jnp.stack([o[1] for o in out]))
+
+
 def _lk_step(state, inputs, *, img_j, size, offset, window, epsilon, margin, column=0):
     """One Gauss-Newton step of one feature at one level (Bouguet eqs. 28-31)."""
     k, d, prev_step, _ = state
@@ -249,16 +317,43 @@ def lk_batch(
 
 
 def lk_batch_levels(
-    prev, nxt, points, active=None, *, window, iterations, epsilon, margin, coarse_epsilon=None
+    prev,
+    nxt,
+    points,
+    active=None,
+    *,
+    window,
+    iterations,
+    epsilon,
+    margin,
+    coarse_epsilon=None,
+    templates: Templates | None = None,
+    reuse: bool | jax.Array = False,
 ):
     """:func:`lk_batch`'s ``(q, min eigenvalue, iterations)``, then ``prev`` and ``nxt`` out of its loop.
 
     The same values, derivatives passing through; using them instead of the inputs afterwards spares XLA
     a copy of each atlas into the loop (two per frame in the tracker's scan).
+
+    With ``templates`` (:class:`Templates` of ``points`` in ``prev``, say from an earlier call), a sixth
+    output: where ``reuse`` (a bool, possibly traced) they are used instead of being taken from ``prev``
+    and come back unchanged; otherwise the templates taken from ``prev`` come back in their place. The
+    results are those of a call without them (when the given templates are those of ``points`` in
+    ``prev``: :func:`level_templates`).
     """
     kw = dict(window=window, iterations=iterations, epsilon=epsilon, margin=margin)
-    out = _lk_batch(prev, nxt, points, active, with_levels=True, coarse_epsilon=coarse_epsilon, **kw)
-    return out[0], out[1], out[2], out[3], out[4]
+    out = _lk_batch(
+        prev,
+        nxt,
+        points,
+        active,
+        with_levels=True,
+        coarse_epsilon=coarse_epsilon,
+        templates=templates,
+        reuse=jnp.asarray(reuse, bool),
+        **kw,
+    )
+    return (*out[:5], out[5] if templates is not None else None)
 
 
 def lk_iterations_per_level(
@@ -288,6 +383,8 @@ def _lk_batch(
     per_level=False,
     with_levels=False,
     coarse_epsilon=None,
+    templates=None,
+    reuse: bool | jax.Array = False,
 ):
     if guess is None:
         guess = jnp.zeros_like(points)
@@ -299,7 +396,6 @@ def _lk_batch(
     if active is None:
         active = jnp.ones((n,), bool)
     dtype = points.dtype
-    min_det = jnp.finfo(dtype).eps * 16
     levels = len(prev.geometry) - 1
     geo = jnp.asarray(prev.geometry, jnp.int32)  # (L + 1, 3)
     base_i = jnp.asarray(prev.base, jnp.int32)
@@ -308,19 +404,22 @@ def _lk_batch(
     coarse_eps = None if coarse_epsilon is None else max(float(epsilon), float(coarse_epsilon))
 
     def level(i, carry):
-        g, used, mineig0, _, imgs0 = carry
+        g, used, mineig0, _, imgs0, saved = carry
         img_i = jax.lax.stop_gradient(imgs0[0])
         img_j = jax.lax.stop_gradient(imgs0[-1])
         lev = levels - i
-        off, hl, wl = geo[lev, 0], geo[lev, 1], geo[lev, 2]
-        size = (hl.astype(dtype), wl.astype(dtype))
-        offset = jnp.stack([off.astype(dtype), jnp.zeros((), dtype)])
-        scale = jnp.exp2(-lev.astype(dtype))
-        pl = jax.vmap(lambda p: _clip_centre(p * scale, size, margin, window))(points)
-        tpl = jax.vmap(lambda c: window_patch(img_i, margin, c + offset, window, column=base_i))(pl)
-        a, b, c, det, mineig = jax.vmap(_structure)(tpl)
-        ok = det > min_det * (a + c + 1e-30) ** 2
-        inv = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
+        size, offset = _level_frame(geo, lev, dtype)
+        pl = _level_points(points, geo, lev, margin, window)
+        if saved is None:
+            tpl, st = _level_template(img_i, base_i, pl, offset, window=window, margin=margin)
+        else:  # the stored templates of this level, or fresh ones (then stored in their place)
+
+            def fresh():
+                return _level_template(img_i, base_i, pl, offset, window=window, margin=margin)
+
+            tpl, st = jax.lax.cond(reuse, lambda: (saved[0][lev], saved[1][lev]), fresh)
+            saved = (saved[0].at[lev].set(tpl), saved[1].at[lev].set(st))
+        a, b, c, inv, mineig = (st[:, k] for k in range(5))
         state = (jnp.zeros((n,), jnp.int32), g, jnp.zeros((n, 2), dtype), ~active)
         k, d, _, _ = _iterate(
             state,
@@ -339,21 +438,24 @@ def _lk_batch(
         )
         last = lev == 0
         used = used.at[i].set(k) if per_level else used + k
-        return (jnp.where(last, d, 2.0 * d), used, jnp.where(last, mineig, mineig0), d, imgs0)
+        return (jnp.where(last, d, 2.0 * d), used, jnp.where(last, mineig, mineig0), d, imgs0, saved)
 
     used0 = jnp.zeros((levels + 1, n) if per_level else (n,), jnp.int32)
     # the atlases ride in the loop state and come back out: closed over, they would be loop constants that
     # XLA copies into the loop (two atlas copies per frame); as passed-through state they are not copied
     # (one array when both frames share an atlas)
     imgs = (prev.atlas,) if prev.atlas is nxt.atlas else (prev.atlas, nxt.atlas)
-    init = (guess / (2.0**levels), used0, jnp.zeros((n,), dtype), guess, imgs)
-    _, used, mineig0, d, imgs = jax.lax.fori_loop(0, levels + 1, level, init)
+    saved = None if templates is None else (templates.patch, templates.structure)
+    init = (guess / (2.0**levels), used0, jnp.zeros((n,), dtype), guess, imgs, saved)
+    _, used, mineig0, d, imgs, saved = jax.lax.fori_loop(0, levels + 1, level, init)
     out: tuple = (points + d, mineig0, used)
     if with_levels:
         out += (
             Levels(atlas=imgs[0], geometry=prev.geometry, base=prev.base),
             Levels(atlas=imgs[-1], geometry=nxt.geometry, base=nxt.base),
         )
+    if saved is not None:
+        out += (Templates(patch=saved[0], structure=saved[1]),)
     return out
 
 

@@ -15,9 +15,11 @@ import numpy as np
 
 from ..lucas_kanade import (
     Levels,
+    Templates,
     affine_dissimilarity,
     affine_template,
     implicit_displacement,
+    level_templates,
     lk_batch_levels,
     margin_for,
     window_patch,
@@ -40,6 +42,9 @@ class _Carry(eqx.Module):
     dissimilarity check)."""
     hinv: jax.Array
     """``(C, 8, 8)``: :func:`affine_template` of ``tmpl`` (``(C, 0)`` without the check)."""
+    lk: Templates | None
+    """The LK templates of the live slots at ``pos`` in ``prev`` (with the forward-backward check: its
+    backward pass takes them; None without the check)."""
     D: jax.Array
     seed: jax.Array
     """``(C,)``: slots holding a given start point, not yet started (True only before frame 0)."""
@@ -61,14 +66,15 @@ TEMPLATE_BATCH = 64
 """Slots whose affine-check templates (and matrices) are taken together; more new slots take more batches."""
 
 
-def _templates(opts, stack0, margin, pos, new, tmpl, hinv, batch=TEMPLATE_BATCH):
-    """The affine check's templates and matrices taken at ``pos`` for the slots ``new`` (others kept).
+def _templates(opts, stack0, margin, pos, new, tmpl, hinv, lk, batch=TEMPLATE_BATCH):
+    """The affine check's templates and matrices, and the LK templates, taken at ``pos`` for ``new`` slots.
 
-    The new slots are gathered ``batch`` at a time (after frame 0 a frame usually starts few tracks), so
-    that the matrices are not recomputed for every slot each frame.
+    The other slots keep theirs. The new slots are gathered ``batch`` at a time (after frame 0 a frame
+    usually starts few tracks), so that nothing is recomputed for every slot each frame.
     """
-    if opts.max_dissimilarity is None:
-        return tmpl, hinv
+    affine = opts.max_dissimilarity is not None
+    if not affine and lk is None:
+        return tmpl, hinv, lk
     c = pos.shape[0]
     k = min(c, batch)
 
@@ -76,17 +82,29 @@ def _templates(opts, stack0, margin, pos, new, tmpl, hinv, batch=TEMPLATE_BATCH)
         return window_patch(stack0.atlas, margin, p, opts.awin, channels=3, column=stack0.base)
 
     def body(state):
-        todo, tmpl, hinv = state
+        todo, tmpl, hinv, lk = state
         _, idx = jax.lax.top_k(todo.astype(jnp.int32), k)
         sel = todo[idx]
-        t = jax.vmap(patch)(jnp.nan_to_num(pos[idx]))
-        h = affine_template(t)
-        tmpl = tmpl.at[idx].set(jnp.where(sel[:, None, None, None], t, tmpl[idx]))
-        hinv = hinv.at[idx].set(jnp.where(sel[:, None, None], h, hinv[idx]))
-        return todo.at[idx].set(False), tmpl, hinv
+        p = jnp.nan_to_num(pos[idx])
+        if affine:
+            t = jax.vmap(patch)(p)
+            h = affine_template(t)
+            tmpl = tmpl.at[idx].set(jnp.where(sel[:, None, None, None], t, tmpl[idx]))
+            hinv = hinv.at[idx].set(jnp.where(sel[:, None, None], h, hinv[idx]))
+        if lk is not None:
+            t = level_templates(stack0, p, window=opts.window, margin=margin)
+            lk = Templates(
+                patch=lk.patch.at[:, idx].set(
+                    jnp.where(sel[None, :, None, None, None], t.patch, lk.patch[:, idx])
+                ),
+                structure=lk.structure.at[:, idx].set(
+                    jnp.where(sel[None, :, None], t.structure, lk.structure[:, idx])
+                ),
+            )
+        return todo.at[idx].set(False), tmpl, hinv, lk
 
-    _, tmpl, hinv = jax.lax.while_loop(lambda s: jnp.any(s[0]), body, (new, tmpl, hinv))
-    return tmpl, hinv
+    _, tmpl, hinv, lk = jax.lax.while_loop(lambda s: jnp.any(s[0]), body, (new, tmpl, hinv, lk))
+    return tmpl, hinv, lk
 
 
 def _refill(opts, image, pos, alive, gen, target, when):
@@ -153,7 +171,14 @@ def _start(opts, shape, dtype, points, num_given):
     else:
         a = opts.awin
         tmpl, hinv = np.zeros((capacity, 3, a, a), dtype), np.zeros((capacity, 8, 8), dtype)
-    as_j = jax.device_put  # device arrays from NumPy: a transfer (jnp.asarray compiles a copy per shape)
+    as_j = jax.device_put
+    lk = None
+    if opts.fb_threshold is not None:
+        n, win = opts.levels + 1, opts.window
+        lk = Templates(
+            patch=as_j(np.zeros((n, capacity, 3, win, win), dtype)),
+            structure=as_j(np.zeros((n, capacity, 5), dtype)),
+        )  # device arrays from NumPy: a transfer (jnp.asarray compiles a copy per shape)
     return _Carry(
         prev=Levels(atlas=as_j(atlas), geometry=tuple(geometry), base=as_j(np.int32(off))),
         pos=as_j(points),
@@ -161,31 +186,37 @@ def _start(opts, shape, dtype, points, num_given):
         gen=as_j(np.where(slots < num_given, 0, -1).astype(np.int32)),
         tmpl=as_j(tmpl),
         hinv=as_j(hinv),
+        lk=lk,
         D=as_j(np.zeros((capacity, 4), dtype)),
         seed=as_j(slots < num_given),
         frame=as_j(np.int32(0)),
     )
 
 
-def _forward_backward(prev, nxt, p, alive, size, min_eigenvalue, kw):
+def _forward_backward(prev, nxt, p, alive, size, min_eigenvalue, kw, lk):
     """LK from ``prev`` to ``nxt`` and back from where it lands: one compiled LK run twice in a loop.
 
     The backward pass tracks only the features that pass the first checks (finite, inside, eigenvalue).
-    Returns ``(q, min eigenvalue, back, prev, nxt)`` (the levels threaded through the loop).
+    The forward pass uses the templates ``lk`` (:class:`Templates` of ``p`` in ``prev``, from the previous
+    frame's backward pass); the backward pass starts at ``p + (q - p)``, the value of the position that
+    the step keeps (:func:`implicit_displacement`), so that its templates serve the next frame's forward
+    pass. Returns ``(q, min eigenvalue, back, prev, nxt, templates of the backward start in nxt)``.
     """
     h, w = size
     geo = prev.geometry
     n = p.shape[0]
 
     def trip(i, st):
-        pts, act, bi, bj, q, eig, _, atlas = st
-        out, e, _, lev, _ = lk_batch_levels(Levels(atlas, geo, bi), Levels(atlas, geo, bj), pts, act, **kw)
+        pts, act, bi, bj, q, eig, _, atlas, tp = st
         first = i == 0
+        out, e, _, lev, _, tp = lk_batch_levels(
+            Levels(atlas, geo, bi), Levels(atlas, geo, bj), pts, act, templates=tp, reuse=first, **kw
+        )
         fin = jnp.all(jnp.isfinite(out), axis=1)
         qs = jnp.where(fin[:, None], out, 0.0)
         ok = fin & _inside(qs, h, w) & (e >= min_eigenvalue)
         return (
-            jnp.where(first, qs, pts),
+            jnp.where(first, pts + (qs - pts), pts),
             jnp.where(first, act & ok, act),
             bj,
             bi,
@@ -193,13 +224,14 @@ def _forward_backward(prev, nxt, p, alive, size, min_eigenvalue, kw):
             jnp.where(first, e, eig),
             out,
             lev.atlas,
+            tp,
         )
 
     z = jnp.zeros((n,), p.dtype)
     bi, bj = jnp.asarray(prev.base, jnp.int32), jnp.asarray(nxt.base, jnp.int32)
-    init = (p, alive, bi, bj, jnp.zeros_like(p), z, jnp.zeros_like(p), prev.atlas)
-    _, _, _, _, q, eig, back, atlas = jax.lax.fori_loop(0, 2, trip, init)
-    return q, eig, back, Levels(atlas, geo, prev.base), Levels(atlas, geo, nxt.base)
+    init = (p, alive, bi, bj, jnp.zeros_like(p), z, jnp.zeros_like(p), prev.atlas, lk)
+    _, _, _, _, q, eig, back, atlas, lk = jax.lax.fori_loop(0, 2, trip, init)
+    return q, eig, back, Levels(atlas, geo, prev.base), Levels(atlas, geo, nxt.base), lk
 
 
 def _refill_now(opts, frame):
@@ -224,7 +256,7 @@ def _step(opts, target, detect, carry: _Carry, image):
     alive = carry.alive
     p = jnp.where(alive[:, None], carry.pos, 0.0)
     sg = jax.lax.stop_gradient
-    kw = dict(
+    kw: dict = dict(
         window=opts.window,
         iterations=opts.iterations,
         epsilon=opts.epsilon,
@@ -232,11 +264,12 @@ def _step(opts, target, detect, carry: _Carry, image):
         coarse_epsilon=opts.coarse_epsilon,
     )
     if opts.fb_threshold is not None:
-        q, eig, back, prev, nxt = _forward_backward(prev, nxt, sg(p), alive, (h, w), opts.min_eigenvalue, kw)
+        fb_out = _forward_backward(prev, nxt, sg(p), alive, (h, w), opts.min_eigenvalue, kw, carry.lk)
+        q, eig, back, prev, nxt, lk = fb_out
     else:
         # the atlases are threaded through lk_batch_levels so that XLA need not copy them into its loop
-        q, eig, _, prev, nxt = lk_batch_levels(prev, nxt, sg(p), active=alive, **kw)
-        back = None
+        q, eig, _, prev, nxt, _ = lk_batch_levels(prev, nxt, sg(p), active=alive, **kw)
+        back, lk = None, None
     nan = jnp.full(alive.shape, jnp.nan, q.dtype)
     fin = jnp.all(jnp.isfinite(q), axis=1)
     qs = jnp.where(fin[:, None], q, 0.0)
@@ -308,7 +341,7 @@ def _step(opts, target, detect, carry: _Carry, image):
         live_n, detected = live, jnp.zeros(alive.shape, bool)
     new = detected | started
     D = jnp.where(new[:, None], jnp.zeros_like(D), D)
-    tmpl, hinv = _templates(opts, nxt, margin, sg(pos), new, carry.tmpl, carry.hinv)
+    tmpl, hinv, lk = _templates(opts, nxt, margin, sg(pos), new, carry.tmpl, carry.hinv, lk)
     ncarry = _Carry(
         prev=nxt,
         pos=pos,
@@ -316,6 +349,7 @@ def _step(opts, target, detect, carry: _Carry, image):
         gen=gen,
         tmpl=tmpl,
         hinv=hinv,
+        lk=lk,
         D=D,
         seed=jnp.zeros_like(carry.seed),
         frame=carry.frame + 1,

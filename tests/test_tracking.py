@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import sfm_jax as sj
 from sfm_jax import tracking
@@ -215,6 +217,21 @@ def test_cascade_gives_each_feature_the_steps_it_takes_alone(sequence):
         np.testing.assert_array_equal(used, plain[2])  # the same number of steps, feature by feature
         np.testing.assert_allclose(q, plain[0], atol=1e-4)  # up to float rounding (other batch sizes)
         np.testing.assert_array_equal(eig, plain[1])
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.booleans(), min_size=1, max_size=64), st.integers(0, 64))
+def test_stable_partition_is_the_stable_sort_of_the_flags(flags, size):
+    """stable_partition = argsort(~flags, stable) (and top_k's order of the flags), dest its inverse."""
+    from sfm_jax.lucas_kanade import stable_partition
+
+    f = np.array(flags)
+    size = min(max(size, 1), len(f))
+    order, dest = stable_partition(jnp.asarray(f), size)
+    full = np.argsort(~f, kind="stable")
+    np.testing.assert_array_equal(order, full[:size])
+    np.testing.assert_array_equal(order, jax.lax.top_k(jnp.asarray(f, jnp.int32), size)[1])
+    np.testing.assert_array_equal(np.asarray(dest)[full], np.arange(len(f)))
 
 
 def test_stored_templates_stand_in_for_the_computed_ones(sequence):

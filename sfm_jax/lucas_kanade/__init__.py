@@ -21,6 +21,7 @@ from ._kernels import level_templates as level_templates
 from ._kernels import lk_batch as lk_batch
 from ._kernels import lk_batch_levels as lk_batch_levels
 from ._kernels import margin_for as margin_for
+from ._kernels import stable_partition as stable_partition
 from ._kernels import write_levels as write_levels
 from ._pyramid import pad as pad
 from ._pyramid import pyr_down as pyr_down
@@ -39,6 +40,7 @@ __all__ = [
     "write_levels",
     "gradient_stack",
     "margin_for",
+    "stable_partition",
     "lk_batch",
     "lk_batch_levels",
     "implicit_displacement",

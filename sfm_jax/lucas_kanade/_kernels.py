@@ -210,6 +210,27 @@ def _lk_step(state, inputs, *, img_j, size, offset, window, epsilon, margin, col
     return k + 1, d, step, done
 
 
+def stable_partition(flags: jax.Array, size: int | None = None) -> tuple[jax.Array, jax.Array]:
+    """The order that puts the True entries of ``flags`` ``(N,)`` first, each group in index order.
+
+    Returns ``(order, dest)``: ``order`` ``(size,)`` (default ``N``) the first ``size`` indices in that
+    order (``lax.top_k(flags, size)``'s indices, and ``argsort(~flags, stable=True)``'s), and ``dest``
+    ``(N,)`` each entry's place in it (the inverse permutation). Two cumulative sums and a scatter, no sort.
+    """
+    f = flags.astype(jnp.int32)
+    n = f.shape[0]
+    size = n if size is None else size
+    before = jnp.cumsum(f) - f  # the True entries before each one
+    count = before[-1] + f[-1]
+    dest = jnp.where(flags, before, count + jnp.arange(n, dtype=jnp.int32) - before)
+    order = (
+        jnp.zeros((size,), jnp.int32)
+        .at[dest]
+        .set(jnp.arange(n, dtype=jnp.int32), mode="drop", unique_indices=True)
+    )
+    return order, dest
+
+
 def _iterate(state, inputs, *, iterations, first_pass, tail, **kw):
     """Iterate every feature until its step is below epsilon or it has had ``iterations`` steps.
 
@@ -245,7 +266,7 @@ def _iterate(state, inputs, *, iterations, first_pass, tail, **kw):
 
     def compacted(st, size, count):
         """Gather up to ``size`` active features, run them, scatter them back."""
-        _, idx = jax.lax.top_k(active(st).astype(jnp.int32), size)
+        idx, _ = stable_partition(active(st), size)
         sub = jax.tree.map(lambda x: x[idx], st)
         sub_in = jax.tree.map(lambda x: x[idx], inputs)
         sub = run(sub, sub_in, count)

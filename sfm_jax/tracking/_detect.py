@@ -9,7 +9,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
 from .._checks import check_mask
-from ..lucas_kanade import separable_filter
+from ..lucas_kanade import separable_filter, stable_partition
 from ..runtime import use_default_compilation_cache
 
 __all__ = ["Corners", "detect", "min_eigenvalue", "select_corners"]
@@ -84,7 +84,7 @@ def select_corners(
             ok = ok & ~near[idx]
         # the candidates that can be taken move to the front, in their order (a stable sort of k flags):
         # the loop below then visits only them, and takes the same corners
-        order = jnp.argsort(~ok, stable=True)
+        order, _ = stable_partition(ok)
         vals, idx = vals[order], idx[order]
         cand = jnp.stack([(idx % w).astype(dtype), (idx // w).astype(dtype)], axis=-1)
         last = jnp.sum(ok)

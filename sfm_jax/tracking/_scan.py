@@ -22,6 +22,7 @@ from ..lucas_kanade import (
     level_templates,
     lk_batch_levels,
     margin_for,
+    stable_partition,
     window_patch,
     write_levels,
 )
@@ -83,7 +84,7 @@ def _templates(opts, stack0, margin, pos, new, tmpl, hinv, lk, batch=TEMPLATE_BA
 
     def body(state):
         todo, tmpl, hinv, lk = state
-        _, idx = jax.lax.top_k(todo.astype(jnp.int32), k)
+        idx, _ = stable_partition(todo, k)
         sel = todo[idx]
         p = jnp.nan_to_num(pos[idx])
         if affine:
@@ -130,8 +131,7 @@ def _refill(opts, image, pos, alive, gen, target, when):
             limit=need,
         )
         take = jnp.minimum(need, det.count)
-        order = jnp.argsort(alive.astype(jnp.int32), stable=True)  # dead slots first
-        rank = jnp.zeros((c,), jnp.int32).at[order].set(jnp.arange(c, dtype=jnp.int32))
+        _, rank = stable_partition(~alive)  # each slot's place with the dead slots first
         new = (~alive) & (rank < take)
         src = jnp.clip(rank, 0, c - 1)
         npos = jnp.where(new[:, None], det.points[src], pos)

@@ -9,15 +9,19 @@ its implicit derivative (:func:`implicit_displacement`) and Shi & Tomasi's affin
 """
 
 from ._kernels import Levels as Levels
+from ._kernels import Templates as Templates
 from ._kernels import affine_align as affine_align
 from ._kernels import affine_dissimilarity as affine_dissimilarity
 from ._kernels import affine_template as affine_template
+from ._kernels import empty_templates as empty_templates
 from ._kernels import gradient_stack as gradient_stack
 from ._kernels import implicit_displacement as implicit_displacement
 from ._kernels import level_images as level_images
+from ._kernels import level_templates as level_templates
 from ._kernels import lk_batch as lk_batch
 from ._kernels import lk_batch_levels as lk_batch_levels
 from ._kernels import margin_for as margin_for
+from ._kernels import stable_partition as stable_partition
 from ._kernels import write_levels as write_levels
 from ._pyramid import pad as pad
 from ._pyramid import pyr_down as pyr_down
@@ -29,10 +33,14 @@ from ._pyramid import window_patch as window_patch
 
 __all__ = [
     "Levels",
+    "Templates",
+    "level_templates",
+    "empty_templates",
     "level_images",
     "write_levels",
     "gradient_stack",
     "margin_for",
+    "stable_partition",
     "lk_batch",
     "lk_batch_levels",
     "implicit_displacement",

@@ -21,6 +21,8 @@ import os
 import threading
 from collections.abc import Iterator
 
+from ._program_cache import CachedProgram, program_dir
+
 __all__ = [
     "default_cache_dir",
     "disable_compilation_cache",
@@ -83,20 +85,52 @@ def cpu_compiler_options() -> tuple:
     return _accepted_options(tuple(CPU_COMPILER_OPTIONS.items()))
 
 
-def jit_with_cpu_options(fun, fallback, *, options: dict | None = None, **jit_kwargs):
+def _as_tuple(x) -> tuple:
+    return (x,) if isinstance(x, int | str) else tuple(x)
+
+
+def program_directory() -> str | None:
+    """Where the package's compiled programs are stored across processes (:mod:`sfm_jax._program_cache`).
+
+    A folder inside the compilation cache in use: the package's default one once an entry point decided
+    it (:func:`use_default_compilation_cache`), else a cache the user configured; None (nothing stored)
+    after ``SFM_JAX_CACHE=0`` or :func:`disable_compilation_cache`, or without a cache.
+    """
+    if os.environ.get("SFM_JAX_CACHE", "").lower() in CACHE_OFF:
+        return None
+    path = _default_cache["path"] if _default_cache["decided"] else _configured_cache_dir()
+    return program_dir(path)
+
+
+def jit_with_cpu_options(
+    fun, fallback, *, options: dict | None = None, name: str | None = None, **jit_kwargs
+):
     """``fun`` compiled by ``jax.jit(**jit_kwargs)`` with :func:`cpu_compiler_options`, else ``fallback``.
 
     The returned callable runs the tuned program when it is called at top level; under an enclosing
     transformation (traced arguments, or a jit over closed-over data: compile options are refused on a
     nested jit), or where no option applies, it calls ``fallback`` (the same function, jitted plainly) with
-    the same arguments. ``options`` replaces :data:`CPU_COMPILER_OPTIONS` (probed the same way).
+    the same arguments. ``options`` replaces :data:`CPU_COMPILER_OPTIONS` (probed the same way). The tuned
+    program's executables are kept per argument shapes and static values, and stored with the compilation
+    cache (:class:`sfm_jax._program_cache.CachedProgram`, :func:`program_directory`), so that a new
+    process loads them instead of tracing; ``name`` identifies the program there (default: ``fun``'s
+    module and qualified name).
     """
     import jax
     from jax.core import Tracer
 
     @functools.cache
     def tuned(options: tuple):
-        return jax.jit(fun, compiler_options=dict(options), **jit_kwargs)
+        jitted = jax.jit(fun, compiler_options=dict(options), **jit_kwargs)
+        return CachedProgram(
+            jitted,
+            fun,
+            directory=program_directory,
+            key=(options, tuple(sorted(jit_kwargs.items()))),
+            static_argnums=_as_tuple(jit_kwargs.get("static_argnums", ())),
+            static_argnames=_as_tuple(jit_kwargs.get("static_argnames", ())),
+            name=name,
+        )
 
     wanted = None if options is None else tuple(sorted(options.items()))
 
@@ -174,12 +208,19 @@ def filter_jit_quick_when_small(fun, *, max_elements: int | None = None):
         return fun(*args, **kwargs)
 
     inner.__name__ = inner.__qualname__ = getattr(fun, "__name__", "inner")  # the program's name in logs
+    inner.__wrapped__ = fun  # type: ignore[attr-defined]  # what the stored program is of
 
     def fallback(dynamic, static):
         args, kwargs = joined(dynamic, static)
         return plain(*args, **kwargs)
 
-    quick = jit_with_cpu_options(inner, fallback, options=QUICK_COMPILE_OPTIONS, static_argnums=(1,))
+    quick = jit_with_cpu_options(
+        inner,
+        fallback,
+        options=QUICK_COMPILE_OPTIONS,
+        name=f"{getattr(fun, '__module__', '?')}.{getattr(fun, '__qualname__', '?')}",
+        static_argnums=(1,),
+    )
 
     @functools.wraps(fun)
     def call(*args, **kwargs):

@@ -13,6 +13,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "sfm_jax"
 
 LAYERS = [
+    ["_program_cache"],  # compiled programs kept across processes (used by runtime)
     ["_version", "_results", "_numeric", "_checks", "runtime"],
     ["_format", "rotations", "lucas_kanade"],
     ["camera", "intrinsics", "solve"],  # solve: the Levenberg-Marquardt engine

@@ -13,9 +13,11 @@ call itself. :class:`CachedProgram` keys a compiled program instead by what deci
 * the program's name, its compile options and ``jax.jit`` options, the values of its static arguments
   and the tree structure, shapes, dtypes and weak types of its array arguments.
 
-The first call of a program with a new key in a process compiles it through ``jax.jit(...).lower(...)
-.compile()`` (which uses JAX's persistent cache) and writes the executable to
-``<compilation cache>/sfm_jax-programs/<key hash>.program``; a later process with the same key
+The first call of a program with a new key in a process traces, lowers and compiles it
+(``jax.jit(...).lower(...).compile()``, by XLA rather than from JAX's cache: :func:`_compile_afresh`) and
+writes the executable to ``<compilation cache>/sfm_jax-programs/<key hash>.program``, where the
+compilation cache is the one the package uses (:func:`sfm_jax.runtime.program_directory`); a later
+process with the same key
 deserializes it (``jax.experimental.serialize_executable``) and calls it without tracing. The executable is
 the one that was compiled, so its results are bitwise those of the traced program. Within a process each
 key's executable is kept, and later calls run it directly.
@@ -25,16 +27,18 @@ When nothing is stored, and what is used instead:
 * calls under a transformation (tracer arguments: ``grad``, ``vmap``, a user's ``jit``), with
   ``jax_disable_jit``, with arrays on several devices or not on the default device, or with static
   arguments that cannot be hashed: the plain ``jax.jit`` call;
-* programs with host callbacks, ordered effects or hoisted constants, static values without a stable
-  text form (an object printed with its address), or a cache directory that cannot be written: compiled
-  and kept for the process only;
+* programs with host callbacks, ordered effects or hoisted constants, functions that close over values
+  (no key sees those), static values without a stable text form (an object printed with its address),
+  backends other than XLA:CPU, or a cache directory that cannot be written: compiled (through JAX's
+  cache) and kept for the process only;
 * no compilation cache (``SFM_JAX_CACHE=0``, :func:`sfm_jax.runtime.disable_compilation_cache`): the same,
   nothing is read or written.
 
 An entry is written to a temporary file in the same directory and renamed into place, so a reader never
 sees part of one; an entry that does not load (truncated, from another build, or for another key: the key
-is stored in the entry and compared) is ignored and rewritten. Loading an entry runs machine code that it
-holds, as JAX's own cache does: the directory must be as trusted as the package.
+is stored in the entry and compared) is ignored and rewritten. Past :data:`MAX_BYTES` in all, the least
+recently used entries are removed (those of a former package source go first). Loading an entry runs
+machine code that it holds, as JAX's own cache does: the directory must be as trusted as the package.
 """
 
 from __future__ import annotations
@@ -375,7 +379,9 @@ def _load(path: str, text: str, in_tree):
             return None
         out_tree = _TreeUnpickler(io.BytesIO(out_tree)).load()
         _prepare_runtime()
-        return deserialize_and_load(payload, in_tree, out_tree)
+        compiled = deserialize_and_load(payload, in_tree, out_tree)
+        os.utime(path)  # used: the last to be pruned
+        return compiled
     except Exception as err:
         _log.debug("sfm_jax: ignoring the stored program %s (%s)", path, err)
         return None
@@ -391,6 +397,29 @@ def _serializable(compiled) -> bool:
             return False
     params = getattr(compiled, "_params", None)
     return not getattr(params, "const_args", None)
+
+
+#: Most bytes the stored programs may take; past it the least recently used go, down to half.
+MAX_BYTES = 1 << 30
+
+
+def _prune(folder: str, limit: int = MAX_BYTES) -> None:
+    """Keep ``folder`` under ``limit`` bytes: entries of old keys (a former package source) pile up."""
+    try:
+        entries = [(e.stat().st_mtime, e.stat().st_size, e.path) for e in os.scandir(folder) if e.is_file()]
+    except OSError:
+        return
+    total = sum(size for _, size, _ in entries)
+    if total <= limit:
+        return
+    for _, size, path in sorted(entries):
+        if total <= limit // 2:
+            break
+        try:
+            os.remove(path)
+            total -= size
+        except OSError:  # removed by another process first
+            pass
 
 
 def _store(compiled, path: str, text: str) -> None:
@@ -416,6 +445,7 @@ def _store(compiled, path: str, text: str) -> None:
             f.write(data)
         os.replace(tmp, path)
         tmp = None
+        _prune(folder)
     except Exception as err:  # an unwritable folder, an executable that does not serialize
         _log.debug("sfm_jax: not storing the program %s (%s)", path, err)
     finally:

@@ -187,3 +187,15 @@ print(np.asarray(jax.tree.leaves(out)[-1]).sum().tolist())
     for out in runs:
         assert out.returncode == 0, out.stderr[-2000:]
     assert runs[0].stdout == runs[1].stdout
+
+
+def test_the_folder_is_pruned_to_its_limit_least_recently_used_first(tmp_path):
+    import time
+
+    for i in range(6):
+        (tmp_path / f"{i}.program").write_bytes(b"x" * 100)
+        os.utime(tmp_path / f"{i}.program", (time.time() + i, time.time() + i))
+    _program_cache._prune(str(tmp_path), limit=450)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["4.program", "5.program"]
+    _program_cache._prune(str(tmp_path), limit=450)  # under the limit: nothing goes
+    assert len(list(tmp_path.iterdir())) == 2

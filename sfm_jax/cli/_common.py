@@ -151,3 +151,23 @@ def _result_name(result) -> str:
     from .._results import result_name
 
     return str(result_name(result))
+
+
+def _import_in_background(*modules: str) -> None:
+    """Start importing ``modules`` in a daemon thread, so that a later stage finds them imported.
+
+    For the plotting stage: matplotlib takes about half a second to import, time that otherwise adds to
+    the command's; meanwhile the solves run, and their compiled programs release the GIL. A failed import
+    is left for the stage that needs the module to report.
+    """
+    import importlib
+    import threading
+
+    def run():
+        for name in modules:
+            try:
+                importlib.import_module(name)
+            except Exception:  # reported by the stage that imports it
+                return
+
+    threading.Thread(target=run, name="sfm-jax-import", daemon=True).start()

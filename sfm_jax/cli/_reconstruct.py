@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from ._analyze import _solutions, _uniqueness
-from ._common import _check_size, _load, _result_name, _StepFailed
+from ._common import _check_size, _import_in_background, _load, _result_name, _StepFailed
 
 
 class _Progress:
@@ -181,6 +181,8 @@ def _reconstruct(args, out: Path) -> int:
     from .. import io as sio
     from ._outputs import remove_stale
 
+    if not args.no_plots:  # matplotlib, imported while the solves run (sfm_jax.cli._common)
+        _import_in_background("matplotlib.figure", "matplotlib.backends.backend_agg")
     rounds = 0 if args.no_reject else max(args.reject_rounds, 0)
     n_stages = 2 + (0 if args.no_uniqueness else 1) + (2 if args.refine else 1) * (1 + rounds) + rounds
     progress = _Progress(n_stages, args.quiet)

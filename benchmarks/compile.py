@@ -4,11 +4,14 @@ Each entry point runs in two fresh subprocesses that share a new, empty persiste
 (``SFM_JAX_CACHE`` pointed at a temporary folder, no ``JAX_COMPILATION_CACHE_DIR``): in the first (empty
 cache) the first call's wall time is what a user waits for in a new process, the best of three further calls
 (same shapes, same process) is the steady time; the second process repeats the first call with the cache
-that the first one filled (JAX's default thresholds: only programs that took 1 s or more to compile are
-stored). The child also counts the XLA compilations of the first call (``jax_log_compiles``) and sums their
-reported compile times. The baseline a user would compare with is the steady time: the compile overhead is
-``first - steady``. The command line ``sfm-jax reconstruct example_tracks.csv --refine`` is timed as a whole
-command (process start to exit), with an empty and then with a warm cache.
+that the first one filled: JAX's (only programs that took 1 s or more to compile are stored, its default
+threshold) and the package's stored programs (``sfm_jax-programs``: loaded without tracing, whatever their
+compile time). ``warm first - steady`` is what a warm first call still costs over a steady one. A third
+process, the baseline, repeats the warm first call with the package's stored programs switched off (JAX's
+cache only: every program traced and lowered, as before they were stored). The child also counts the XLA
+compilations of the first call (``jax_log_compiles``) and sums their reported compile times. The command
+line ``sfm-jax reconstruct example_tracks.csv --refine`` is timed as a whole command (process start to exit,
+wall and CPU), with an empty, a warm cache, and a warm cache without stored programs.
 
 Inputs: the example tracks (``sfm_jax/data/example_tracks.csv``, 24 frames x 40 points with missing entries),
 the first 10 hotel frames for ``track``, a small synthetic BAL-style problem for ``bundle_adjust``.
@@ -23,6 +26,7 @@ import importlib.metadata
 import json
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -111,6 +115,10 @@ print(json.dumps({{"first_s": first, "steady_s": min(steady), "compiles": n_firs
 """
 
 
+# the baseline: JAX's cache only (the package's stored programs neither read nor written)
+NO_STORED = "import sfm_jax._program_cache as _pc\n_pc.CachedProgram._path = lambda self, key: None\n"
+
+
 def _child(code: str, cache: str) -> tuple[dict, float]:
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env.update(SFM_JAX_CACHE=cache, PYTHONPATH=str(ROOT))
@@ -134,7 +142,16 @@ def run_case(name: str) -> dict:
         if "error" not in warm:
             out |= {"warm_first_s": warm["first_s"], "warm_compiles": warm["compiles"]}
             out["warm_process_s"] = wall
+        base, _ = _child(NO_STORED + code, cache)
+        if "error" not in base:
+            out["warm_first_jax_cache_only_s"] = base["first_s"]
     return out
+
+
+def _children_cpu() -> float:
+    """User + system CPU seconds of this process's finished children."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def run_cli() -> dict:
@@ -144,14 +161,18 @@ def run_cli() -> dict:
         cache, dest = os.path.join(tmp, "cache"), os.path.join(tmp, "out")
         env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
         env.update(SFM_JAX_CACHE=cache, PYTHONPATH=str(ROOT))
-        cmd = [sys.executable, "-m", "sfm_jax", "reconstruct", "sfm_jax/data/example_tracks.csv", "--refine"]
-        for label in ("empty_cache_s", "warm_cache_s"):
-            t = time.perf_counter()
-            proc = subprocess.run([*cmd, "--out", dest], capture_output=True, text=True, env=env, cwd=ROOT)
+        args = ["reconstruct", "sfm_jax/data/example_tracks.csv", "--refine", "--out", dest]
+        cmd = [sys.executable, "-m", "sfm_jax", *args]
+        main = f"import sys\nfrom sfm_jax.cli import main\nsys.exit(main({args!r}))"
+        base = [sys.executable, "-c", NO_STORED + main]
+        for label, run in (("empty_cache_s", cmd), ("warm_cache_s", cmd), ("warm_jax_cache_only_s", base)):
+            t, cpu = time.perf_counter(), _children_cpu()
+            proc = subprocess.run(run, capture_output=True, text=True, env=env, cwd=ROOT)
             out[label] = time.perf_counter() - t
+            out[label.removesuffix("_s") + "_cpu_s"] = _children_cpu() - cpu
             if proc.returncode:
                 return {"error": proc.stderr.strip().splitlines()[-1][:300]}
-            out[label.replace("_s", "_stages")] = next(
+            out[label.removesuffix("_s") + "_stages"] = next(
                 line.split(None, 2)[2] for line in proc.stdout.splitlines() if line.startswith("time (s)")
             )
     return out
@@ -185,17 +206,21 @@ def main(names: list[str]) -> None:
         "compare the columns of a row). Example size: 24 frames x 40 points.",
         "",
         "| entry point | first call, empty cache (s) | first call, warm cache (s) | steady (s) "
-        "| XLA compilations | their compile time (s) | steady recompiles |",
-        "|---|---|---|---|---|---|---|",
+        "| warm first - steady (s) | warm first, JAX cache only (s) | XLA compilations "
+        "| their compile time (s) | warm compilations | steady recompiles |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         if "error" in r:
-            lines.append(f"| {name} | error: {r['error']} | | | | |")
+            lines.append(f"| {name} | error: {r['error']} | | | | | | | | |")
             continue
         warm = f"{r['warm_first_s']:.2f}" if "warm_first_s" in r else ""
+        gap = f"{r['warm_first_s'] - r['steady_s']:.2f}" if "warm_first_s" in r else ""
+        base = f"{r['warm_first_jax_cache_only_s']:.2f}" if "warm_first_jax_cache_only_s" in r else ""
         lines.append(
-            f"| {name} | {r['first_s']:.2f} | {warm} | {r['steady_s']:.4f} | {r['compiles']} | "
-            f"{r['compile_s']:.2f} | {r['recompiles_steady']} |"
+            f"| {name} | {r['first_s']:.2f} | {warm} | {r['steady_s']:.4f} | {gap} | {base} | "
+            f"{r['compiles']} | {r['compile_s']:.2f} | {r.get('warm_compiles', '')} | "
+            f"{r['recompiles_steady']} |"
         )
     if "error" in cli:
         lines += ["", f"`sfm-jax reconstruct example_tracks.csv --refine`: error: {cli['error']}"]
@@ -203,8 +228,10 @@ def main(names: list[str]) -> None:
         lines += [
             "",
             "`sfm-jax reconstruct sfm_jax/data/example_tracks.csv --refine`, the whole command in a fresh "
-            f"process: {cli['empty_cache_s']:.1f} s with an empty cache, {cli['warm_cache_s']:.1f} s with "
-            "a warm one.",
+            f"process: {cli['empty_cache_s']:.1f} s with an empty cache ({cli['empty_cache_cpu_s']:.1f} s of "
+            f"CPU), {cli['warm_cache_s']:.1f} s with a warm one ({cli['warm_cache_cpu_s']:.1f} s of CPU); "
+            f"with the warm cache but without the stored programs (JAX's cache only) "
+            f"{cli['warm_jax_cache_only_s']:.1f} s ({cli['warm_jax_cache_only_cpu_s']:.1f} s of CPU).",
         ]
     (RESULTS_DIR / "compile.md").write_text("\n".join(lines) + "\n")
 

@@ -6,12 +6,13 @@ cache) the first call's wall time is what a user waits for in a new process, the
 (same shapes, same process) is the steady time; the second process repeats the first call with the cache
 that the first one filled: JAX's (only programs that took 1 s or more to compile are stored, its default
 threshold) and the package's stored programs (``sfm_jax-programs``: loaded without tracing, whatever their
-compile time). ``warm first - steady`` is what a warm first call still costs over a steady one. A third
-process, the baseline, repeats the warm first call with the package's stored programs switched off (JAX's
-cache only: every program traced and lowered, as before they were stored). The child also counts the XLA
-compilations of the first call (``jax_log_compiles``) and sums their reported compile times. The command
-line ``sfm-jax reconstruct example_tracks.csv --refine`` is timed as a whole command (process start to exit,
-wall and CPU), with an empty, a warm cache, and a warm cache without stored programs.
+compile time). ``warm first - steady`` is what a warm first call still costs over a steady one. The
+baseline, in two more processes with a cache of their own, repeats both with the package's stored
+programs switched off (JAX's cache only: every program traced and lowered in each process, as before
+they were stored); its warm first call is reported. The child also counts the XLA compilations of the
+first call (``jax_log_compiles``) and sums their reported compile times. The command line
+``sfm-jax reconstruct example_tracks.csv --refine`` is timed as a whole command (process start to exit,
+wall and CPU), with an empty and a warm cache, and the warm command of the baseline.
 
 Inputs: the example tracks (``sfm_jax/data/example_tracks.csv``, 24 frames x 40 points with missing entries),
 the first 10 hotel frames for ``track``, a small synthetic BAL-style problem for ``bundle_adjust``.
@@ -142,6 +143,8 @@ def run_case(name: str) -> dict:
         if "error" not in warm:
             out |= {"warm_first_s": warm["first_s"], "warm_compiles": warm["compiles"]}
             out["warm_process_s"] = wall
+    with tempfile.TemporaryDirectory() as cache:  # the baseline: its own JAX cache, no stored programs
+        _child(NO_STORED + code, cache)
         base, _ = _child(NO_STORED + code, cache)
         if "error" not in base:
             out["warm_first_jax_cache_only_s"] = base["first_s"]
@@ -165,9 +168,15 @@ def run_cli() -> dict:
         cmd = [sys.executable, "-m", "sfm_jax", *args]
         main = f"import sys\nfrom sfm_jax.cli import main\nsys.exit(main({args!r}))"
         base = [sys.executable, "-c", NO_STORED + main]
-        for label, run in (("empty_cache_s", cmd), ("warm_cache_s", cmd), ("warm_jax_cache_only_s", base)):
+        runs = [("empty_cache_s", cmd, cache), ("warm_cache_s", cmd, cache)]
+        # the baseline: a cache of its own, filled by a first run, without stored programs
+        runs += [("", base, cache + "-base"), ("warm_jax_cache_only_s", base, cache + "-base")]
+        for label, run, where in runs:
+            env["SFM_JAX_CACHE"] = where
             t, cpu = time.perf_counter(), _children_cpu()
             proc = subprocess.run(run, capture_output=True, text=True, env=env, cwd=ROOT)
+            if not label:
+                continue
             out[label] = time.perf_counter() - t
             out[label.removesuffix("_s") + "_cpu_s"] = _children_cpu() - cpu
             if proc.returncode:

@@ -57,7 +57,7 @@ import zlib
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["CachedProgram", "program_dir"]
+__all__ = ["CachedProgram", "program_dir", "set_default_directory", "default_directory"]
 
 #: The layout of a stored entry; part of every key.
 FORMAT = 1
@@ -73,6 +73,23 @@ _PYTHON_SCALARS = (bool, int, float, complex)
 def program_dir(cache_dir: str | None) -> str | None:
     """The folder of the stored programs for the compilation cache ``cache_dir`` (None: no cache)."""
     return None if not cache_dir else os.path.join(cache_dir, SUBDIR)
+
+
+_DIRECTORY: list[Callable[[], str | None]] = []
+
+
+def set_default_directory(directory: Callable[[], str | None]) -> None:
+    """Name the function that gives the folder of the programs made without a ``directory``.
+
+    :mod:`sfm_jax.runtime` sets it on import (the package's compilation cache); until then such programs
+    are kept for the process only.
+    """
+    _DIRECTORY[:] = [directory]
+
+
+def default_directory() -> str | None:
+    """The folder that :func:`set_default_directory` named, or None."""
+    return _DIRECTORY[0]() if _DIRECTORY else None
 
 
 @functools.cache
@@ -181,7 +198,8 @@ class CachedProgram:
     Args:
         jitted: ``jax.jit(fun, **jit_kwargs)``, with any compile options.
         fun: the Python function it compiles (its module and name identify the program).
-        directory: returns the folder for stored entries, or None for none (called at the first miss).
+        directory: returns the folder for stored entries, or None for none (called at each key's first
+            call); default :func:`default_directory`.
         key: what else tells this program apart from others of ``fun`` (compile options, ``jax.jit``
             options): hashable, with a stable ``repr``.
         static_argnums: ``jitted``'s static positional arguments.
@@ -194,14 +212,14 @@ class CachedProgram:
         jitted: Callable,
         fun: Callable,
         *,
-        directory: Callable[[], str | None],
+        directory: Callable[[], str | None] | None = None,
         key: Any = (),
         static_argnums: tuple[int, ...] = (),
         static_argnames: tuple[str, ...] = (),
         name: str | None = None,
     ):
         self.jitted = jitted
-        self.directory = directory
+        self.directory = directory or default_directory
         self.name = name or f"{getattr(fun, '__module__', '?')}.{getattr(fun, '__qualname__', repr(fun))}"
         self.key = key
         self.static_argnums, self.static_argnames = _static_positions(fun, static_argnums, static_argnames)

@@ -165,8 +165,12 @@ def jit_throw(result_of=None, static_argnames=()):
 
     import jax
 
+    from ._program_cache import CachedProgram
+
     def deco(fn):
         jitted = jax.jit(fn, static_argnames=("throw", *static_argnames))
+        # stored with the compilation cache: a new process loads it instead of tracing (sfm_jax.runtime)
+        program = CachedProgram(jitted, fn, static_argnames=("throw", *static_argnames))
         default = inspect.signature(fn).parameters["throw"].default
         get = result_of or (lambda out: out.result)
 
@@ -175,8 +179,8 @@ def jit_throw(result_of=None, static_argnames=()):
             throw = kwargs.pop("throw", default)
             traced = _is_traced((args, kwargs))
             if not throw or traced:
-                return jitted(*args, throw=throw, **kwargs)
-            out = jitted(*args, throw=False, **kwargs)
+                return program(*args, throw=throw, **kwargs)
+            out = program(*args, throw=False, **kwargs)
             return raise_if_failed(out, get(out), True, where=fn.__name__)
 
         # the AOT entry point of the compiled function (`fn.lower(...).compile()`), as on a jax.jit object

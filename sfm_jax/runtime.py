@@ -21,7 +21,7 @@ import os
 import threading
 from collections.abc import Iterator
 
-from ._program_cache import CachedProgram, program_dir
+from ._program_cache import CachedProgram, program_dir, set_default_directory
 
 __all__ = [
     "default_cache_dir",
@@ -38,6 +38,9 @@ __all__ = [
     "QUICK_COMPILE_MAX_ELEMENTS",
     "jit_quick_when_small",
     "filter_jit_quick_when_small",
+    "jit_stored",
+    "filter_jit_stored",
+    "program_directory",
     "uses_compilation_cache",
 ]
 
@@ -100,6 +103,36 @@ def program_directory() -> str | None:
         return None
     path = _default_cache["path"] if _default_cache["decided"] else _configured_cache_dir()
     return program_dir(path)
+
+
+set_default_directory(program_directory)
+
+
+def jit_stored(fun, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` whose executables are stored with the compilation cache.
+
+    A drop-in for ``jax.jit`` on the package's own functions (:class:`sfm_jax._program_cache.CachedProgram`,
+    :func:`program_directory`): a top-level call in a new process loads the stored executable instead of
+    tracing, with the same results; a call under a transformation is the plain jit. ``.lower`` is the
+    plain jit's.
+    """
+    import jax
+
+    jitted = jax.jit(fun, **jit_kwargs)
+    program = CachedProgram(
+        jitted,
+        fun,
+        key=tuple(sorted(jit_kwargs.items())),
+        static_argnums=_as_tuple(jit_kwargs.get("static_argnums", ())),
+        static_argnames=_as_tuple(jit_kwargs.get("static_argnames", ())),
+    )
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        return program(*args, **kwargs)
+
+    call.lower = jitted.lower  # type: ignore[attr-defined]
+    return call
 
 
 def jit_with_cpu_options(
@@ -181,17 +214,17 @@ def jit_quick_when_small(
     return call
 
 
-def filter_jit_quick_when_small(fun, *, max_elements: int | None = None):
-    """``equinox.filter_jit(fun)`` that compiles small problems with :data:`QUICK_COMPILE_OPTIONS`.
+def _filtered(fun):
+    """``fun`` as a function of ``(dynamic, static)``: the arrays, and the rest as a hashable pair.
 
-    As :func:`jit_quick_when_small`, for functions whose arguments mix arrays and static objects (the
-    arrays are traced, everything else is static, as in ``filter_jit``); ``fun`` must return a pytree of
-    arrays. Larger problems and calls under a transformation run ``equinox.filter_jit(fun)``.
+    Returns ``(plain, split, joined, inner)``: ``equinox.filter_jit(fun)``; ``split(args, kwargs)`` ->
+    ``(dynamic, static)`` (arrays traced, everything else static, as ``filter_jit`` splits them);
+    ``joined(dynamic, static)`` -> ``(args, kwargs)``; and ``inner(dynamic, static)``, which calls ``fun``,
+    to be jitted with ``static_argnums=(1,)``.
     """
     import equinox as eqx
     import jax
 
-    limit = QUICK_COMPILE_MAX_ELEMENTS if max_elements is None else int(max_elements)
     plain = eqx.filter_jit(fun)
 
     def split(args, kwargs):
@@ -209,17 +242,31 @@ def filter_jit_quick_when_small(fun, *, max_elements: int | None = None):
 
     inner.__name__ = inner.__qualname__ = getattr(fun, "__name__", "inner")  # the program's name in logs
     inner.__wrapped__ = fun  # type: ignore[attr-defined]  # what the stored program is of
+    return plain, split, joined, inner
+
+
+def _name(fun) -> str:
+    return f"{getattr(fun, '__module__', '?')}.{getattr(fun, '__qualname__', '?')}"
+
+
+def filter_jit_quick_when_small(fun, *, max_elements: int | None = None):
+    """``equinox.filter_jit(fun)`` that compiles small problems with :data:`QUICK_COMPILE_OPTIONS`.
+
+    As :func:`jit_quick_when_small`, for functions whose arguments mix arrays and static objects (the
+    arrays are traced, everything else is static, as in ``filter_jit``); ``fun`` must return a pytree of
+    arrays. Larger problems and calls under a transformation run ``equinox.filter_jit(fun)``.
+    """
+    import jax
+
+    limit = QUICK_COMPILE_MAX_ELEMENTS if max_elements is None else int(max_elements)
+    plain, split, joined, inner = _filtered(fun)
 
     def fallback(dynamic, static):
         args, kwargs = joined(dynamic, static)
         return plain(*args, **kwargs)
 
     quick = jit_with_cpu_options(
-        inner,
-        fallback,
-        options=QUICK_COMPILE_OPTIONS,
-        name=f"{getattr(fun, '__module__', '?')}.{getattr(fun, '__qualname__', '?')}",
-        static_argnums=(1,),
+        inner, fallback, options=QUICK_COMPILE_OPTIONS, name=_name(fun), static_argnums=(1,)
     )
 
     @functools.wraps(fun)
@@ -233,6 +280,33 @@ def filter_jit_quick_when_small(fun, *, max_elements: int | None = None):
         except TypeError:  # an unhashable static argument: equinox's own handling
             return plain(*args, **kwargs)
         return quick(dynamic, static)
+
+    return call
+
+
+def filter_jit_stored(fun):
+    """``equinox.filter_jit(fun)`` whose executables are stored with the compilation cache.
+
+    As :func:`jit_stored`, for functions whose arguments mix arrays and static objects (the arrays are
+    traced, everything else is static, as in ``filter_jit``); ``fun`` must return a pytree of arrays. Calls
+    under a transformation, or with a static argument that cannot be hashed, run ``filter_jit(fun)``.
+    """
+    import jax
+    from jax.core import Tracer
+
+    plain, split, _, inner = _filtered(fun)
+    program = CachedProgram(jax.jit(inner, static_argnums=(1,)), inner, name=_name(fun), static_argnums=(1,))
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        dynamic, static = split(args, kwargs)
+        if any(isinstance(x, Tracer) for x in jax.tree.leaves(dynamic)):
+            return plain(*args, **kwargs)
+        try:
+            hash(static)
+        except TypeError:  # an unhashable static argument: equinox's own handling
+            return plain(*args, **kwargs)
+        return program(dynamic, static)
 
     return call
 

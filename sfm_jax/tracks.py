@@ -13,7 +13,6 @@ import dataclasses
 import math
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Float
@@ -27,11 +26,12 @@ from ._checks import (
     warn_float32_once,
 )
 from .camera import denormalize_tracks, normalize_tracks
+from .runtime import jit_stored
 
 __all__ = ["Tracks", "tracks_from_normalized"]
 
 
-@jax.jit
+@jit_stored
 def _normalized(pixels, mask, focal, principal_point, aspect, fill):
     """:meth:`Tracks.normalized` as one compiled program (eagerly, each operation would compile its own)."""
     out = normalize_tracks(pixels, focal, principal_point, aspect)

@@ -199,3 +199,45 @@ def test_the_folder_is_pruned_to_its_limit_least_recently_used_first(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["4.program", "5.program"]
     _program_cache._prune(str(tmp_path), limit=450)  # under the limit: nothing goes
     assert len(list(tmp_path.iterdir())) == 2
+
+
+def test_jit_stored_and_filter_jit_stored_are_drop_in_jits(tmp_path, monkeypatch):
+    """Same results as jax.jit / eqx.filter_jit, at top level and under grad; stored in the folder given."""
+    import equinox as eqx
+
+    monkeypatch.setattr(runtime, "program_directory", lambda: str(tmp_path / "programs"))
+    _program_cache.set_default_directory(lambda: runtime.program_directory())
+    try:
+        stored = runtime.jit_stored(_toy, static_argnums=1)
+        x = jnp.linspace(0.0, 1.0, 3)
+        assert np.array_equal(
+            stored(x, 2, scale=0.5)["y"], jax.jit(_toy, static_argnums=1)(x, 2, scale=0.5)["y"]
+        )
+        filtered = runtime.filter_jit_stored(_toy)
+        want = eqx.filter_jit(_toy)(x, 2, scale=0.5)
+        got = filtered(x, 2, scale=0.5)  # 2 and 0.5 are static, as in filter_jit
+        assert np.array_equal(got["y"], want["y"]) and np.array_equal(got["norm"], want["norm"])
+        g = jax.grad(lambda x: filtered(x, 2, scale=0.5)["norm"])(x)
+        np.testing.assert_allclose(g, np.asarray(x) / np.linalg.norm(x), rtol=1e-12)
+        assert len(list((tmp_path / "programs").glob("*.program"))) == 2
+    finally:
+        monkeypatch.undo()
+        _program_cache.set_default_directory(runtime.program_directory)
+
+
+def test_import_sfm_jax_imports_the_topic_modules_when_used():
+    code = (
+        "import sys, sfm_jax as sj\n"
+        "assert 'sfm_jax.bundle' not in sys.modules and 'jax' not in sys.modules\n"
+        "assert all(hasattr(sj, name) for name in sj.__all__)\n"
+        "assert sj.bundle_adjust is sj.bundle.bundle_adjust and 'bundle_adjust' in dir(sj)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    assert out.returncode == 0, out.stderr[-2000:]

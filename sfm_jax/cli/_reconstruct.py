@@ -65,11 +65,10 @@ def _rms_px(tracks, recon) -> float:
 @functools.cache
 def _project_program():
     """:func:`sfm_jax.camera.project` as one compiled program (eagerly: one program per operation)."""
-    import jax
-
     from ..camera import project
+    from ..runtime import jit_stored
 
-    return jax.jit(project, static_argnums=3)
+    return jit_stored(project, static_argnums=3)
 
 
 _HINTS = {

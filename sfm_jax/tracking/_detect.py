@@ -10,7 +10,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
 from .._checks import check_mask
 from ..lucas_kanade import separable_filter
-from ..runtime import use_default_compilation_cache
+from ..runtime import filter_jit_stored, use_default_compilation_cache
 
 __all__ = ["Corners", "detect", "min_eigenvalue", "select_corners"]
 
@@ -199,7 +199,7 @@ def detect(
     return _detect(image, mask, max_features, float(quality), float(min_distance), block_size, border, cand)
 
 
-@eqx.filter_jit
+@filter_jit_stored
 def _detect(image, mask, max_features, quality, min_distance, block_size, border, candidates):
     score = eigen_score(image, block_size, border, mask)
     return select_corners(score, max_features, quality, min_distance, candidates=candidates)

@@ -241,3 +241,15 @@ def test_import_sfm_jax_imports_the_topic_modules_when_used():
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     assert out.returncode == 0, out.stderr[-2000:]
+
+
+def test_another_package_source_or_version_is_another_key(tmp_path, monkeypatch):
+    """The environment (package source hash, versions, backend, XLA_FLAGS) is part of every key."""
+    x = jnp.ones(3)
+    _program(tmp_path)(x, 1, scale=1.0)
+    monkeypatch.setattr(_program_cache, "_environment", lambda: "another source")
+    program = _program(tmp_path)
+    assert np.array_equal(program(x, 1, scale=1.0)["y"], _toy(x, 1, scale=1.0)["y"])
+    assert len(list((tmp_path / "programs").glob("*.program"))) == 2
+    assert "another source" in str(program._disk_key(next(iter(program.programs))))
+    assert len(_program_cache._source_hash()) == 64

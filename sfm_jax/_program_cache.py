@@ -57,7 +57,7 @@ import zlib
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["CachedProgram", "program_dir", "set_default_directory", "default_directory"]
+__all__ = ["CachedProgram", "accepted_marker", "program_dir", "set_default_directory", "default_directory"]
 
 #: The layout of a stored entry; part of every key.
 FORMAT = 1
@@ -73,6 +73,14 @@ _PYTHON_SCALARS = (bool, int, float, complex)
 def program_dir(cache_dir: str | None) -> str | None:
     """The folder of the stored programs for the compilation cache ``cache_dir`` (None: no cache)."""
     return None if not cache_dir else os.path.join(cache_dir, SUBDIR)
+
+
+def accepted_marker(folder: str | None, options: tuple) -> str | None:
+    """The file in ``folder`` whose presence says that this XLA accepts the compile ``options`` (or None)."""
+    if not folder or not _on_cpu():
+        return None
+    text = repr((_environment(), "accepted compile options", options))
+    return os.path.join(folder, "accepted-" + hashlib.sha256(text.encode()).hexdigest()[:32])
 
 
 _DIRECTORY: list[Callable[[], str | None]] = []

@@ -21,7 +21,7 @@ import os
 import threading
 from collections.abc import Iterator
 
-from ._program_cache import CachedProgram, program_dir, set_default_directory
+from ._program_cache import CachedProgram, accepted_marker, program_dir, set_default_directory
 
 __all__ = [
     "default_cache_dir",
@@ -66,15 +66,29 @@ QUICK_COMPILE_MAX_ELEMENTS = 100_000
 
 @functools.cache
 def _accepted_options(options: tuple) -> tuple:
-    """``options`` where this jaxlib and backend accept them (probed once per option set), else ``()``."""
+    """``options`` where this jaxlib and backend accept them (probed once per option set), else ``()``.
+
+    The probe compiles a tiny program; its success is remembered beside the stored programs (an empty
+    file named by the options and :mod:`sfm_jax._program_cache`'s environment key), so that a later
+    process with the same jaxlib, backend and flags skips it.
+    """
     import jax
 
     if jax.default_backend() != "cpu":
         return ()
+    marker = accepted_marker(program_directory(), options)
+    if marker is not None and os.path.exists(marker):
+        return options
     try:
         jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(1.0).compile()
     except Exception:  # an XLA without the option: compile with the defaults
         return ()
+    if marker is not None:
+        try:
+            os.makedirs(os.path.dirname(marker), exist_ok=True)
+            open(marker, "a").close()
+        except OSError:  # an unwritable folder: probe again next time
+            pass
     return options
 
 

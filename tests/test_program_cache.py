@@ -63,14 +63,15 @@ def _child(cache: str | None, tmp_path) -> dict:
 
 
 def _entries(cache) -> list[Path]:
-    return sorted((Path(cache) / _program_cache.SUBDIR).glob("*"))
+    return sorted((Path(cache) / _program_cache.SUBDIR).glob("*.program"))
 
 
 def test_a_new_process_loads_the_stored_program_with_bitwise_the_same_results(tmp_path):
     cache = str(tmp_path / "cache")
     first = _child(cache, tmp_path)
     stored = _entries(cache)
-    assert stored and all(p.suffix == ".program" for p in stored)  # no temporary files left
+    assert stored
+    assert not list((Path(cache) / _program_cache.SUBDIR).glob(".tmp-*"))  # no temporary files left
     assert any("_factorize_full_impl" in name for name in first["compiled"])
 
     second = _child(cache, tmp_path)

@@ -40,6 +40,7 @@ __all__ = [
     "filter_jit_quick_when_small",
     "jit_stored",
     "filter_jit_stored",
+    "stores_small_programs",
     "program_directory",
     "uses_compilation_cache",
 ]
@@ -326,20 +327,45 @@ def filter_jit_stored(fun):
 
 
 def uses_compilation_cache(fun):
-    """Decorate a public entry point: it calls :func:`use_default_compilation_cache` before it runs."""
+    """Decorate a public entry point: it calls :func:`use_default_compilation_cache` before it runs.
+
+    While it runs, with the package's own default cache (not one the user configured), JAX stores every
+    program it compiles, however quickly (:func:`stores_small_programs`).
+    """
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
         use_default_compilation_cache()
-        return fun(*args, **kwargs)
+        with stores_small_programs():
+            return fun(*args, **kwargs)
 
     return call
+
+
+@contextlib.contextmanager
+def stores_small_programs() -> Iterator[None]:
+    """JAX's persistent cache stores every program compiled in this block, in this thread.
+
+    JAX stores only programs that took 1 s or more to compile (its default
+    ``jax_persistent_cache_min_compile_time_secs``): the host-side operations and small programs of an
+    entry point (bundle adjustment's gathers and scatters, ...), each compiled in tens of milliseconds,
+    were compiled again in every process. Within the block the threshold is 0, through JAX's
+    thread-local context of that setting, so nothing outside it changes; only with the package's default
+    cache (:func:`use_default_compilation_cache`): a cache the user configured keeps the user's threshold.
+    """
+    if not _default_cache["ours"]:
+        yield
+        return
+    from jax._src import config
+
+    with config.persistent_cache_min_compile_time_secs(0.0):
+        yield
 
 
 #: Values of ``SFM_JAX_CACHE`` that turn the library's default compilation cache off.
 CACHE_OFF = ("0", "off", "false", "no")
 
-_default_cache = {"decided": False, "path": None}
+_default_cache = {"decided": False, "path": None, "ours": False}
 
 
 def _configured_cache_dir() -> str | None:
@@ -403,7 +429,7 @@ def disable_compilation_cache() -> None:
 
         jax.config.update("jax_compilation_cache_dir", None)
         compilation_cache.reset_cache()
-    _default_cache.update(decided=True, path=None)
+    _default_cache.update(decided=True, path=None, ours=False)
 
 
 def use_default_compilation_cache() -> str | None:
@@ -426,7 +452,9 @@ def use_default_compilation_cache() -> str | None:
       cache falls back to the home directory. This is the one process
       setting an entry point changes: a cache only stores compiled programs, keyed by their HLO, compile
       options and the jax/jaxlib versions, so it never changes a result; JAX's thresholds for what is
-      stored are left at their defaults. An unwritable directory means no cache (logged), not an error.
+      stored are left at their defaults, except that while an entry point runs, programs of any compile
+      time are stored (:func:`stores_small_programs`, thread-local). An unwritable directory means no
+      cache (logged), not an error.
 
     Returns:
         The cache directory in use, or None.
@@ -452,7 +480,7 @@ def use_default_compilation_cache() -> str | None:
         log.warning("sfm_jax: no persistent compilation cache (%s)", err)
         return None
     jax.config.update("jax_compilation_cache_dir", path)
-    _default_cache["path"] = path
+    _default_cache.update(path=path, ours=True)
     # In the home directory without the user having named a place: said on stderr (WARNING reaches
     # Python's last-resort handler when logging is not configured), once per process.
     in_home = path == os.path.join(os.path.expanduser("~"), ".cache", "sfm_jax", "jax")

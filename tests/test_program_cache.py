@@ -254,3 +254,20 @@ def test_another_package_source_or_version_is_another_key(tmp_path, monkeypatch)
     assert len(list((tmp_path / "programs").glob("*.program"))) == 2
     assert "another source" in str(program._disk_key(next(iter(program.programs))))
     assert len(_program_cache._source_hash()) == 64
+
+
+def test_entry_points_store_small_programs_only_in_the_package_cache(monkeypatch):
+    """With the package's default cache an entry point's block has JAX's threshold at 0; else unchanged."""
+    from jax._src import config
+
+    threshold = config.persistent_cache_min_compile_time_secs
+    seen = []
+    probe = runtime.uses_compilation_cache(lambda: seen.append(threshold.value))
+    monkeypatch.setitem(runtime._default_cache, "decided", True)
+    with threshold(2.5):  # the user's threshold
+        monkeypatch.setitem(runtime._default_cache, "ours", True)
+        probe()
+        monkeypatch.setitem(runtime._default_cache, "ours", False)  # a cache the user configured
+        probe()
+        assert threshold.value == 2.5
+    assert seen == [0.0, 2.5]

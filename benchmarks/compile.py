@@ -10,9 +10,10 @@ compile time). ``warm first - steady`` is what a warm first call still costs ove
 baseline, in two more processes with a cache of their own, repeats both with the package's stored
 programs switched off (JAX's cache only: every program traced and lowered in each process, as before
 they were stored); its warm first call is reported. The child also counts the XLA compilations of the
-first call (``jax_log_compiles``) and sums their reported compile times. The command line
-``sfm-jax reconstruct example_tracks.csv --refine`` is timed as a whole command (process start to exit,
-wall and CPU), with an empty and a warm cache, and the warm command of the baseline.
+first call (``jax_log_compiles``'s "Finished XLA compilation" lines, which JAX also writes for a program
+read from its persistent cache; a stored program that is loaded writes none) and sums their times. The
+command line ``sfm-jax reconstruct example_tracks.csv --refine`` is timed as a whole command (process
+start to exit, wall and CPU), with an empty and a warm cache, and the warm command of the baseline.
 
 Inputs: the example tracks (``sfm_jax/data/example_tracks.csv``, 24 frames x 40 points with missing entries),
 the first 10 hotel frames for ``track``, a small synthetic BAL-style problem for ``bundle_adjust``.

@@ -21,6 +21,8 @@ import os
 import threading
 from collections.abc import Iterator
 
+from ._program_cache import CachedProgram, accepted_marker, program_dir, set_default_directory
+
 __all__ = [
     "default_cache_dir",
     "disable_compilation_cache",
@@ -36,6 +38,10 @@ __all__ = [
     "QUICK_COMPILE_MAX_ELEMENTS",
     "jit_quick_when_small",
     "filter_jit_quick_when_small",
+    "jit_stored",
+    "filter_jit_stored",
+    "stores_small_programs",
+    "program_directory",
     "uses_compilation_cache",
 ]
 
@@ -61,15 +67,29 @@ QUICK_COMPILE_MAX_ELEMENTS = 100_000
 
 @functools.cache
 def _accepted_options(options: tuple) -> tuple:
-    """``options`` where this jaxlib and backend accept them (probed once per option set), else ``()``."""
+    """``options`` where this jaxlib and backend accept them (probed once per option set), else ``()``.
+
+    The probe compiles a tiny program; its success is remembered beside the stored programs (an empty
+    file named by the options and :mod:`sfm_jax._program_cache`'s environment key), so that a later
+    process with the same jaxlib, backend and flags skips it.
+    """
     import jax
 
     if jax.default_backend() != "cpu":
         return ()
+    marker = accepted_marker(program_directory(), options)
+    if marker is not None and os.path.exists(marker):
+        return options
     try:
         jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(1.0).compile()
     except Exception:  # an XLA without the option: compile with the defaults
         return ()
+    if marker is not None:
+        try:
+            os.makedirs(os.path.dirname(marker), exist_ok=True)
+            open(marker, "a").close()
+        except OSError:  # an unwritable folder: probe again next time
+            pass
     return options
 
 
@@ -83,20 +103,82 @@ def cpu_compiler_options() -> tuple:
     return _accepted_options(tuple(CPU_COMPILER_OPTIONS.items()))
 
 
-def jit_with_cpu_options(fun, fallback, *, options: dict | None = None, **jit_kwargs):
+def _as_tuple(x) -> tuple:
+    return (x,) if isinstance(x, int | str) else tuple(x)
+
+
+def program_directory() -> str | None:
+    """Where the package's compiled programs are stored across processes (:mod:`sfm_jax._program_cache`).
+
+    A folder inside the compilation cache in use: the package's default one once an entry point decided
+    it (:func:`use_default_compilation_cache`), else a cache the user configured; None (nothing stored)
+    after ``SFM_JAX_CACHE=0`` or :func:`disable_compilation_cache`, or without a cache.
+    """
+    if os.environ.get("SFM_JAX_CACHE", "").lower() in CACHE_OFF:
+        return None
+    path = _default_cache["path"] if _default_cache["decided"] else _configured_cache_dir()
+    return program_dir(path)
+
+
+set_default_directory(program_directory)
+
+
+def jit_stored(fun, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` whose executables are stored with the compilation cache.
+
+    A drop-in for ``jax.jit`` on the package's own functions (:class:`sfm_jax._program_cache.CachedProgram`,
+    :func:`program_directory`): a top-level call in a new process loads the stored executable instead of
+    tracing, with the same results; a call under a transformation is the plain jit. ``.lower`` is the
+    plain jit's.
+    """
+    import jax
+
+    jitted = jax.jit(fun, **jit_kwargs)
+    program = CachedProgram(
+        jitted,
+        fun,
+        key=tuple(sorted(jit_kwargs.items())),
+        static_argnums=_as_tuple(jit_kwargs.get("static_argnums", ())),
+        static_argnames=_as_tuple(jit_kwargs.get("static_argnames", ())),
+    )
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        return program(*args, **kwargs)
+
+    call.lower = jitted.lower  # type: ignore[attr-defined]
+    return call
+
+
+def jit_with_cpu_options(
+    fun, fallback, *, options: dict | None = None, name: str | None = None, **jit_kwargs
+):
     """``fun`` compiled by ``jax.jit(**jit_kwargs)`` with :func:`cpu_compiler_options`, else ``fallback``.
 
     The returned callable runs the tuned program when it is called at top level; under an enclosing
     transformation (traced arguments, or a jit over closed-over data: compile options are refused on a
     nested jit), or where no option applies, it calls ``fallback`` (the same function, jitted plainly) with
-    the same arguments. ``options`` replaces :data:`CPU_COMPILER_OPTIONS` (probed the same way).
+    the same arguments. ``options`` replaces :data:`CPU_COMPILER_OPTIONS` (probed the same way). The tuned
+    program's executables are kept per argument shapes and static values, and stored with the compilation
+    cache (:class:`sfm_jax._program_cache.CachedProgram`, :func:`program_directory`), so that a new
+    process loads them instead of tracing; ``name`` identifies the program there (default: ``fun``'s
+    module and qualified name).
     """
     import jax
     from jax.core import Tracer
 
     @functools.cache
     def tuned(options: tuple):
-        return jax.jit(fun, compiler_options=dict(options), **jit_kwargs)
+        jitted = jax.jit(fun, compiler_options=dict(options), **jit_kwargs)
+        return CachedProgram(
+            jitted,
+            fun,
+            directory=program_directory,
+            key=(options, tuple(sorted(jit_kwargs.items()))),
+            static_argnums=_as_tuple(jit_kwargs.get("static_argnums", ())),
+            static_argnames=_as_tuple(jit_kwargs.get("static_argnames", ())),
+            name=name,
+        )
 
     wanted = None if options is None else tuple(sorted(options.items()))
 
@@ -147,17 +229,17 @@ def jit_quick_when_small(
     return call
 
 
-def filter_jit_quick_when_small(fun, *, max_elements: int | None = None):
-    """``equinox.filter_jit(fun)`` that compiles small problems with :data:`QUICK_COMPILE_OPTIONS`.
+def _filtered(fun):
+    """``fun`` as a function of ``(dynamic, static)``: the arrays, and the rest as a hashable pair.
 
-    As :func:`jit_quick_when_small`, for functions whose arguments mix arrays and static objects (the
-    arrays are traced, everything else is static, as in ``filter_jit``); ``fun`` must return a pytree of
-    arrays. Larger problems and calls under a transformation run ``equinox.filter_jit(fun)``.
+    Returns ``(plain, split, joined, inner)``: ``equinox.filter_jit(fun)``; ``split(args, kwargs)`` ->
+    ``(dynamic, static)`` (arrays traced, everything else static, as ``filter_jit`` splits them);
+    ``joined(dynamic, static)`` -> ``(args, kwargs)``; and ``inner(dynamic, static)``, which calls ``fun``,
+    to be jitted with ``static_argnums=(1,)``.
     """
     import equinox as eqx
     import jax
 
-    limit = QUICK_COMPILE_MAX_ELEMENTS if max_elements is None else int(max_elements)
     plain = eqx.filter_jit(fun)
 
     def split(args, kwargs):
@@ -174,12 +256,33 @@ def filter_jit_quick_when_small(fun, *, max_elements: int | None = None):
         return fun(*args, **kwargs)
 
     inner.__name__ = inner.__qualname__ = getattr(fun, "__name__", "inner")  # the program's name in logs
+    inner.__wrapped__ = fun  # type: ignore[attr-defined]  # what the stored program is of
+    return plain, split, joined, inner
+
+
+def _name(fun) -> str:
+    return f"{getattr(fun, '__module__', '?')}.{getattr(fun, '__qualname__', '?')}"
+
+
+def filter_jit_quick_when_small(fun, *, max_elements: int | None = None):
+    """``equinox.filter_jit(fun)`` that compiles small problems with :data:`QUICK_COMPILE_OPTIONS`.
+
+    As :func:`jit_quick_when_small`, for functions whose arguments mix arrays and static objects (the
+    arrays are traced, everything else is static, as in ``filter_jit``); ``fun`` must return a pytree of
+    arrays. Larger problems and calls under a transformation run ``equinox.filter_jit(fun)``.
+    """
+    import jax
+
+    limit = QUICK_COMPILE_MAX_ELEMENTS if max_elements is None else int(max_elements)
+    plain, split, joined, inner = _filtered(fun)
 
     def fallback(dynamic, static):
         args, kwargs = joined(dynamic, static)
         return plain(*args, **kwargs)
 
-    quick = jit_with_cpu_options(inner, fallback, options=QUICK_COMPILE_OPTIONS, static_argnums=(1,))
+    quick = jit_with_cpu_options(
+        inner, fallback, options=QUICK_COMPILE_OPTIONS, name=_name(fun), static_argnums=(1,)
+    )
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
@@ -196,21 +299,73 @@ def filter_jit_quick_when_small(fun, *, max_elements: int | None = None):
     return call
 
 
+def filter_jit_stored(fun):
+    """``equinox.filter_jit(fun)`` whose executables are stored with the compilation cache.
+
+    As :func:`jit_stored`, for functions whose arguments mix arrays and static objects (the arrays are
+    traced, everything else is static, as in ``filter_jit``); ``fun`` must return a pytree of arrays. Calls
+    under a transformation, or with a static argument that cannot be hashed, run ``filter_jit(fun)``.
+    """
+    import jax
+    from jax.core import Tracer
+
+    plain, split, _, inner = _filtered(fun)
+    program = CachedProgram(jax.jit(inner, static_argnums=(1,)), inner, name=_name(fun), static_argnums=(1,))
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        dynamic, static = split(args, kwargs)
+        if any(isinstance(x, Tracer) for x in jax.tree.leaves(dynamic)):
+            return plain(*args, **kwargs)
+        try:
+            hash(static)
+        except TypeError:  # an unhashable static argument: equinox's own handling
+            return plain(*args, **kwargs)
+        return program(dynamic, static)
+
+    return call
+
+
 def uses_compilation_cache(fun):
-    """Decorate a public entry point: it calls :func:`use_default_compilation_cache` before it runs."""
+    """Decorate a public entry point: it calls :func:`use_default_compilation_cache` before it runs.
+
+    While it runs, with the package's own default cache (not one the user configured), JAX stores every
+    program it compiles, however quickly (:func:`stores_small_programs`).
+    """
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
         use_default_compilation_cache()
-        return fun(*args, **kwargs)
+        with stores_small_programs():
+            return fun(*args, **kwargs)
 
     return call
+
+
+@contextlib.contextmanager
+def stores_small_programs() -> Iterator[None]:
+    """JAX's persistent cache stores every program compiled in this block, in this thread.
+
+    JAX stores only programs that took 1 s or more to compile (its default
+    ``jax_persistent_cache_min_compile_time_secs``): the host-side operations and small programs of an
+    entry point (bundle adjustment's gathers and scatters, ...), each compiled in tens of milliseconds,
+    were compiled again in every process. Within the block the threshold is 0, through JAX's
+    thread-local context of that setting, so nothing outside it changes; only with the package's default
+    cache (:func:`use_default_compilation_cache`): a cache the user configured keeps the user's threshold.
+    """
+    if not _default_cache["ours"]:
+        yield
+        return
+    from jax._src import config
+
+    with config.persistent_cache_min_compile_time_secs(0.0):
+        yield
 
 
 #: Values of ``SFM_JAX_CACHE`` that turn the library's default compilation cache off.
 CACHE_OFF = ("0", "off", "false", "no")
 
-_default_cache = {"decided": False, "path": None}
+_default_cache = {"decided": False, "path": None, "ours": False}
 
 
 def _configured_cache_dir() -> str | None:
@@ -274,7 +429,7 @@ def disable_compilation_cache() -> None:
 
         jax.config.update("jax_compilation_cache_dir", None)
         compilation_cache.reset_cache()
-    _default_cache.update(decided=True, path=None)
+    _default_cache.update(decided=True, path=None, ours=False)
 
 
 def use_default_compilation_cache() -> str | None:
@@ -297,7 +452,9 @@ def use_default_compilation_cache() -> str | None:
       cache falls back to the home directory. This is the one process
       setting an entry point changes: a cache only stores compiled programs, keyed by their HLO, compile
       options and the jax/jaxlib versions, so it never changes a result; JAX's thresholds for what is
-      stored are left at their defaults. An unwritable directory means no cache (logged), not an error.
+      stored are left at their defaults, except that while an entry point runs, programs of any compile
+      time are stored (:func:`stores_small_programs`, thread-local). An unwritable directory means no
+      cache (logged), not an error.
 
     Returns:
         The cache directory in use, or None.
@@ -323,7 +480,7 @@ def use_default_compilation_cache() -> str | None:
         log.warning("sfm_jax: no persistent compilation cache (%s)", err)
         return None
     jax.config.update("jax_compilation_cache_dir", path)
-    _default_cache["path"] = path
+    _default_cache.update(path=path, ours=True)
     # In the home directory without the user having named a place: said on stderr (WARNING reaches
     # Python's last-resort handler when logging is not configured), once per process.
     in_home = path == os.path.join(os.path.expanduser("~"), ".cache", "sfm_jax", "jax")

@@ -7,7 +7,8 @@ call itself. :class:`CachedProgram` keys a compiled program instead by what deci
 
 * the package's source (a hash of its ``.py`` files) and the versions of Python, jax, jaxlib, equinox,
   optimistix, lineax, jaxtyping and numpy;
-* the backend (platform, its version, the devices' kinds and count), ``XLA_FLAGS`` and the machine;
+* the backend (platform, its version, the devices' kinds and count), ``XLA_FLAGS``, the machine and its CPU's
+  model and instruction-set flags;
 * JAX's trace-time settings (``jax_enable_x64`` among them: the same tuple of settings that ``jax.jit``
   keys its own trace cache by);
 * the program's name, its compile options and ``jax.jit`` options, the values of its static arguments
@@ -116,6 +117,29 @@ def _source_hash() -> str:
     return digest.hexdigest()
 
 
+def _cpu_features() -> str:
+    """The host CPU's model and instruction-set flags, as the OS reports them ("" where it does not).
+
+    XLA:CPU compiles for the host's instruction sets, so an executable made on one CPU may not run on
+    another (a cache folder on a disk that several machines share): the flags are part of every key.
+    """
+    try:
+        with open("/proc/cpuinfo") as f:
+            lines = f.read().splitlines()
+    except OSError:  # not Linux: the processor name, where the OS gives one
+        import platform
+
+        return platform.processor()
+    wanted = ("model name", "flags", "Features", "CPU implementer", "CPU part")
+    seen = {}
+    for line in lines:
+        name, _, value = line.partition(":")
+        name = name.strip()
+        if name in wanted and name not in seen:
+            seen[name] = " ".join(sorted(value.split()))
+    return repr(sorted(seen.items()))
+
+
 @functools.cache
 def _environment() -> str:
     """The text of everything outside a call that decides its executable (see the module docstring)."""
@@ -145,6 +169,7 @@ def _environment() -> str:
             os.environ.get("XLA_FLAGS", ""),
             platform.machine(),
             platform.processor(),
+            _cpu_features(),
         )
     )
 

@@ -271,3 +271,23 @@ def test_entry_points_store_small_programs_only_in_the_package_cache(monkeypatch
         probe()
         assert threshold.value == 2.5
     assert seen == [0.0, 2.5]
+
+
+def test_the_key_holds_the_cpus_instruction_sets(monkeypatch):
+    """An executable compiled for one CPU's instruction sets is never a hit on a CPU with others."""
+    features = _program_cache._cpu_features()
+    assert features in _program_cache._environment()
+    if os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            text = f.read()
+        names = ("flags", "Features")
+        flags = next((ln for ln in text.splitlines() if ln.split(":")[0].strip() in names), "")
+        if flags:  # every flag the OS lists is in the key
+            assert all(flag in features for flag in flags.partition(":")[2].split())
+    _program_cache._environment.cache_clear()
+    monkeypatch.setattr(_program_cache, "_cpu_features", lambda: "another cpu")
+    try:
+        assert "another cpu" in _program_cache._environment()
+    finally:
+        monkeypatch.undo()
+        _program_cache._environment.cache_clear()

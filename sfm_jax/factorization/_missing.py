@@ -91,49 +91,50 @@ def _affine_maps(rotations, positions, model: Model):
     projects ``s`` to ``J_f s + c_f``: J's rows are m_f, n_f of eq. (22) and c_f = (x_f, y_f), the image
     of the origin. ``rotations`` ``(..., 3, 3)``, ``positions`` ``(..., 3)``.
     """
-    O = _origin(rotations, positions)
-    c, d_X, _ = _affine_projection(O, O, model)  # d_X does not depend on the point: the map is affine
-    return d_X @ rotations, c
+    return _affine_maps_at(rotations, _origin(rotations, positions), model)
 
 
-def _affine_projection(X, O, model: Model):
-    """Image coordinates of camera-frame points X ``(..., 3)`` by an affine model, and their derivatives.
+def _affine_maps_at(R, O, model: Model):
+    """:func:`_affine_maps` of cameras ``R`` ``(..., 3, 3)`` with the world origin at ``O`` ``(..., 3)``.
 
-    ``O`` ``(..., 3)`` is the camera-frame position of the world origin (the points' centroid, the
-    reference point of paraperspective), broadcast against X. With ``z = O_2`` the depth of the centroid:
+    With ``z = O_2`` the depth of the centroid and ``X = R s + O`` a point's camera-frame position:
     orthographic ``u = X_0`` (eq. 1), scaled orthographic ``u = X_0 / z`` (eq. 50), paraperspective
     ``u = (X_0 - (O_0 / z)(X_2 - z)) / z`` (eq. 15 with unit focal length), v likewise with index 1; these
-    are :func:`sfm_jax.camera.project`'s models with the reference point at the origin. Returns
-    ``(uv (..., 2), d_X (..., 2, 3), d_O (..., 2, 3))``, the derivatives of uv with respect to X and O.
+    are :func:`sfm_jax.camera.project`'s models with the reference point at the origin. So ``c = O_{0,1}``,
+    ``O_{0,1} / z`` and ``O_{0,1} / z``, and ``J = R_{0,1}``, ``R_{0,1} / z`` and ``(R_{0,1} - c R_2) / z``.
     """
-    zero = jnp.zeros_like(X[..., 0] + O[..., 0])
-    one = zero + 1
-    rows, d_X, d_O = [], [], []
-    for c in (0, 1):
-        if model == "orthographic":
-            rows.append(X[..., c])
-            d_X.append([one if k == c else zero for k in range(3)])
-            d_O.append([zero, zero, zero])
-            continue
-        inv_z = 1.0 / O[..., 2]
-        if model == "scaled_orthographic":
-            rows.append(X[..., c] * inv_z)
-            d_X.append([inv_z if k == c else zero for k in range(3)])
-            d_O.append([zero, zero, -X[..., c] * inv_z**2])
-            continue
-        xi = O[..., c] * inv_z  # paraperspective: the centroid's image coordinate
-        rows.append((X[..., c] - xi * (X[..., 2] - O[..., 2])) * inv_z)
-        d_Xc = [zero, zero, -xi * inv_z]
-        d_Xc[c] = inv_z
-        d_X.append(d_Xc)
-        d_Oc = [zero, zero, (-X[..., c] + 2 * xi * X[..., 2] - O[..., c]) * inv_z**2]
-        d_Oc[c] = (O[..., 2] - X[..., 2]) * inv_z**2
-        d_O.append(d_Oc)
+    R01, O01 = R[..., :2, :], O[..., :2]
+    if model == "orthographic":
+        return R01, O01
+    inv_z = 1.0 / O[..., 2:]  # (..., 1)
+    c = O01 * inv_z
+    if model == "scaled_orthographic":
+        return R01 * inv_z[..., None], c
+    return (R01 - c[..., None] * R[..., 2:, :]) * inv_z[..., None], c
 
-    def stack(r):
-        return jnp.stack([v + zero for v in r], -1)
 
-    return stack(rows), jnp.stack([stack(r) for r in d_X], -2), jnp.stack([stack(r) for r in d_O], -2)
+def _rotation_terms(w):
+    """Rodrigues' formula for axis-angle ``w`` ``(..., 3)``: ``R`` and the terms its derivative uses."""
+    dtype = w.dtype
+    theta2 = jnp.sum(w * w, axis=-1)[..., None, None]
+    small = theta2 < 1e-8
+    safe = jnp.where(small, jnp.ones_like(theta2), theta2)
+    theta = jnp.sqrt(safe)
+    sin, cos = jnp.sin(theta), jnp.cos(theta)
+    a = jnp.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, sin / theta)
+    b = jnp.where(small, 0.5 - theta2 / 24.0 + theta2**2 / 720.0, (1.0 - cos) / safe)
+    batch = w.shape[:-1]
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), batch + (3, 3))
+    E = np.stack([np.cross(np.eye(3)[k], -np.eye(3)) for k in range(3)]).astype(dtype)
+    E = jnp.broadcast_to(E, batch + (3, 3, 3))  # E[..., k, :, :] = [e_k]_x: row i is e_i x e_k
+    K = jnp.einsum("...kij,...k->...ij", E, w)
+    K2 = w[..., :, None] * w[..., None, :] - theta2 * eye
+    return eye + a * K + b * K2, (theta2, small, safe, cos, a, b, E, K, K2)
+
+
+def _rotation(w):
+    """``exp([w]_x)`` ``(..., 3, 3)`` for axis-angle ``w`` ``(..., 3)`` (:func:`_rodrigues` without dR)."""
+    return _rotation_terms(w)[0]
 
 
 def _rodrigues(w):
@@ -145,23 +146,9 @@ def _rodrigues(w):
     ``'`` the derivative with respect to theta^2. Returns ``(R (..., 3, 3), dR (..., 3, 3, 3))``,
     ``dR[..., k]`` the derivative along ``w_k``.
     """
-    dtype = w.dtype
-    theta2 = jnp.sum(w * w, axis=-1)[..., None, None]
-    small = theta2 < 1e-8
-    safe = jnp.where(small, jnp.ones_like(theta2), theta2)
-    theta = jnp.sqrt(safe)
-    sin, cos = jnp.sin(theta), jnp.cos(theta)
-    a = jnp.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, sin / theta)
-    b = jnp.where(small, 0.5 - theta2 / 24.0 + theta2**2 / 720.0, (1.0 - cos) / safe)
+    R, (theta2, small, safe, cos, a, b, E, K, K2) = _rotation_terms(w)
     da = jnp.where(small, -1.0 / 6.0 + theta2 / 60.0, (cos - a) / (2 * safe))
     db = jnp.where(small, -1.0 / 24.0 + theta2 / 360.0, (a / 2 - b) / safe)
-    batch = w.shape[:-1]
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), batch + (3, 3))
-    E = np.stack([np.cross(np.eye(3)[k], -np.eye(3)) for k in range(3)]).astype(dtype)
-    E = jnp.broadcast_to(E, batch + (3, 3, 3))  # E[..., k, :, :] = [e_k]_x: row i is e_i x e_k
-    K = jnp.einsum("...kij,...k->...ij", E, w)
-    K2 = w[..., :, None] * w[..., None, :] - theta2 * eye
-    R = eye + a * K + b * K2
     EK = jnp.einsum("...kij,...jl->...kil", E, K)
     KE = jnp.einsum("...ij,...kjl->...kil", K, E)
     wk = w[..., :, None, None]
@@ -186,7 +173,7 @@ def _camera_maps(th, R0, t0, model: Model):
     ``th`` ``(..., 6)`` is ``(a, dt)``; ``R0`` ``(..., 3, 3)``, ``t0`` ``(..., 3)``. Every affine model
     projects a point s by ``H [s, 1]`` (:func:`_affine_maps`), exactly.
     """
-    R = _rodrigues(th[..., :3])[0] @ R0
+    R = _rotation(th[..., :3]) @ R0
     J, c = _affine_maps(R, t0 + th[..., 3:], model)
     return jnp.concatenate([J, c[..., None]], axis=-1)
 
@@ -199,16 +186,25 @@ def _camera_normal_equations(th, R0, t0, M2, X, model: Model):
     each frame's weighted moments ``M2 = Σ_p w [s, 1][s, 1]ᵀ`` ``(B, F, 4, 4)`` and
     ``X = Σ_p w [s, 1] xᵀ`` ``(B, F, 4, 2)``: ``JᵀJ = Σ_c D_cᵀ M2 D_c`` and ``Jᵀr = Σ_c D_cᵀ (M2 H_cᵀ - X_c)``
     with ``D = dH / dth`` ``(2, 4, 6)`` (forward mode on the 6 parameters of one camera). The points'
-    dense ``(F, P)`` arrays are summed once per round, not in every step.
+    dense ``(F, P)`` arrays are summed once per round, not in every step. D is the derivative of the
+    affine map (:func:`_affine_maps_at`) along the tangents of ``(R, O)`` that Rodrigues' derivative
+    (:func:`_rodrigues`) gives.
     """
-    lead = th.shape[:-1]
+    Ea, dEa = _rodrigues(th[..., :3])
+    R = Ea @ R0
+    t = t0 + th[..., 3:]
+    dR = jnp.einsum("...ijk,...jl->...ilk", dEa, R0)  # (..., 3, 3, 3): along a_k
+    # tangents of (R, O = -R t) along the 6 parameters (a, dt): dO = -dR t along a, -R e_k along dt
+    dR6 = jnp.concatenate([dR, jnp.zeros_like(dR)], axis=-1)  # (..., 3, 3, 6)
+    dO6 = jnp.concatenate([-jnp.einsum("...ijk,...j->...ik", dR, t), -R], axis=-1)  # (..., 3, 6)
 
-    def one(th_f, R_f, t_f):
-        return _camera_maps(th_f, R_f, t_f, model)
+    def maps(R, O):
+        J, c = _affine_maps_at(R, O, model)
+        return jnp.concatenate([J, c[..., None]], axis=-1)
 
-    flat = (th.reshape(-1, 6), R0.reshape(-1, 3, 3), t0.reshape(-1, 3))
-    H = jax.vmap(one)(*flat).reshape(lead + (2, 4))
-    D = jax.vmap(jax.jacfwd(one))(*flat).reshape(lead + (2, 4, 6))
+    O = _origin(R, t)
+    H = maps(R, O)  # (..., 2, 4)
+    D = jax.vmap(lambda r, o: jax.jvp(maps, (R, O), (r, o))[1], in_axes=-1, out_axes=-1)(dR6, dO6)
     E = jnp.einsum("...kl,...cl->...kc", M2, H) - X  # Σ_p w [s, 1] rᵀ  (..., 4, 2)
     JtJ = jnp.einsum("...ckl,...km,...cmn->...ln", D, M2, D)
     Jtr = jnp.einsum("...ckl,...kc->...l", D, E)
@@ -234,10 +230,10 @@ def _refit_cameras(pair: Reconstruction, tracks, w, steps: int = 3) -> Reconstru
     X = jnp.einsum("fpc,bpk->bfkc", w[..., None] * x, sh)
     eye6 = jnp.broadcast_to(jnp.eye(6, dtype=dtype), t0.shape[:-1] + (6, 6))
 
-    def cost(th):  # (B, F): Σ_p w |H [s, 1] - x|², from the residuals (no cancellation)
-        H = _camera_maps(th, R0, t0, model)
-        r = jnp.einsum("bfck,bpk->bfpc", H, sh) - x[None]
-        return jnp.einsum("fp,bfpc->bf", w, r * r)
+    def cost(th):  # (K, B, F) for K increments: Σ_p w |H [s, 1] - x|², from the residuals (no cancellation)
+        H = _camera_maps(th, R0[None], t0[None], model)
+        r = jnp.einsum("kbfcl,bpl->kbfpc", H, sh) - x[None, None]
+        return jnp.einsum("fp,kbfpc->kbf", w, r * r)
 
     def step(_, th):
         JtJ, Jtr = _camera_normal_equations(th, R0, t0, M2, X, model)
@@ -246,9 +242,9 @@ def _refit_cameras(pair: Reconstruction, tracks, w, steps: int = 3) -> Reconstru
 
     zero = jnp.zeros(t0.shape[:-1] + (6,), dtype)  # (B, F, 6)
     th = jax.lax.fori_loop(0, steps, step, zero)
-    cost0, cost1 = cost(zero), cost(th)
+    cost0, cost1 = cost(jnp.stack([zero, th]))  # before and after, in one trace
     th = jnp.where((jnp.isfinite(cost1) & (cost1 < cost0))[..., None], th, zero)
-    R = _rodrigues(th[..., :3])[0] @ R0
+    R = _rotation(th[..., :3]) @ R0
     t = t0 + th[..., 3:]
     if model == "orthographic":  # keep the undetermined depth at 1 (see Reconstruction.positions)
         k = R[..., 2, :]
@@ -280,10 +276,11 @@ def _polish(rec: Reconstruction, tracks, mask, weights, rounds: int) -> Reconstr
     def refit_points(p):
         return _refit_points(p, tracks, mask, weights)
 
-    def sweep(_, p):
-        return refit_points(_refit_cameras(p, tracks, w))
+    def sweep(i, p):  # the cameras from the second sweep on, then the points (each traced once)
+        p = jax.lax.cond(i > 0, lambda p: _refit_cameras(p, tracks, w), lambda p: p, p)
+        return refit_points(p)
 
-    out = jax.lax.fori_loop(0, rounds, sweep, refit_points(pair))
+    out = jax.lax.fori_loop(0, rounds + 1, sweep, pair)
     out = jax.vmap(_finish)(out, pair)
     first, *second = (jax.tree_util.tree_map(lambda x, i=i: x[i], out) for i in range(len(members)))
     return dataclasses.replace(first, mirror=second[0] if second else None)

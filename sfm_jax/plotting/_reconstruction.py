@@ -11,6 +11,7 @@ Jupyter displays a returned figure (``sfm_jax.plotting._figure``: a ``Figure`` w
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
@@ -193,14 +194,21 @@ def rotation_angles_deg(recon: Reconstruction | Float[ArrayLike, "F 3 3"]) -> np
 
     Uses :func:`sfm_jax.rotations.euler_from_rotation` on each camera rotation.
     """
-    import jax
     import jax.numpy as jnp
+
+    rotations = jnp.asarray(getattr(recon, "rotations", recon))
+    angles = np.asarray(_euler_angles()(rotations))
+    return np.rad2deg(np.unwrap(angles, axis=0))
+
+
+@functools.cache
+def _euler_angles():
+    """:func:`sfm_jax.rotations.euler_from_rotation` over frames, as one program (not op by op)."""
+    import jax
 
     from ..rotations import euler_from_rotation
 
-    rotations = jnp.asarray(getattr(recon, "rotations", recon))
-    angles = np.asarray(jax.vmap(euler_from_rotation)(rotations))
-    return np.rad2deg(np.unwrap(angles, axis=0))
+    return jax.jit(jax.vmap(euler_from_rotation))
 
 
 def plot_rotation_angles(

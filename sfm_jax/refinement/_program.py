@@ -14,8 +14,10 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import gauge as _gauge
+from .._checks import is_concrete
 from .._results import RESULTS, is_hard_failure
 from ..reconstruction import Reconstruction
 from ..rotations import nearest_orthonormal_pair
@@ -314,9 +316,28 @@ def refine_start(
     return reconstruction_from(R, T, S, sv, Q, result, stats)
 
 
-@filter_jit_quick_when_small
 def pick(main: Reconstruction, other: Reconstruction) -> Reconstruction:
-    """The better-explaining of the refined pair, the other on ``.mirror``."""
+    """The better-explaining of the refined pair, the other on ``.mirror``.
+
+    Decided on the host when the pair is concrete (two scalars: no program is compiled for the choice),
+    else inside the caller's trace (:func:`_pick_traced`).
+    """
+    if not all(is_concrete(x) for x in jax.tree.leaves((main, other))):
+        return _pick_traced(main, other)
+    best, second = (main, other) if _host_score(main) <= _host_score(other) else (other, main)
+    return eqx.tree_at(lambda r: r.mirror, best, second, is_leaf=lambda x: x is None)
+
+
+def _host_score(rec) -> float:
+    """The final cost of a concrete refined start, ``inf`` when it failed or is not finite."""
+    failed = int(np.asarray(rec.result._value)) != int(RESULTS.successful._value)
+    cost = float(np.asarray(rec.stats.final_cost))
+    return np.inf if failed or not np.isfinite(cost) else cost
+
+
+@filter_jit_quick_when_small
+def _pick_traced(main: Reconstruction, other: Reconstruction) -> Reconstruction:
+    """:func:`pick` as array operations (for traced pairs)."""
 
     def score(rec):
         failed = rec.result != RESULTS.successful

@@ -242,16 +242,22 @@ def _solve(
     lam_min = lam_floor * hscale
     eye = jnp.eye(m * r, dtype=dtype)
 
-    def cond(s: _State):
+    def searching(s: _State):
         return (s.stop == _RUNNING) & (s.iters < max_steps)
 
+    def cond(s: _State):
+        # a search that stopped on a ridge (mu > 0) gets one more pass, which only re-eliminates V at
+        # mu = 0 (the relinearisation's elimination: the returned V and cost are the state's)
+        return searching(s) | (s.mu != 0)
+
     def body(s: _State):
+        last = ~searching(s)  # the pass to mu = 0: no trial is taken, nothing but V, R, cost, L changes
         Lk = jnp.linalg.cholesky(s.K + s.lam * eye)  # a failed factorisation (NaN) is a rejected trial
         dU = -jax.scipy.linalg.cho_solve((Lk, True), s.grad.reshape(-1)).reshape(m, r)
         U_t = _retract(prob, s.U + dU)
         V_t, R_t, cost_t, L_t = _eliminate(prob, U_t, s.mu)
         ok = jnp.isfinite(cost_t) & jnp.all(jnp.isfinite(U_t))
-        accept = ok & (cost_t < s.cost)
+        accept = ok & (cost_t < s.cost) & ~last
         fails = jnp.where(accept, 0, s.fails + 1).astype(jnp.int32)
         # a rejected trial that changes the cost only by rounding: the (ridged) optimum is reached
         flat = ~accept & ok & (jnp.abs(cost_t - s.cost) <= rtol * s.cost)
@@ -260,7 +266,7 @@ def _solve(
         cont = s.mu > 0
         stage = s.stage + (accept | (cont & flat)).astype(jnp.int32)
         stage = jnp.where(cont & (fails >= max_trials), _LAST_STAGE, stage)
-        mu_n = mu_at(stage)
+        mu_n = jnp.where(last, jnp.zeros_like(s.mu), mu_at(stage))
         U_n = jnp.where(accept, U_t, s.U)
         update = accept | (mu_n != s.mu)
 
@@ -286,6 +292,8 @@ def _solve(
         converged = (final & ((accept & small) | (flat & (s.lam <= hscale)))) | exact
         stagnated = final & (fails >= max_trials)
         stop = jnp.where(converged, _CONVERGED, jnp.where(stagnated, _STAGNATED, _RUNNING))
+        stop = jnp.where(last, s.stop, stop)
+        lam = jnp.where(last, s.lam, lam)
         return _State(
             U=U_n,
             V=V_n,
@@ -298,7 +306,7 @@ def _solve(
             mu=mu_n,
             stage=stage,
             iters=s.iters + accept.astype(s.iters.dtype),
-            trials=s.trials + 1,
+            trials=s.trials + (~last).astype(s.trials.dtype),
             fails=fails,
             stop=stop.astype(jnp.int32),
         )
@@ -319,6 +327,5 @@ def _solve(
         fails=zero,
         stop=jnp.where(cost <= atol, _CONVERGED, _RUNNING).astype(jnp.int32),
     )
-    s = jax.lax.while_loop(cond, body, s0)
-    V, _, cost, _ = _eliminate(prob, s.U, jnp.asarray(0, dtype))
-    return s.U, V, cost, s.iters, s.trials, s.stop, s.lam / hscale
+    s = jax.lax.while_loop(cond, body, s0)  # ends at mu = 0: s.V, s.cost are V and the cost at s.U
+    return s.U, s.V, s.cost, s.iters, s.trials, s.stop, s.lam / hscale

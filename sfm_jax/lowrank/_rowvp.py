@@ -184,6 +184,8 @@ class _State(eqx.Module):
     trials: jax.Array
     fails: jax.Array
     stop: jax.Array
+    hscale: jax.Array
+    fresh: jax.Array
 
 
 LARGE_COMPILE_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
@@ -218,7 +220,6 @@ def _solve(
     m, r = U0.shape
     rtol = jnp.maximum(jnp.asarray(rtol, dtype), 10 * eps)
     atol = (10 * eps ** (2 / 3) * jnp.sqrt(jnp.sum(prob.D * prob.Wc * prob.Wc))) ** 2
-    U = _retract(prob, U0)
     # the ridge's scale: the mean weight of the observed entries (for unit weights, mu is absolute)
     cscale = jnp.sum(prob.D) / jnp.maximum(jnp.sum(prob.D != 0), 1)
 
@@ -228,18 +229,12 @@ def _solve(
 
     zero = jnp.asarray(0, jnp.int32)
     mu = mu_at(zero)
-    V, R, cost, L = _eliminate(prob, U, mu)
     # float32 products for the cross term while the continuation runs (mu > 0), float64 after, where the
     # products are large enough to matter (LOW_PRECISION_MIN): the float32 matrix alone left most starts
     # short of the optimum at max_steps (templeRing's SIFT tracks)
     w = _pair_weights(prob, dtype)
     big = prob.pairs.shape[1] * prob.Dg.shape[0] >= LOW_PRECISION_MIN
     w_low = _pair_weights(prob, jnp.float32) if dtype == jnp.float64 and big else None
-    grad, K = _linearize(prob, U, V, R, L, jnp.asarray(0, dtype), w, w_low, mu > 0)
-    hscale = jnp.maximum(jnp.trace(K) / (m * r), jnp.finfo(dtype).tiny)
-    Uo = _split(prob, U)[0]
-    K = K + proj * hscale * jnp.kron(Uo @ Uo.T, jnp.eye(r, dtype=dtype))
-    lam_min = lam_floor * hscale
     eye = jnp.eye(m * r, dtype=dtype)
 
     def searching(s: _State):
@@ -251,13 +246,16 @@ def _solve(
         return searching(s) | (s.mu != 0)
 
     def body(s: _State):
+        # the first pass (fresh) only sets the start up: U0 retracted, V, the cost, the linearisation and
+        # its scale (so that the elimination and the linearisation are traced once, in the loop)
+        fresh = s.fresh
         last = ~searching(s)  # the pass to mu = 0: no trial is taken, nothing but V, R, cost, L changes
         Lk = jnp.linalg.cholesky(s.K + s.lam * eye)  # a failed factorisation (NaN) is a rejected trial
         dU = -jax.scipy.linalg.cho_solve((Lk, True), s.grad.reshape(-1)).reshape(m, r)
-        U_t = _retract(prob, s.U + dU)
+        U_t = _retract(prob, jnp.where(fresh, s.U, s.U + dU))
         V_t, R_t, cost_t, L_t = _eliminate(prob, U_t, s.mu)
         ok = jnp.isfinite(cost_t) & jnp.all(jnp.isfinite(U_t))
-        accept = ok & (cost_t < s.cost) & ~last
+        accept = (ok & (cost_t < s.cost) & ~last) | fresh
         fails = jnp.where(accept, 0, s.fails + 1).astype(jnp.int32)
         # a rejected trial that changes the cost only by rounding: the (ridged) optimum is reached
         flat = ~accept & ok & (jnp.abs(cost_t - s.cost) <= rtol * s.cost)
@@ -266,6 +264,7 @@ def _solve(
         cont = s.mu > 0
         stage = s.stage + (accept | (cont & flat)).astype(jnp.int32)
         stage = jnp.where(cont & (fails >= max_trials), _LAST_STAGE, stage)
+        stage = jnp.where(fresh, s.stage, stage)
         mu_n = jnp.where(last, jnp.zeros_like(s.mu), mu_at(stage))
         U_n = jnp.where(accept, U_t, s.U)
         update = accept | (mu_n != s.mu)
@@ -275,13 +274,20 @@ def _solve(
             V_n, R_n, cost_n, L_n = jax.lax.cond(
                 mu_n != s.mu, lambda _: _eliminate(prob, U_n, mu_n), lambda _: (V_t, R_t, cost_t, L_t), None
             )
-            g_n, K_n = _linearize(prob, U_n, V_n, R_n, L_n, proj * hscale, w, w_low, mu_n > 0)
-            return V_n, R_n, cost_n, L_n, g_n, K_n
+            g_n, K_n = _linearize(prob, U_n, V_n, R_n, L_n, jnp.asarray(0, dtype), w, w_low, mu_n > 0)
+            # the scale of the damping and of the projection constraint: K's mean diagonal at the start
+            start_scale = jnp.maximum(jnp.trace(K_n) / (m * r), jnp.finfo(dtype).tiny)
+            hscale_n = jnp.where(fresh, start_scale, s.hscale)
+            Uo = _split(prob, U_n)[0]
+            K_n = K_n + proj * hscale_n * jnp.kron(Uo @ Uo.T, jnp.eye(r, dtype=dtype))
+            return V_n, R_n, cost_n, L_n, g_n, K_n, hscale_n
 
-        V_n, R_n, cost_n, L_n, grad_n, K_n = jax.lax.cond(
-            update, relin, lambda _: (s.V, s.R, s.cost, s.L, s.grad, s.K), None
+        V_n, R_n, cost_n, L_n, grad_n, K_n, hscale = jax.lax.cond(
+            update, relin, lambda _: (s.V, s.R, s.cost, s.L, s.grad, s.K, s.hscale), None
         )
+        lam_min = lam_floor * hscale
         lam = jnp.where(accept, jnp.maximum(s.lam / down, lam_min), 10.0 * s.lam)
+        lam = jnp.where(fresh, jnp.asarray(lam0, dtype) * hscale, lam)
         fails = jnp.where(update, 0, fails).astype(jnp.int32)
         small = (s.cost - cost_t) <= rtol * s.cost
         # converged: once the continuation is over, an accepted step with a relative decrease below
@@ -293,6 +299,7 @@ def _solve(
         stagnated = final & (fails >= max_trials)
         stop = jnp.where(converged, _CONVERGED, jnp.where(stagnated, _STAGNATED, _RUNNING))
         stop = jnp.where(last, s.stop, stop)
+        stop = jnp.where(fresh, jnp.where(cost_n <= atol, _CONVERGED, _RUNNING), stop)
         lam = jnp.where(last, s.lam, lam)
         return _State(
             U=U_n,
@@ -305,27 +312,34 @@ def _solve(
             lam=lam,
             mu=mu_n,
             stage=stage,
-            iters=s.iters + accept.astype(s.iters.dtype),
-            trials=s.trials + (~last).astype(s.trials.dtype),
+            iters=s.iters + (accept & ~fresh).astype(s.iters.dtype),
+            trials=s.trials + (~last & ~fresh).astype(s.trials.dtype),
             fails=fails,
             stop=stop.astype(jnp.int32),
+            hscale=hscale,
+            fresh=jnp.zeros_like(fresh),
         )
 
+    # the first pass replaces everything but U0, mu and the counters (placeholders of the right shapes)
+    n, G, q = prob.Wc.shape[1], prob.Dg.shape[0], prob.C.shape[1]
+    one = jnp.asarray(1, dtype)
     s0 = _State(
-        U=U,
-        V=V,
-        R=R,
-        L=L,
-        cost=cost,
-        grad=grad,
-        K=K,
-        lam=jnp.asarray(lam0, dtype) * hscale,
+        U=U0,
+        V=jnp.zeros((n, r - q), dtype),
+        R=jnp.zeros((m, n), dtype),
+        L=jnp.zeros((G, r - q, r - q), dtype),
+        cost=jnp.asarray(jnp.inf, dtype),
+        grad=jnp.zeros((m, r), dtype),
+        K=eye,
+        lam=one,
         mu=mu,
         stage=zero,
         iters=zero,
         trials=zero,
         fails=zero,
-        stop=jnp.where(cost <= atol, _CONVERGED, _RUNNING).astype(jnp.int32),
+        stop=jnp.asarray(_RUNNING, jnp.int32),
+        hscale=one,
+        fresh=jnp.asarray(True),
     )
     s = jax.lax.while_loop(cond, body, s0)  # ends at mu = 0: s.V, s.cost are V and the cost at s.U
-    return s.U, s.V, s.cost, s.iters, s.trials, s.stop, s.lam / hscale
+    return s.U, s.V, s.cost, s.iters, s.trials, s.stop, s.lam / s.hscale

@@ -274,12 +274,16 @@ def _solve(
             V_n, R_n, cost_n, L_n = jax.lax.cond(
                 mu_n != s.mu, lambda _: _eliminate(prob, U_n, mu_n), lambda _: (V_t, R_t, cost_t, L_t), None
             )
-            g_n, K_n = _linearize(prob, U_n, V_n, R_n, L_n, jnp.asarray(0, dtype), w, w_low, mu_n > 0)
-            # the scale of the damping and of the projection constraint: K's mean diagonal at the start
-            start_scale = jnp.maximum(jnp.trace(K_n) / (m * r), jnp.finfo(dtype).tiny)
-            hscale_n = jnp.where(fresh, start_scale, s.hscale)
-            Uo = _split(prob, U_n)[0]
-            K_n = K_n + proj * hscale_n * jnp.kron(Uo @ Uo.T, jnp.eye(r, dtype=dtype))
+            pscale = jnp.where(fresh, jnp.zeros_like(s.hscale), proj * s.hscale)
+            g_n, K_n = _linearize(prob, U_n, V_n, R_n, L_n, pscale, w, w_low, mu_n > 0)
+
+            def project(K):
+                # the scale of the damping and of the projection constraint: K's mean diagonal at the start
+                scale = jnp.maximum(jnp.trace(K) / (m * r), jnp.finfo(dtype).tiny)
+                Uo = _split(prob, U_n)[0]
+                return K + proj * scale * jnp.kron(Uo @ Uo.T, jnp.eye(r, dtype=dtype)), scale
+
+            K_n, hscale_n = jax.lax.cond(fresh, project, lambda K: (K, s.hscale), K_n)
             return V_n, R_n, cost_n, L_n, g_n, K_n, hscale_n
 
         V_n, R_n, cost_n, L_n, grad_n, K_n, hscale = jax.lax.cond(

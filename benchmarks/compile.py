@@ -14,7 +14,8 @@ Inputs: the example tracks (``sfm_jax/data/example_tracks.csv``, 24 frames x 40 
 the first 10 hotel frames for ``track``, a small synthetic BAL-style problem for ``bundle_adjust``.
 
 Run: ``python benchmarks/compile.py [NAME ...]``. Writes ``benchmarks/results/compile.json`` and
-``compile.md``.
+``compile.md``; a run of some entry points keeps the other rows of the previous results (the table says
+which were rerun).
 """
 
 from __future__ import annotations
@@ -175,6 +176,10 @@ def main(names: list[str]) -> None:
         "jax": importlib.metadata.version("jax"),
     }
     RESULTS_DIR.mkdir(exist_ok=True)
+    previous = RESULTS_DIR / "compile.json"
+    if names != list(CASES) and previous.exists():  # a partial run keeps the other rows' last values
+        kept = json.loads(previous.read_text()).get("results", {})
+        rows = {name: rows.get(name, kept.get(name)) for name in CASES if name in rows or name in kept}
     data = {"meta": meta, "results": rows, "cli": cli}
     (RESULTS_DIR / "compile.json").write_text(json.dumps(data, indent=1) + "\n")
     lines = [
@@ -182,7 +187,8 @@ def main(names: list[str]) -> None:
         "",
         f"Fresh processes per entry point, sharing a new persistent cache; {meta['cpus']} CPUs, load "
         f"average {load0[0]:.1f} before, {meta['load_after'][0]:.1f} after (times scale with the load: "
-        "compare the columns of a row). Example size: 24 frames x 40 points.",
+        "compare the columns of a row). Example size: 24 frames x 40 points."
+        + ("" if names == list(CASES) else f" Rerun: {', '.join(names)}; the other rows: an earlier run."),
         "",
         "| entry point | first call, empty cache (s) | first call, warm cache (s) | steady (s) "
         "| XLA compilations | their compile time (s) | steady recompiles |",

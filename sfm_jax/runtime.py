@@ -54,11 +54,17 @@ CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
 #: XLA:CPU compile options of programs compiled for a small problem (:func:`jit_quick_when_small`): LLVM
-#: at ``-O0`` and XLA's classic loop emitters instead of its MLIR fusion emitters. On a small problem the
+#: at ``-O0``, XLA's classic loop emitters instead of its MLIR fusion emitters, and the LLVM module kept
+#: whole (no split for parallel code generation: at ``-O0`` the split costs more than it overlaps; the
+#: masked ``factorize`` of the example compiles in about 15% less CPU). On a small problem the
 #: compilation, several times shorter this way, dominates the wait, and the slower code costs less than it
 #: saves (``benchmarks/compile.py``); on large problems the optimized code pays back its compile time, so
 #: these apply only up to :data:`QUICK_COMPILE_MAX_ELEMENTS`.
-QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+QUICK_COMPILE_OPTIONS = {
+    "xla_backend_optimization_level": 0,
+    "xla_cpu_use_fusion_emitters": False,
+    "xla_cpu_parallel_codegen_split_count": 1,
+}
 
 #: The size (array elements over a program's arguments) up to which :func:`jit_quick_when_small` compiles
 #: with :data:`QUICK_COMPILE_OPTIONS`: about ten times the shipped example tracks' ``factorize`` call.

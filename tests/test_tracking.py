@@ -406,6 +406,28 @@ def test_affine_check_recovers_a_known_warp_with_gain_and_bias():
     assert np.all(np.asarray(dis_other) > 0.5), dis_other
 
 
+def test_affine_template_is_the_inverse_gauss_newton_matrix():
+    """Against the matrix built column by column in NumPy and inverted by LAPACK (Baker & Matthews 2004,
+    section 3.2: A = [T_u w_u, T_u w_v, T_v w_u, T_v w_v, T_u, T_v, T, 1])."""
+    from sfm_jax.lucas_kanade import affine_template
+
+    rng = np.random.default_rng(3)
+    w = 7
+    tmpl = rng.random((4, 3, w, w))
+    off = np.arange(w) - (w - 1) / 2.0
+    wv, wu = (x.reshape(-1) for x in np.meshgrid(off, off, indexing="ij"))
+    expected = []
+    for t in tmpl:
+        i, tu, tv = (t[k].reshape(-1) for k in range(3))
+        a = np.stack([tu * wu, tu * wv, tv * wu, tv * wv, tu, tv, i, np.ones_like(i)], axis=1)
+        m = a.T @ a
+        expected.append(np.linalg.inv(m + (1e-6 * np.trace(m) + 1e-12) * np.eye(8)))
+    got = np.asarray(affine_template(jnp.asarray(tmpl)))
+    # the regularized matrices have condition numbers up to 1e6: float64 inverses agree to 1e-9 relative
+    scale = np.abs(np.stack(expected)).max(axis=(1, 2), keepdims=True)
+    np.testing.assert_allclose(got / scale, np.stack(expected) / scale, atol=1e-9)
+
+
 def test_sample_points_channels_samples_the_first_channels():
     from sfm_jax.lucas_kanade import sample_points
 

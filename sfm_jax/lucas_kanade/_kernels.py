@@ -185,12 +185,17 @@ def level_templates(levels: Levels, points, *, window, margin, dtype=None) -> Te
     """
     geo = jnp.asarray(levels.geometry, jnp.int32)
     base = jnp.asarray(levels.base, jnp.int32)
-    out = []
-    for lev in range(len(levels.geometry)):
+
+    def level(lev, out):
+        # one compiled body for every level (the level's geometry is read from ``geo``)
         _, offset = _level_frame(geo, lev, points.dtype)
         pl = _level_points(points, geo, lev, margin, window)
-        out.append(_level_template(levels.atlas, base, pl, offset, window=window, margin=margin))
-    return Templates(patch=jnp.stack([o[0] for o in out]), structure=jnp.stack([o[1] for o in out]))
+        tpl, st = _level_template(levels.atlas, base, pl, offset, window=window, margin=margin)
+        return Templates(patch=out.patch.at[lev].set(tpl), structure=out.structure.at[lev].set(st))
+
+    n = len(levels.geometry)
+    init = empty_templates(n - 1, points.shape[0], window, dtype or levels.atlas.dtype)
+    return jax.lax.fori_loop(0, n, level, init)
 
 
 def _lk_step(state, inputs, *, img_j, size, offset, window, epsilon, margin, column=0):
@@ -554,20 +559,34 @@ def affine_template(template):
     dtype = template.dtype
     wu, wv = _window_offsets(w, dtype)
     t, tu, tv = (template[:, k].reshape(n, -1) for k in range(3))
-    cols = [tu * wu, tu * wv, tv * wu, tv * wv, tu, tv, t]
-
-    def dot(a, b):
-        return jnp.sum(a * b, axis=1)
-
-    cols.append(jnp.ones_like(t))
-    # A^T A entry by entry (a symmetric 8 x 8), each a sum over the window
-    entries = {(i, j): dot(cols[i], cols[j]) for i in range(8) for j in range(i, 8)}
-    mat = jnp.stack(
-        [jnp.stack([entries[min(i, j), max(i, j)] for j in range(8)], axis=-1) for i in range(8)], axis=-2
-    )
+    jac = jnp.stack([tu * wu, tu * wv, tv * wu, tv * wv, tu, tv, t, jnp.ones_like(t)], axis=-1)
+    # A^T A as one batched product (36 separate window sums compiled three times as long)
+    mat = jnp.einsum("nki,nkj->nij", jac, jac, precision=jax.lax.Precision.HIGHEST)
     tr = jnp.trace(mat, axis1=1, axis2=2)[:, None, None]
     mat = mat + (1e-6 * tr + 1e-12) * jnp.eye(8, dtype=dtype)[None]
-    return jnp.linalg.inv(mat)
+    return _spd_inverse(mat)
+
+
+def _spd_inverse(mat):
+    """Inverses of symmetric positive definite matrices ``(N, k, k)``: Gauss-Jordan, one loop over the pivots.
+
+    No pivoting is needed for a positive definite matrix; one compiled loop body instead of the LU
+    factorization and triangular solves of ``jnp.linalg.inv`` (a quarter of its compile time).
+    """
+    k = mat.shape[-1]
+    rows = jnp.arange(k)[None, :, None]
+
+    def body(i, state):
+        a, b = state
+        piv = a[:, i, i][:, None]
+        row_a, row_b = a[:, i, :] / piv, b[:, i, :] / piv
+        col = a[:, :, i][:, :, None]
+        a = jnp.where(rows == i, row_a[:, None, :], a - col * row_a[:, None, :])
+        b = jnp.where(rows == i, row_b[:, None, :], b - col * row_b[:, None, :])
+        return a, b
+
+    eye = jnp.broadcast_to(jnp.eye(k, dtype=mat.dtype), mat.shape)
+    return jax.lax.fori_loop(0, k, body, (mat, eye))[1]
 
 
 def affine_dissimilarity(

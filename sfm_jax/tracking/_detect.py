@@ -76,42 +76,42 @@ def select_corners(
     near = None if exclude is None else _near(exclude.astype(dtype), (h, w), min_distance, md2)
     stop = max_features if limit is None else jnp.minimum(jnp.asarray(limit, jnp.int32), max_features)
 
-    def pick(k):
-        """The greedy selection among the ``k`` strongest local maxima."""
-        vals, idx = jax.lax.top_k(local.reshape(-1), k)
-        ok = vals > 0
-        if near is not None:
-            ok = ok & ~near[idx]
-        # the candidates that can be taken move to the front, in their order (a stable sort of k flags):
-        # the loop below then visits only them, and takes the same corners
-        order, _ = stable_partition(ok)
-        vals, idx = vals[order], idx[order]
-        cand = jnp.stack([(idx % w).astype(dtype), (idx // w).astype(dtype)], axis=-1)
-        last = jnp.sum(ok)
-
-        def body(state):
-            i, pts, sc, n = state
-            c = cand[i]
-            d2 = jnp.sum((pts - c[None, :]) ** 2, axis=-1)
-            good = jnp.all(d2 >= md2)
-            slot = jnp.minimum(n, max_features - 1)
-            # written in place: the slot keeps its value unless the corner is taken
-            pts = pts.at[slot].set(jnp.where(good, c, pts[slot]))
-            sc = sc.at[slot].set(jnp.where(good, vals[i], sc[slot]))
-            return i + 1, pts, sc, n + good.astype(jnp.int32)
-
-        far = jnp.full((max_features, 2), 1e9, dtype)
-        init = (jnp.int32(0), far, jnp.zeros((max_features,), dtype), jnp.int32(0))
-        _, pts, sc, n = jax.lax.while_loop(lambda s: (s[0] < last) & (s[3] < stop), body, init)
-        return pts, sc, n
+    def strongest(kk):
+        """The ``kk`` strongest local maxima, padded to ``k`` entries with zeros (never taken)."""
+        vals, idx = jax.lax.top_k(local.reshape(-1), kk)
+        return jnp.pad(vals, (0, k - kk)), jnp.pad(idx, (0, k - kk))
 
     # the top-k costs about k: when the local maxima fit in half the candidates (the usual case), the
-    # half-size selection gives the same corners
+    # half-size top-k gives the same candidates; only the top-k is in the branches (one greedy loop compiled)
     if k >= 2048:
         fits = jnp.sum(local > 0) <= k // 2
-        pts, sc, n = jax.lax.cond(fits, lambda: pick(k // 2), lambda: pick(k))
+        vals, idx = jax.lax.cond(fits, lambda: strongest(k // 2), lambda: strongest(k))
     else:
-        pts, sc, n = pick(k)
+        vals, idx = strongest(k)
+    ok = vals > 0
+    if near is not None:
+        ok = ok & ~near[idx]
+    # the candidates that can be taken move to the front, in their order (a stable sort of k flags): the
+    # loop below then visits only them, and takes the same corners
+    order, _ = stable_partition(ok)
+    vals, idx = vals[order], idx[order]
+    cand = jnp.stack([(idx % w).astype(dtype), (idx // w).astype(dtype)], axis=-1)
+    last = jnp.sum(ok)
+
+    def body(state):
+        i, pts, sc, n = state
+        c = cand[i]
+        d2 = jnp.sum((pts - c[None, :]) ** 2, axis=-1)
+        good = jnp.all(d2 >= md2)
+        slot = jnp.minimum(n, max_features - 1)
+        # written in place: the slot keeps its value unless the corner is taken
+        pts = pts.at[slot].set(jnp.where(good, c, pts[slot]))
+        sc = sc.at[slot].set(jnp.where(good, vals[i], sc[slot]))
+        return i + 1, pts, sc, n + good.astype(jnp.int32)
+
+    far = jnp.full((max_features, 2), 1e9, dtype)
+    init = (jnp.int32(0), far, jnp.zeros((max_features,), dtype), jnp.int32(0))
+    _, pts, sc, n = jax.lax.while_loop(lambda s: (s[0] < last) & (s[3] < stop), body, init)
     valid = jnp.arange(max_features) < n
     pts = jnp.where(valid[:, None], pts, jnp.nan)
     return Corners(points=pts, score=sc, count=n)

@@ -26,7 +26,8 @@ SMALL_WINDOW = 9
 TAIL = 32
 """Size of the compacted batches in which the features still iterating after ``FIRST_PASS`` steps go on."""
 CASCADE = True
-"""Intermediate compacted stages (a quarter of the batch each) between the first pass and the tail."""
+"""Compacted batches take ``FIRST_PASS`` steps each while more than one batch is active (else each batch
+iterates until done)."""
 
 
 def margin_for(window: int, affine_window: int) -> int:
@@ -241,11 +242,11 @@ def _iterate(state, inputs, *, iterations, first_pass, tail, **kw):
 
     A batched loop runs while any feature is active, so a few slow features would make every one pay for
     ``iterations`` steps. Instead a cascade: ``first_pass`` steps for the whole batch, then the features
-    still active are gathered into batches a quarter as large (``first_pass`` steps each), down to
-    ``tail`` features that iterate until they are done; the last stage repeats until no feature is
-    active; a stage's batches repeat while more features are active than the next stage holds (on
-    templeRing's views a third of the features are still iterating after the first pass, on the hotel's a
-    few). Each feature takes exactly the steps it would take alone (same result per feature).
+    still active are gathered into batches of ``tail``: ``first_pass`` steps each while more than one
+    batch is active, then the last batch iterates until it is done (on templeRing's views a third of the
+    features are still iterating after the first pass, on the hotel's a few). One compiled loop body
+    serves every batch after the first pass. Each feature takes exactly the steps it would take alone
+    (same result per feature).
     """
     step = jax.vmap(functools.partial(_lk_step, **kw))
 
@@ -281,17 +282,16 @@ def _iterate(state, inputs, *, iterations, first_pass, tail, **kw):
     if tail >= n:
         return run(state, inputs, None)
     state = run(state, inputs, first_pass)
-    size = n // 4
-    while CASCADE and size > tail:
-        # this stage's batches repeat while more features are active than the next stage holds
-        below = max(size // 4, tail)
-        state = jax.lax.while_loop(
-            lambda s, below=below: jnp.sum(active(s)) > below,
-            lambda s, size=size: compacted(s, size, first_pass),
-            state,
-        )
-        size //= 4
-    return jax.lax.while_loop(lambda st: jnp.any(active(st)), lambda st: compacted(st, tail, None), state)
+    if not CASCADE:
+        return jax.lax.while_loop(lambda st: jnp.any(active(st)), lambda st: compacted(st, tail, None), state)
+
+    def stage(st):
+        # while more features are active than one batch holds, each batch takes ``first_pass`` steps;
+        # then the last batch iterates until done: one compiled loop body for every batch
+        count = jnp.where(jnp.sum(active(st)) > tail, first_pass, iterations)
+        return compacted(st, tail, count)
+
+    return jax.lax.while_loop(lambda st: jnp.any(active(st)), stage, state)
 
 
 def lk_batch(

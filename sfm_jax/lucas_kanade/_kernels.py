@@ -26,7 +26,8 @@ SMALL_WINDOW = 9
 TAIL = 32
 """Size of the compacted batches in which the features still iterating after ``FIRST_PASS`` steps go on."""
 CASCADE = True
-"""Intermediate compacted stages (a quarter of the batch each) between the first pass and the tail."""
+"""Compacted batches take ``FIRST_PASS`` steps each while more than one batch is active (else each batch
+iterates until done)."""
 
 
 def margin_for(window: int, affine_window: int) -> int:
@@ -185,12 +186,17 @@ def level_templates(levels: Levels, points, *, window, margin, dtype=None) -> Te
     """
     geo = jnp.asarray(levels.geometry, jnp.int32)
     base = jnp.asarray(levels.base, jnp.int32)
-    out = []
-    for lev in range(len(levels.geometry)):
+
+    def level(lev, out):
+        # one compiled body for every level (the level's geometry is read from ``geo``)
         _, offset = _level_frame(geo, lev, points.dtype)
         pl = _level_points(points, geo, lev, margin, window)
-        out.append(_level_template(levels.atlas, base, pl, offset, window=window, margin=margin))
-    return Templates(patch=jnp.stack([o[0] for o in out]), structure=jnp.stack([o[1] for o in out]))
+        tpl, st = _level_template(levels.atlas, base, pl, offset, window=window, margin=margin)
+        return Templates(patch=out.patch.at[lev].set(tpl), structure=out.structure.at[lev].set(st))
+
+    n = len(levels.geometry)
+    init = empty_templates(n - 1, points.shape[0], window, dtype or levels.atlas.dtype)
+    return jax.lax.fori_loop(0, n, level, init)
 
 
 def _lk_step(state, inputs, *, img_j, size, offset, window, epsilon, margin, column=0):
@@ -236,11 +242,11 @@ def _iterate(state, inputs, *, iterations, first_pass, tail, **kw):
 
     A batched loop runs while any feature is active, so a few slow features would make every one pay for
     ``iterations`` steps. Instead a cascade: ``first_pass`` steps for the whole batch, then the features
-    still active are gathered into batches a quarter as large (``first_pass`` steps each), down to
-    ``tail`` features that iterate until they are done; the last stage repeats until no feature is
-    active; a stage's batches repeat while more features are active than the next stage holds (on
-    templeRing's views a third of the features are still iterating after the first pass, on the hotel's a
-    few). Each feature takes exactly the steps it would take alone (same result per feature).
+    still active are gathered into batches of ``tail``: ``first_pass`` steps each while more than one
+    batch is active, then the last batch iterates until it is done (on templeRing's views a third of the
+    features are still iterating after the first pass, on the hotel's a few). One compiled loop body
+    serves every batch after the first pass. Each feature takes exactly the steps it would take alone
+    (same result per feature).
     """
     step = jax.vmap(functools.partial(_lk_step, **kw))
 
@@ -276,17 +282,16 @@ def _iterate(state, inputs, *, iterations, first_pass, tail, **kw):
     if tail >= n:
         return run(state, inputs, None)
     state = run(state, inputs, first_pass)
-    size = n // 4
-    while CASCADE and size > tail:
-        # this stage's batches repeat while more features are active than the next stage holds
-        below = max(size // 4, tail)
-        state = jax.lax.while_loop(
-            lambda s, below=below: jnp.sum(active(s)) > below,
-            lambda s, size=size: compacted(s, size, first_pass),
-            state,
-        )
-        size //= 4
-    return jax.lax.while_loop(lambda st: jnp.any(active(st)), lambda st: compacted(st, tail, None), state)
+    if not CASCADE:
+        return jax.lax.while_loop(lambda st: jnp.any(active(st)), lambda st: compacted(st, tail, None), state)
+
+    def stage(st):
+        # while more features are active than one batch holds, each batch takes ``first_pass`` steps;
+        # then the last batch iterates until done: one compiled loop body for every batch
+        count = jnp.where(jnp.sum(active(st)) > tail, first_pass, iterations)
+        return compacted(st, tail, count)
+
+    return jax.lax.while_loop(lambda st: jnp.any(active(st)), stage, state)
 
 
 def lk_batch(
@@ -554,20 +559,34 @@ def affine_template(template):
     dtype = template.dtype
     wu, wv = _window_offsets(w, dtype)
     t, tu, tv = (template[:, k].reshape(n, -1) for k in range(3))
-    cols = [tu * wu, tu * wv, tv * wu, tv * wv, tu, tv, t]
-
-    def dot(a, b):
-        return jnp.sum(a * b, axis=1)
-
-    cols.append(jnp.ones_like(t))
-    # A^T A entry by entry (a symmetric 8 x 8), each a sum over the window
-    entries = {(i, j): dot(cols[i], cols[j]) for i in range(8) for j in range(i, 8)}
-    mat = jnp.stack(
-        [jnp.stack([entries[min(i, j), max(i, j)] for j in range(8)], axis=-1) for i in range(8)], axis=-2
-    )
+    jac = jnp.stack([tu * wu, tu * wv, tv * wu, tv * wv, tu, tv, t, jnp.ones_like(t)], axis=-1)
+    # A^T A as one batched product (36 separate window sums compiled three times as long)
+    mat = jnp.einsum("nki,nkj->nij", jac, jac, precision=jax.lax.Precision.HIGHEST)
     tr = jnp.trace(mat, axis1=1, axis2=2)[:, None, None]
     mat = mat + (1e-6 * tr + 1e-12) * jnp.eye(8, dtype=dtype)[None]
-    return jnp.linalg.inv(mat)
+    return _spd_inverse(mat)
+
+
+def _spd_inverse(mat):
+    """Inverses of symmetric positive definite matrices ``(N, k, k)``: Gauss-Jordan, one loop over the pivots.
+
+    No pivoting is needed for a positive definite matrix; one compiled loop body instead of the LU
+    factorization and triangular solves of ``jnp.linalg.inv`` (a quarter of its compile time).
+    """
+    k = mat.shape[-1]
+    rows = jnp.arange(k)[None, :, None]
+
+    def body(i, state):
+        a, b = state
+        piv = a[:, i, i][:, None]
+        row_a, row_b = a[:, i, :] / piv, b[:, i, :] / piv
+        col = a[:, :, i][:, :, None]
+        a = jnp.where(rows == i, row_a[:, None, :], a - col * row_a[:, None, :])
+        b = jnp.where(rows == i, row_b[:, None, :], b - col * row_b[:, None, :])
+        return a, b
+
+    eye = jnp.broadcast_to(jnp.eye(k, dtype=mat.dtype), mat.shape)
+    return jax.lax.fori_loop(0, k, body, (mat, eye))[1]
 
 
 def affine_dissimilarity(

@@ -457,7 +457,8 @@ def test_reduced_matrix_is_the_dense_schur_complement(monkeypatch, chunk):
         8, 60, track_length=(2, 6), camera_model="radial", shared=False, perturb=0.02, seed=5
     )
     model = intrinsics.get_model("radial")
-    spec, base = _adjust._spec(prob, model, False, ("cx", "cy", "k2"), "squared", "drop")
+    spec = _adjust._spec(prob, model, False, ("cx", "cy", "k2"), "squared", "drop")
+    base = _adjust._base_intrinsics(jnp.asarray(prob.intrinsics), spec, prob.num_cameras)
     free = spec.free
     lay = analyze(prob)
     if chunk is not None:  # some bucket is looped over in chunks, with a remainder

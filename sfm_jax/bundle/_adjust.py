@@ -64,6 +64,17 @@ def _rms_behind(x, base, obs_s, spec: Spec, lay: Layout):
     return jnp.sqrt(jnp.mean(r * r)), jnp.sum(camera_coords(R, T, S, lay)[1][2] <= 0)
 
 
+def _base_intrinsics(intr, spec: Spec, num_cameras: int):
+    """The intrinsics the solve starts from: ``(K,)`` when shared, ``(C, K)`` per camera.
+
+    ``intr``: ``problem.intrinsics`` as given, ``(K,)`` or ``(C, K)``; shared ones given per camera are
+    their mean over the cameras, per-camera ones given shared are broadcast.
+    """
+    if spec.shared:
+        return intr if intr.ndim == 1 else jnp.mean(intr, axis=0)
+    return jnp.broadcast_to(intr, (num_cameras, spec.num_intrinsics)) if intr.ndim == 1 else intr
+
+
 def _free_intrinsics(base, spec: Spec, num_cameras: int):
     """``(kc (C, free), ks (free,))``: the free per-camera or shared intrinsics of ``base``."""
     idx = jnp.asarray(spec.free, jnp.int32)
@@ -81,10 +92,7 @@ def _solve_impl(obs, R0, T0, intr, S0, lay, scale, *, spec, system, max_steps, o
     intrinsics are formed here, in the program, rather than by one small program each.
     """
     C = R0.shape[0]
-    if spec.shared:
-        base = intr if intr.ndim == 1 else jnp.mean(intr, axis=0)
-    else:
-        base = jnp.broadcast_to(intr, (C, spec.num_intrinsics)) if intr.ndim == 1 else intr
+    base = _base_intrinsics(intr, spec, C)
     kc0, ks0 = _free_intrinsics(base, spec, C)
     obs_s = obs[lay.order]
     sol = solve_list(
@@ -185,8 +193,7 @@ def _solve(*args, **kw):
     return _solve_programs[quick, kw["system"].linear_solver == "cholesky"](*args, **kw)
 
 
-def _intrinsics_layout(problem: BundleProblem, model, shared, fixed, with_base: bool = True):
-    K = len(model.names)
+def _intrinsics_layout(problem: BundleProblem, model, shared, fixed):
     unknown = [n for n in fixed if n not in model.names]
     if unknown:
         raise ValueError(
@@ -196,26 +203,19 @@ def _intrinsics_layout(problem: BundleProblem, model, shared, fixed, with_base: 
     free = tuple(j for j, n in enumerate(model.names) if n not in fixed)
     if shared is None:
         shared = jnp.ndim(problem.intrinsics) == 1
-    if not with_base:
-        return bool(shared), free, None
-    intr = jnp.asarray(problem.intrinsics)
-    if shared:
-        base = intr if intr.ndim == 1 else jnp.mean(intr, axis=0)
-    else:
-        base = jnp.broadcast_to(intr, (problem.num_cameras, K)) if intr.ndim == 1 else intr
-    return bool(shared), free, base
+    return bool(shared), free
 
 
-def _spec(problem: BundleProblem, model, shared, fixed, loss, behind, with_base: bool = True) -> tuple:
-    """``(Spec, base intrinsics)`` of a problem: the free intrinsics, shared or per camera, and the rules.
+def _spec(problem: BundleProblem, model, shared, fixed, loss, behind) -> Spec:
+    """The :class:`Spec` of a problem: the free intrinsics, shared or per camera, and the rules.
 
     ``fixed``: names held fixed, one name, or None for the camera model's
-    :attr:`~sfm_jax.intrinsics.CameraModel.fixed`. ``with_base=False``: None for the base intrinsics
-    (``bundle_adjust`` forms them in its solve program).
+    :attr:`~sfm_jax.intrinsics.CameraModel.fixed`. The intrinsics the solve starts from are
+    :func:`_base_intrinsics` of ``problem.intrinsics`` (``bundle_adjust`` forms them in its solve program).
     """
     fixed = model.fixed if fixed is None else (fixed,) if isinstance(fixed, str) else fixed
-    shared, free, base = _intrinsics_layout(problem, model, shared, tuple(fixed), with_base)
-    spec = Spec(
+    shared, free = _intrinsics_layout(problem, model, shared, tuple(fixed))
+    return Spec(
         project=model.project,
         num_intrinsics=len(model.names),
         free=free,
@@ -223,7 +223,6 @@ def _spec(problem: BundleProblem, model, shared, fixed, loss, behind, with_base:
         loss=loss,
         behind=behind,
     )
-    return spec, base
 
 
 @uses_compilation_cache
@@ -301,7 +300,7 @@ def bundle_adjust(
     if not isinstance(layout, Layout):
         check_option("bundle_adjust", "layout", layout, ("auto", "sparse"))
     model = get_model(problem.camera_model)
-    spec, _ = _spec(problem, model, shared_intrinsics, fixed, loss, behind, with_base=False)
+    spec = _spec(problem, model, shared_intrinsics, fixed, loss, behind)
     C = problem.num_cameras
     linear_solver = options.linear_solver
     N = problem.num_observations

@@ -24,7 +24,7 @@ from ..intrinsics import get_model
 from ..solve._list_linearize import linearize, normal_equations
 from ..solve._list_reduced import reduced_system
 from ..solve._options import Behind
-from ._adjust import _spec
+from ._adjust import _base_intrinsics, _free_intrinsics, _spec
 from ._layout import analyze
 from ._problem import BundleProblem, check_problem
 
@@ -90,7 +90,8 @@ def intrinsics_covariance(
     """
     check_problem(problem, "intrinsics_covariance")
     model = get_model(problem.camera_model)
-    spec, base = _spec(problem, model, shared_intrinsics, fixed, "squared", behind)
+    spec = _spec(problem, model, shared_intrinsics, fixed, "squared", behind)
+    base = _base_intrinsics(jnp.asarray(problem.intrinsics), spec, problem.num_cameras)
     free = spec.free
     lay = analyze(problem, pairs=True)
     names = tuple(model.names[j] for j in free)
@@ -132,11 +133,7 @@ def _sigma(b, S, problem, sigma):
 @eqx.filter_jit
 def _cov(problem, base, spec, lay, sigma, free, names):
     C = problem.num_cameras
-    idx = jnp.asarray(free, jnp.int32)
-    if spec.shared:
-        kc, ks = jnp.zeros((C, 0)), base[idx]
-    else:
-        kc, ks = base[:, idx], jnp.zeros((0,))
+    kc, ks = _free_intrinsics(base, spec, C)
     S, b = _information(problem, base, spec, lay, kc, ks)
     Sinv, _, w = _gauge_inverse(S)
     tol = jnp.max(w) * 1e-12
@@ -217,7 +214,8 @@ def camera_covariance(
             f"`camera_covariance(problem=...)` must have at least 2 cameras; got {problem.num_cameras}"
         )
     model = get_model(problem.camera_model)
-    spec, base = _spec(problem, model, shared_intrinsics, fixed, "squared", behind)
+    spec = _spec(problem, model, shared_intrinsics, fixed, "squared", behind)
+    base = _base_intrinsics(jnp.asarray(problem.intrinsics), spec, problem.num_cameras)
     free = spec.free
     lay = analyze(problem, pairs=True)
     return _camera_cov(
@@ -240,11 +238,7 @@ def _skew(v):
 @eqx.filter_jit
 def _camera_cov(problem, base, spec, lay, sigma, free, gauge):
     C = problem.num_cameras
-    idx = jnp.asarray(free, jnp.int32)
-    if spec.shared:
-        kc, ks = jnp.zeros((C, 0)), base[idx]
-    else:
-        kc, ks = base[:, idx], jnp.zeros((0,))
+    kc, ks = _free_intrinsics(base, spec, C)
     S, b = _information(problem, base, spec, lay, kc, ks)
     Sinv, Nul, w = _gauge_inverse(S)
     n, dc = S.shape[0], spec.dc
